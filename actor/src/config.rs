@@ -1,0 +1,463 @@
+//! Typed configuration of the scenario, the ego vehicle, the traffic, the planner and the observation.
+//!
+//! Every struct rejects unknown fields; [`Config::validate`] runs once at load so the rest of the code
+//! can trust the numbers. Defaults are the paper's Table III where it gives a value.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path as FsPath;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config {path}: {source}")]
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("malformed config: {0}")]
+    Parse(#[from] toml::de::Error),
+    #[error("invalid config: {0}")]
+    Invalid(String),
+}
+
+/// A `[lo, hi]` range a per-vehicle parameter is drawn from uniformly.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Range(pub f64, pub f64);
+
+impl Range {
+    fn check(&self, name: &str, min: f64, max: f64) -> Result<(), ConfigError> {
+        if !(self.0.is_finite() && self.1.is_finite()) || self.0 > self.1 || self.0 < min || self.1 > max {
+            return Err(ConfigError::Invalid(format!(
+                "{name} must be a finite range [lo, hi] with {min} <= lo <= hi <= {max}, got [{}, {}]",
+                self.0, self.1
+            )));
+        }
+        Ok(())
+    }
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    pub sim: SimConfig,
+    pub ego: EgoConfig,
+    pub traffic: TrafficConfig,
+    pub planner: PlannerConfig,
+    pub obs: ObsConfig,
+}
+
+/// Episode timing and termination.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimConfig {
+    /// Seconds between decisions (10 Hz in the paper).
+    pub decision_dt: f64,
+    /// Physics sub-steps per decision.
+    pub substeps: u32,
+    /// Episode time limit in seconds; reaching it counts as stuck.
+    pub time_limit: f64,
+    /// Below this speed (m/s) the ego counts as stopped.
+    pub stuck_speed: f64,
+    /// Stopped this long (s) ends the episode as stuck.
+    pub stuck_time: f64,
+    /// Success once the ego is this far (m) along the westbound exit lane past the junction edge.
+    pub goal_distance: f64,
+    /// Lane width (m); the junction geometry scales with it.
+    pub lane_width: f64,
+}
+
+/// Ego vehicle: kinematic bicycle, PID speed and Pure Pursuit steering.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EgoConfig {
+    pub wheelbase: f64,
+    pub length: f64,
+    pub width: f64,
+    pub max_accel: f64,
+    pub max_brake: f64,
+    /// Steering angle limit (rad).
+    pub max_steer: f64,
+    /// Steering rate limit (rad/s).
+    pub max_steer_rate: f64,
+    /// Start distance (m) of the ego's centre before the main road's southern edge.
+    pub start_distance: Range,
+    /// Start speed (m/s).
+    pub start_speed: Range,
+    pub pid_kp: f64,
+    pub pid_ki: f64,
+    pub pid_kd: f64,
+    /// Pure Pursuit lookahead = max(min_lookahead, lookahead_gain * speed).
+    pub min_lookahead: f64,
+    pub lookahead_gain: f64,
+}
+
+/// Surrounding traffic on the east-west main road.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrafficConfig {
+    /// Vehicles enter and leave this far (m) east and west of the junction centre.
+    pub road_half_length: f64,
+    /// Time gap (s) between consecutive vehicles entering one approach.
+    pub spawn_headway: Range,
+    /// IDM desired speed (m/s).
+    pub desired_speed: Range,
+    /// IDM safe time headway (s).
+    pub time_headway: Range,
+    /// IDM minimum standstill gap (m).
+    pub min_gap: Range,
+    /// IDM maximum acceleration (m/s^2).
+    pub accel: Range,
+    /// IDM comfortable deceleration (m/s^2).
+    pub comfort_brake: Range,
+    /// Physical braking limit (m/s^2) that caps the IDM deceleration.
+    pub max_brake: f64,
+    /// Each vehicle's probability of ignoring the ego is drawn from this range; the vehicle then
+    /// decides once, at spawn, whether it ignores the ego for its whole life.
+    pub ignore_ego_prob: Range,
+    /// Probability that an eastbound vehicle (from the ego's left) turns right into the stem.
+    pub turn_prob_eastbound: f64,
+    /// Probability that a westbound vehicle (from the ego's right) turns left into the stem.
+    pub turn_prob_westbound: f64,
+    /// Lateral acceleration (m/s^2) that sets the speed through a turn.
+    pub turn_lat_accel: f64,
+    pub vehicle_length: Range,
+    pub vehicle_width: f64,
+    /// Forward corridor length (s of travel at the current speed, at least `min_lookahead` m).
+    pub lookahead_time: f64,
+    pub min_lookahead: f64,
+}
+
+/// The Frenet lattice planner (paper Table III).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlannerConfig {
+    /// Number of sampled end speeds per lateral offset (the paper's n = 7).
+    pub n: usize,
+    /// Lateral end offsets (m) sampled; each must lie within +-max_width.
+    pub lateral_offsets: Vec<f64>,
+    pub max_width: f64,
+    pub min_speed_kmh: f64,
+    pub max_speed_kmh: f64,
+    /// Candidate horizon (s).
+    pub t_end: f64,
+    /// Time between trajectory samples (s).
+    pub sample_dt: f64,
+    pub k_j: f64,
+    pub k_t: f64,
+    pub k_p: f64,
+    /// Safety margin (m) added around every box in the planner's collision check.
+    pub collision_margin: f64,
+    /// Re-initialise from the measured state when it drifts this far (m or m/s) from the plan.
+    pub replan_tolerance: f64,
+}
+
+/// Observation layout: the ego plus `left_slots` vehicles from the left and `right_slots` from the right.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ObsConfig {
+    pub left_slots: usize,
+    pub right_slots: usize,
+    /// Normalisation bounds: x, y in metres, velocities in m/s.
+    pub x_range: Range,
+    pub y_range: Range,
+    pub v_range: Range,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            decision_dt: 0.1,
+            substeps: 2,
+            time_limit: 40.0,
+            stuck_speed: 0.1,
+            stuck_time: 5.0,
+            goal_distance: 20.0,
+            lane_width: 3.5,
+        }
+    }
+}
+
+impl Default for EgoConfig {
+    fn default() -> Self {
+        EgoConfig {
+            wheelbase: 2.8,
+            length: 4.6,
+            width: 1.9,
+            max_accel: 3.0,
+            max_brake: 6.0,
+            max_steer: 0.6,
+            max_steer_rate: 1.2,
+            start_distance: Range(12.0, 25.0),
+            start_speed: Range(3.0, 6.0),
+            pid_kp: 1.5,
+            pid_ki: 0.2,
+            pid_kd: 0.0,
+            min_lookahead: 3.0,
+            lookahead_gain: 0.4,
+        }
+    }
+}
+
+impl Default for TrafficConfig {
+    fn default() -> Self {
+        TrafficConfig {
+            road_half_length: 90.0,
+            spawn_headway: Range(2.0, 8.0),
+            desired_speed: Range(7.0, 11.0),
+            time_headway: Range(1.0, 2.0),
+            min_gap: Range(2.0, 4.0),
+            accel: Range(1.0, 2.5),
+            comfort_brake: Range(1.5, 3.0),
+            max_brake: 7.0,
+            ignore_ego_prob: Range(0.0, 0.6),
+            turn_prob_eastbound: 0.2,
+            turn_prob_westbound: 0.25,
+            turn_lat_accel: 2.5,
+            vehicle_length: Range(4.2, 5.0),
+            vehicle_width: 1.9,
+            lookahead_time: 4.0,
+            min_lookahead: 25.0,
+        }
+    }
+}
+
+impl Default for PlannerConfig {
+    fn default() -> Self {
+        PlannerConfig {
+            n: 7,
+            lateral_offsets: vec![0.0],
+            max_width: 2.0,
+            min_speed_kmh: 0.0,
+            max_speed_kmh: 30.0,
+            t_end: 6.0,
+            sample_dt: 0.1,
+            k_j: 0.1,
+            k_t: 0.1,
+            k_p: 1.0,
+            collision_margin: 0.3,
+            replan_tolerance: 1.0,
+        }
+    }
+}
+
+impl Default for ObsConfig {
+    fn default() -> Self {
+        ObsConfig {
+            left_slots: 1,
+            right_slots: 2,
+            x_range: Range(-90.0, 90.0),
+            y_range: Range(-60.0, 30.0),
+            v_range: Range(-15.0, 15.0),
+        }
+    }
+}
+
+fn positive(name: &str, v: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(ConfigError::Invalid(format!("{name} must be positive, got {v}")))
+    }
+}
+
+fn probability(name: &str, v: f64) -> Result<(), ConfigError> {
+    if (0.0..=1.0).contains(&v) {
+        Ok(())
+    } else {
+        Err(ConfigError::Invalid(format!("{name} must lie in [0, 1], got {v}")))
+    }
+}
+
+impl Config {
+    /// Parse TOML text and validate it.
+    pub fn from_toml(text: &str) -> Result<Config, ConfigError> {
+        let cfg: Config = toml::from_str(text)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn load(path: &FsPath) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Config::from_toml(&text)
+    }
+
+    /// Number of discrete actions: every lattice candidate plus the brake trajectory.
+    pub fn n_actions(&self) -> usize {
+        self.planner.n * self.planner.lateral_offsets.len() + 1
+    }
+
+    /// Length of the observation vector.
+    pub fn obs_dim(&self) -> usize {
+        4 * (1 + self.obs.left_slots + self.obs.right_slots)
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let s = &self.sim;
+        positive("sim.decision_dt", s.decision_dt)?;
+        if s.substeps == 0 {
+            return Err(ConfigError::Invalid("sim.substeps must be at least 1".into()));
+        }
+        positive("sim.time_limit", s.time_limit)?;
+        positive("sim.stuck_time", s.stuck_time)?;
+        positive("sim.stuck_speed", s.stuck_speed)?;
+        positive("sim.goal_distance", s.goal_distance)?;
+        positive("sim.lane_width", s.lane_width)?;
+
+        let e = &self.ego;
+        for (n, v) in [
+            ("ego.wheelbase", e.wheelbase),
+            ("ego.length", e.length),
+            ("ego.width", e.width),
+            ("ego.max_accel", e.max_accel),
+            ("ego.max_brake", e.max_brake),
+            ("ego.max_steer", e.max_steer),
+            ("ego.max_steer_rate", e.max_steer_rate),
+            ("ego.min_lookahead", e.min_lookahead),
+        ] {
+            positive(n, v)?;
+        }
+        if e.wheelbase >= e.length {
+            return Err(ConfigError::Invalid("ego.wheelbase must be shorter than ego.length".into()));
+        }
+        e.start_distance.check("ego.start_distance", 0.0, 80.0)?;
+        e.start_speed.check("ego.start_speed", 0.0, 15.0)?;
+        for (n, v) in [
+            ("ego.pid_kp", e.pid_kp),
+            ("ego.pid_ki", e.pid_ki),
+            ("ego.pid_kd", e.pid_kd),
+            ("ego.lookahead_gain", e.lookahead_gain),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(ConfigError::Invalid(format!("{n} must be non-negative, got {v}")));
+            }
+        }
+
+        let t = &self.traffic;
+        positive("traffic.road_half_length", t.road_half_length)?;
+        if t.road_half_length < 30.0 {
+            return Err(ConfigError::Invalid("traffic.road_half_length must be at least 30 m".into()));
+        }
+        t.spawn_headway.check("traffic.spawn_headway", 0.5, 1e6)?;
+        t.desired_speed.check("traffic.desired_speed", 0.5, 40.0)?;
+        t.time_headway.check("traffic.time_headway", 0.1, 10.0)?;
+        t.min_gap.check("traffic.min_gap", 0.0, 20.0)?;
+        t.accel.check("traffic.accel", 0.1, 10.0)?;
+        t.comfort_brake.check("traffic.comfort_brake", 0.1, 10.0)?;
+        t.ignore_ego_prob.check("traffic.ignore_ego_prob", 0.0, 1.0)?;
+        t.vehicle_length.check("traffic.vehicle_length", 2.0, 20.0)?;
+        positive("traffic.max_brake", t.max_brake)?;
+        positive("traffic.vehicle_width", t.vehicle_width)?;
+        positive("traffic.turn_lat_accel", t.turn_lat_accel)?;
+        positive("traffic.lookahead_time", t.lookahead_time)?;
+        positive("traffic.min_lookahead", t.min_lookahead)?;
+        probability("traffic.turn_prob_eastbound", t.turn_prob_eastbound)?;
+        probability("traffic.turn_prob_westbound", t.turn_prob_westbound)?;
+
+        let p = &self.planner;
+        if p.n == 0 {
+            return Err(ConfigError::Invalid("planner.n must be at least 1 candidate".into()));
+        }
+        if p.lateral_offsets.is_empty() {
+            return Err(ConfigError::Invalid("planner.lateral_offsets must not be empty".into()));
+        }
+        if !(p.max_width.is_finite() && p.max_width >= 0.0) {
+            return Err(ConfigError::Invalid(format!(
+                "planner.max_width must be non-negative, got {}",
+                p.max_width
+            )));
+        }
+        for &d in &p.lateral_offsets {
+            if !(d.is_finite() && d.abs() <= p.max_width) {
+                return Err(ConfigError::Invalid(format!(
+                    "planner.lateral_offsets entry {d} lies outside +-max_width ({})",
+                    p.max_width
+                )));
+            }
+        }
+        if !(p.min_speed_kmh.is_finite() && p.max_speed_kmh.is_finite()) || p.min_speed_kmh < 0.0 {
+            return Err(ConfigError::Invalid("planner speeds must be finite and non-negative".into()));
+        }
+        if p.min_speed_kmh > p.max_speed_kmh {
+            return Err(ConfigError::Invalid(format!(
+                "planner.min_speed_kmh ({}) exceeds planner.max_speed_kmh ({})",
+                p.min_speed_kmh, p.max_speed_kmh
+            )));
+        }
+        if p.n > 1 && p.min_speed_kmh == p.max_speed_kmh {
+            return Err(ConfigError::Invalid(
+                "planner.n > 1 needs min_speed_kmh < max_speed_kmh, or the candidates coincide".into(),
+            ));
+        }
+        positive("planner.t_end", p.t_end)?;
+        positive("planner.sample_dt", p.sample_dt)?;
+        if p.sample_dt > p.t_end {
+            return Err(ConfigError::Invalid("planner.sample_dt must not exceed planner.t_end".into()));
+        }
+        if (p.t_end / p.sample_dt) > 10_000.0 {
+            return Err(ConfigError::Invalid("planner.t_end / sample_dt exceeds 10000 samples".into()));
+        }
+        for (n, v) in [
+            ("planner.k_j", p.k_j),
+            ("planner.k_t", p.k_t),
+            ("planner.k_p", p.k_p),
+        ] {
+            positive(n, v)?;
+        }
+        if !(p.collision_margin.is_finite() && p.collision_margin >= 0.0) {
+            return Err(ConfigError::Invalid("planner.collision_margin must be non-negative".into()));
+        }
+        positive("planner.replan_tolerance", p.replan_tolerance)?;
+
+        let o = &self.obs;
+        for (n, r) in [("obs.x_range", o.x_range), ("obs.y_range", o.y_range), ("obs.v_range", o.v_range)] {
+            if !(r.0.is_finite() && r.1.is_finite() && r.0 < r.1) {
+                return Err(ConfigError::Invalid(format!("{n} must satisfy lo < hi, got [{}, {}]", r.0, r.1)));
+            }
+        }
+        if o.left_slots + o.right_slots > 16 {
+            return Err(ConfigError::Invalid("obs slots must total at most 16".into()));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_match_the_paper() {
+        let c = Config::default();
+        c.validate().unwrap();
+        assert_eq!(c.planner.n, 7);
+        assert_eq!(c.n_actions(), 8);
+        assert_eq!(c.obs_dim(), 16);
+        assert_eq!(c.planner.max_width, 2.0);
+        assert_eq!(c.planner.t_end, 6.0);
+    }
+
+    #[test]
+    fn empty_toml_gives_defaults() {
+        assert_eq!(Config::from_toml("").unwrap(), Config::default());
+    }
+
+    fn err(text: &str) -> String {
+        Config::from_toml(text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn bad_configs_are_refused_clearly() {
+        assert!(err("[planner]\nn = 0").contains("planner.n must be at least 1"));
+        assert!(err("[planner]\nt_end = -1.0").contains("planner.t_end must be positive"));
+        assert!(err("[planner]\nmin_speed_kmh = 40.0").contains("exceeds planner.max_speed_kmh"));
+        let e = err("[planner]\nwobble = 3");
+        assert!(e.contains("unknown field") && e.contains("wobble"), "{e}");
+        assert!(err("[sim]\nsubsteps = 0").contains("substeps"));
+        assert!(err("[traffic]\nspawn_headway = [5.0, 1.0]").contains("traffic.spawn_headway"));
+        assert!(err("[planner]\nlateral_offsets = [3.0]").contains("outside +-max_width"));
+        assert!(err("colour = 1").contains("unknown field"));
+        assert!(err("[sim\n").starts_with("malformed config"));
+    }
+}

@@ -1,0 +1,302 @@
+//! One episode of the unprotected left turn: planning with state continuity, stepping, termination,
+//! reward, and the two rule-based policies (the lattice baseline and the privileged oracle).
+
+use crate::config::Config;
+use crate::map::Map;
+use crate::obs::observe;
+use crate::planner::{FrenetState, PlanSet, Planner, Trajectory};
+use crate::poly::Bc;
+use crate::world::{Event, World};
+use serde::Serialize;
+use std::sync::Arc;
+
+#[derive(Debug, thiserror::Error)]
+pub enum EpisodeError {
+    #[error("unknown action {action}: this configuration has {n} actions (0..={last})", last = .n - 1)]
+    UnknownAction { action: usize, n: usize },
+    #[error("the episode is over ({0:?}); start a new one")]
+    Finished(Outcome),
+}
+
+/// How an episode ended. `Timeout` (the time limit) counts as stuck in every success metric.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    Success,
+    Collision,
+    Stuck,
+    Timeout,
+}
+
+impl Outcome {
+    /// Reward of the terminal transition (paper Table II: success 1, collision 0, stuck 0).
+    pub fn reward(self) -> f32 {
+        match self {
+            Outcome::Success => 1.0,
+            _ => 0.0,
+        }
+    }
+    pub fn is_stuck(self) -> bool {
+        matches!(self, Outcome::Stuck | Outcome::Timeout)
+    }
+}
+
+/// Result of one decision step.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepInfo {
+    pub reward: f32,
+    pub outcome: Option<Outcome>,
+}
+
+impl StepInfo {
+    pub fn done(&self) -> bool {
+        self.outcome.is_some()
+    }
+}
+
+/// Shared, immutable per-config data: the validated config, the map and the planner.
+#[derive(Clone, Debug)]
+pub struct Scenario {
+    pub cfg: Arc<Config>,
+    pub map: Arc<Map>,
+    pub planner: Arc<Planner>,
+}
+
+impl Scenario {
+    /// `cfg` must already be validated (every loader does that).
+    pub fn new(cfg: Config) -> Scenario {
+        let map = Arc::new(Map::new(&cfg));
+        let planner = Arc::new(Planner::new(&cfg));
+        Scenario {
+            cfg: Arc::new(cfg),
+            map,
+            planner,
+        }
+    }
+
+    pub fn episode(&self, seed: u64) -> Episode {
+        Episode::new(self, seed)
+    }
+}
+
+/// A running episode.
+#[derive(Clone, Debug)]
+pub struct Episode {
+    pub seed: u64,
+    pub world: World,
+    planner: Arc<Planner>,
+    last: Option<Trajectory>,
+    plan: Option<PlanSet>,
+    pub steps: u32,
+    stopped_time: f64,
+    outcome: Option<Outcome>,
+    hash: u64,
+}
+
+impl Episode {
+    pub fn new(sc: &Scenario, seed: u64) -> Episode {
+        let world = World::new(sc.cfg.clone(), sc.map.clone(), seed);
+        let mut hash = 0xcbf29ce484222325;
+        world.hash_into(&mut hash);
+        Episode {
+            seed,
+            world,
+            planner: sc.planner.clone(),
+            last: None,
+            plan: None,
+            steps: 0,
+            stopped_time: 0.0,
+            outcome: None,
+            hash,
+        }
+    }
+
+    pub fn cfg(&self) -> &Config {
+        &self.world.cfg
+    }
+
+    pub fn outcome(&self) -> Option<Outcome> {
+        self.outcome
+    }
+
+    /// Fingerprint of every state visited so far (bit-exact).
+    pub fn hash(&self) -> u64 {
+        self.hash
+    }
+
+    pub fn n_actions(&self) -> usize {
+        self.planner.n_lattice() + 1
+    }
+
+    /// The Frenet state the next plan starts from: the previous plan's state one decision later
+    /// (Werling's state continuity), unless the vehicle has drifted from it; then the measured state.
+    fn start_state(&self) -> FrenetState {
+        let e = &self.world.ego;
+        let tol = self.world.cfg.planner.replan_tolerance;
+        if let Some(prev) = &self.last {
+            let p = prev.state_at(self.world.cfg.sim.decision_dt);
+            if (p.s - e.s).abs() <= tol && (p.v - e.v).abs() <= tol && (p.d - e.d).abs() <= tol {
+                return FrenetState {
+                    lon: Bc { p: p.s, v: p.s_dot, a: p.a },
+                    lat: Bc { p: p.d, v: p.d_dot, a: p.d_ddot },
+                };
+            }
+        }
+        let rel = crate::geom::wrap_angle(e.yaw - self.world.map.ego_path.pose(e.s).yaw);
+        FrenetState {
+            lon: Bc { p: e.s, v: e.v * rel.cos(), a: e.acc },
+            lat: Bc { p: e.d, v: e.v * rel.sin(), a: 0.0 },
+        }
+    }
+
+    /// The lattice for the current state (computed once per decision).
+    pub fn plan(&mut self) -> &PlanSet {
+        if self.plan.is_none() {
+            let start = self.start_state();
+            let w = &self.world;
+            self.plan = Some(self.planner.plan(&w.map.ego_path, start, &w.npcs, w.ego.yaw));
+        }
+        self.plan.as_ref().unwrap()
+    }
+
+    /// The baseline policy's action at the current state.
+    pub fn baseline_action(&mut self) -> usize {
+        self.plan().baseline_action
+    }
+
+    /// The observation at the current state (see [`crate::obs`] for the layout).
+    pub fn observation(&self, out: &mut Vec<f32>) {
+        observe(&self.world, out);
+    }
+
+    /// Execute action `action` for one decision interval.
+    pub fn step(&mut self, action: usize) -> Result<StepInfo, EpisodeError> {
+        if let Some(o) = self.outcome {
+            return Err(EpisodeError::Finished(o));
+        }
+        let n = self.n_actions();
+        if action >= n {
+            return Err(EpisodeError::UnknownAction { action, n });
+        }
+        self.plan();
+        let traj = self.plan.take().unwrap().candidates.swap_remove(action).traj;
+        let ev = self.world.advance(&traj, 0.0);
+        self.last = Some(traj);
+        self.steps += 1;
+        self.world.hash_into(&mut self.hash);
+        let sim = &self.world.cfg.sim;
+        if self.world.ego.v < sim.stuck_speed {
+            self.stopped_time += sim.decision_dt;
+        } else {
+            self.stopped_time = 0.0;
+        }
+        let outcome = match ev {
+            Event::Collision { .. } => Some(Outcome::Collision),
+            Event::Goal => Some(Outcome::Success),
+            Event::None if self.stopped_time >= sim.stuck_time - 1e-9 => Some(Outcome::Stuck),
+            Event::None if self.world.time >= sim.time_limit - 1e-9 => Some(Outcome::Timeout),
+            Event::None => None,
+        };
+        self.outcome = outcome;
+        Ok(StepInfo {
+            reward: outcome.map_or(0.0, Outcome::reward),
+            outcome,
+        })
+    }
+
+    /// The privileged oracle: the cheapest action whose true future (a clone of the world, ego
+    /// committed to that trajectory over the planning horizon) is collision-free; if none is, the
+    /// action that stays collision-free longest.
+    pub fn oracle_action(&mut self) -> usize {
+        self.plan();
+        let plan = self.plan.as_ref().unwrap();
+        let horizon = (self.world.cfg.planner.t_end / self.world.cfg.sim.decision_dt).round() as usize;
+        let dt = self.world.cfg.sim.decision_dt;
+        let order = plan.by_cost.iter().copied().chain(std::iter::once(plan.brake_action()));
+        let mut best = (plan.brake_action(), 0usize);
+        for i in order {
+            let traj = &plan.candidates[i].traj;
+            let mut w = self.world.clone();
+            let mut survived = horizon;
+            for k in 0..horizon {
+                match w.advance(traj, k as f64 * dt) {
+                    Event::Collision { .. } => {
+                        survived = k;
+                        break;
+                    }
+                    Event::Goal => break,
+                    Event::None => {}
+                }
+            }
+            if survived == horizon {
+                return i;
+            }
+            if survived > best.1 {
+                best = (i, survived);
+            }
+        }
+        best.0
+    }
+}
+
+/// Something that picks an action each decision.
+pub trait Policy {
+    fn act(&mut self, ep: &mut Episode) -> usize;
+}
+
+/// The lattice planner as a policy: cheapest collision-free candidate, else brake.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Baseline;
+
+impl Policy for Baseline {
+    fn act(&mut self, ep: &mut Episode) -> usize {
+        ep.baseline_action()
+    }
+}
+
+/// The privileged reference policy (true-future collision checks).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Oracle;
+
+impl Policy for Oracle {
+    fn act(&mut self, ep: &mut Episode) -> usize {
+        ep.oracle_action()
+    }
+}
+
+/// Summary of a finished episode.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct EpisodeSummary {
+    pub seed: u64,
+    pub outcome: Outcome,
+    pub steps: u32,
+    pub sim_time: f64,
+    pub hash: u64,
+}
+
+/// Run one episode to its end with `policy`.
+pub fn run_episode(sc: &Scenario, seed: u64, policy: &mut dyn Policy) -> EpisodeSummary {
+    let mut ep = sc.episode(seed);
+    loop {
+        let a = policy.act(&mut ep);
+        let info = ep.step(a).expect("policies return valid actions");
+        if let Some(outcome) = info.outcome {
+            return EpisodeSummary {
+                seed,
+                outcome,
+                steps: ep.steps,
+                sim_time: ep.world.time,
+                hash: ep.hash(),
+            };
+        }
+    }
+}
+
+/// The seed of episode `i` of an evaluation with base seed `base` (splitmix64, so neighbouring
+/// episodes are decorrelated and every policy sees the same list).
+pub fn episode_seed(base: u64, i: u64) -> u64 {
+    let mut z = base ^ i.wrapping_add(1).wrapping_mul(0x9E3779B97F4A7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
+    z ^ (z >> 31)
+}

@@ -1,0 +1,72 @@
+//! The observation vector the learner sees (paper section IV.B.1).
+//!
+//! Layout (default 16 numbers): `[ego, left_1..left_L, right_1..right_R]`, each slot `x, y, vx, vy`
+//! in world coordinates, every number mapped into [0, 1] by the fixed bounds of `ObsConfig`
+//! (`(value - lo) / (hi - lo)`, clipped). Left slots hold eastbound vehicles (arriving from the ego's
+//! left) that have not yet passed the ego's crossing, nearest to the ego first; right slots hold
+//! westbound vehicles that have not yet passed the ego (or the junction, whichever is further west),
+//! nearest first. **Empty slots** hold a parked phantom at the far end of that approach: left slots
+//! `x = x_range.lo, y = -w/2, vx = vy = 0`, right slots `x = x_range.hi, y = +w/2, vx = vy = 0`, so an
+//! empty slot reads as "nothing coming" to both the network and the training-count estimator.
+
+use crate::config::{Config, Range};
+use crate::map::{Approach, Map};
+use crate::world::World;
+
+fn norm(v: f64, r: Range) -> f32 {
+    (((v - r.0) / (r.1 - r.0)).clamp(0.0, 1.0)) as f32
+}
+
+fn push_slot(out: &mut Vec<f32>, cfg: &Config, x: f64, y: f64, vx: f64, vy: f64) {
+    let o = &cfg.obs;
+    out.push(norm(x, o.x_range));
+    out.push(norm(y, o.y_range));
+    out.push(norm(vx, o.v_range));
+    out.push(norm(vy, o.v_range));
+}
+
+/// Write the observation of `world` into `out` (cleared first).
+pub fn observe(world: &World, out: &mut Vec<f32>) {
+    let cfg = &world.cfg;
+    let map: &Map = &world.map;
+    let w = map.lane_width;
+    let e = &world.ego;
+    out.clear();
+    push_slot(out, cfg, e.x, e.y, e.v * e.yaw.cos(), e.v * e.yaw.sin());
+
+    let dist2 = |x: f64, y: f64| (x - e.x).powi(2) + (y - e.y).powi(2);
+    let mut left: Vec<(f64, usize)> = Vec::new();
+    let mut right: Vec<(f64, usize)> = Vec::new();
+    for (i, n) in world.npcs.iter().enumerate() {
+        let route = &map.routes[n.route];
+        let turned = route.turn.is_some_and(|(_, t1)| n.s >= t1);
+        if turned {
+            continue;
+        }
+        match route.approach {
+            Approach::FromLeft if n.x < w / 2.0 + w => left.push((dist2(n.x, n.y), i)),
+            Approach::FromRight if n.x > e.x.min(-w) => right.push((dist2(n.x, n.y), i)),
+            _ => {}
+        }
+    }
+    left.sort_by(|a, b| a.0.total_cmp(&b.0));
+    right.sort_by(|a, b| a.0.total_cmp(&b.0));
+    for k in 0..cfg.obs.left_slots {
+        match left.get(k) {
+            Some(&(_, i)) => {
+                let n = &world.npcs[i];
+                push_slot(out, cfg, n.x, n.y, n.vx(), n.vy());
+            }
+            None => push_slot(out, cfg, cfg.obs.x_range.0, -w / 2.0, 0.0, 0.0),
+        }
+    }
+    for k in 0..cfg.obs.right_slots {
+        match right.get(k) {
+            Some(&(_, i)) => {
+                let n = &world.npcs[i];
+                push_slot(out, cfg, n.x, n.y, n.vx(), n.vy());
+            }
+            None => push_slot(out, cfg, cfg.obs.x_range.1, w / 2.0, 0.0, 0.0),
+        }
+    }
+}

@@ -1,0 +1,252 @@
+//! Evaluation library: run seeded episodes in parallel, summarise outcomes with confidence intervals,
+//! and benchmark the simulator. The `eval` binary is a thin wrapper over this.
+
+pub mod stats;
+
+use actor::{episode_seed, run_episode, EpisodeSummary, Outcome, Policy, Scenario};
+use serde::Serialize;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+/// Run `episodes` seeded episodes on `threads` worker threads. `make_policy` builds one policy per
+/// worker; `on_done` is called after every finished episode (progress reporting). Results come back in
+/// episode order, so two policies evaluated with the same base seed are paired episode by episode.
+pub fn run_parallel<P: Policy>(
+    sc: &Scenario,
+    base_seed: u64,
+    episodes: usize,
+    threads: usize,
+    make_policy: impl Fn() -> P + Sync,
+    on_done: impl Fn() + Sync,
+) -> Vec<EpisodeSummary> {
+    let next = AtomicUsize::new(0);
+    let out = Mutex::new(vec![None; episodes]);
+    std::thread::scope(|scope| {
+        for _ in 0..threads.max(1) {
+            scope.spawn(|| {
+                let mut policy = make_policy();
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= episodes {
+                        break;
+                    }
+                    let r = run_episode(sc, episode_seed(base_seed, i as u64), &mut policy);
+                    out.lock().unwrap()[i] = Some(r);
+                    on_done();
+                }
+            });
+        }
+    });
+    out.into_inner().unwrap().into_iter().map(|r| r.expect("every episode ran")).collect()
+}
+
+/// A rate with its 95% Wilson interval.
+#[derive(Clone, Copy, Debug, Serialize, PartialEq)]
+pub struct Rate {
+    pub count: usize,
+    pub rate: f64,
+    pub lo95: f64,
+    pub hi95: f64,
+}
+
+impl Rate {
+    pub fn new(count: usize, n: usize) -> Rate {
+        let (lo95, hi95) = stats::wilson(count, n, 1.959963984540054);
+        Rate {
+            count,
+            rate: if n > 0 { count as f64 / n as f64 } else { 0.0 },
+            lo95,
+            hi95,
+        }
+    }
+}
+
+/// Outcome breakdown of one policy over a set of episodes.
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    pub policy: String,
+    pub episodes: usize,
+    pub base_seed: u64,
+    pub success_rate: f64,
+    pub collision_rate: f64,
+    /// Stuck includes episodes that hit the time limit (`timeouts`).
+    pub stuck_rate: f64,
+    pub success: Rate,
+    pub collision: Rate,
+    pub stuck: Rate,
+    pub timeouts: usize,
+    pub mean_steps: f64,
+    pub mean_success_time_s: f64,
+    pub wall_time_s: f64,
+}
+
+impl Report {
+    pub fn new(policy: &str, base_seed: u64, results: &[EpisodeSummary], wall_time_s: f64) -> Report {
+        let n = results.len();
+        let count = |f: &dyn Fn(Outcome) -> bool| results.iter().filter(|r| f(r.outcome)).count();
+        let success = Rate::new(count(&|o| o == Outcome::Success), n);
+        let collision = Rate::new(count(&|o| o == Outcome::Collision), n);
+        let stuck = Rate::new(count(&|o| o.is_stuck()), n);
+        let succ_times: Vec<f64> = results.iter().filter(|r| r.outcome == Outcome::Success).map(|r| r.sim_time).collect();
+        Report {
+            policy: policy.to_string(),
+            episodes: n,
+            base_seed,
+            success_rate: success.rate,
+            collision_rate: collision.rate,
+            stuck_rate: stuck.rate,
+            success,
+            collision,
+            stuck,
+            timeouts: count(&|o| o == Outcome::Timeout),
+            mean_steps: results.iter().map(|r| r.steps as f64).sum::<f64>() / n.max(1) as f64,
+            mean_success_time_s: succ_times.iter().sum::<f64>() / succ_times.len().max(1) as f64,
+            wall_time_s,
+        }
+    }
+
+    /// A human-readable table.
+    pub fn render(&self) -> String {
+        let line = |name: &str, r: &Rate| {
+            format!(
+                "  {name:<10} {:>6.1}%  [{:>5.1}%, {:>5.1}%]  ({} of {})\n",
+                100.0 * r.rate,
+                100.0 * r.lo95,
+                100.0 * r.hi95,
+                r.count,
+                self.episodes
+            )
+        };
+        let mut s = format!(
+            "policy {} over {} episodes (base seed {}), 95% Wilson intervals\n",
+            self.policy, self.episodes, self.base_seed
+        );
+        s += &line("success", &self.success);
+        s += &line("collision", &self.collision);
+        s += &line("stuck", &self.stuck);
+        s += &format!(
+            "  ({} of the stuck hit the time limit; mean {:.1} decisions per episode, successes take {:.1} s; {:.1} s wall)\n",
+            self.timeouts, self.mean_steps, self.mean_success_time_s, self.wall_time_s
+        );
+        s
+    }
+}
+
+/// The planner's view of one decision, for inspection and cross-checks.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrajectoryDump {
+    pub seed: u64,
+    pub step: u32,
+    pub time_s: f64,
+    pub ego: EgoDump,
+    pub npcs: Vec<NpcDump>,
+    pub baseline_action: usize,
+    pub candidates: Vec<actor::planner::Candidate>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct EgoDump {
+    pub x: f64,
+    pub y: f64,
+    pub yaw: f64,
+    pub v: f64,
+    pub s: f64,
+    pub d: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct NpcDump {
+    pub id: u32,
+    pub route: &'static str,
+    pub x: f64,
+    pub y: f64,
+    pub yaw: f64,
+    pub v: f64,
+    pub ignores_ego: bool,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error("episode {seed} ended ({outcome:?}) at decision {at}, before decision {wanted}")]
+    EndedEarly {
+        seed: u64,
+        outcome: Outcome,
+        at: u32,
+        wanted: u32,
+    },
+}
+
+/// Drive episode `seed` with the baseline up to decision `step`, then dump that decision's lattice.
+pub fn dump_trajectories(sc: &Scenario, seed: u64, step: u32) -> Result<TrajectoryDump, EvalError> {
+    let mut ep = sc.episode(seed);
+    while ep.steps < step {
+        let a = ep.baseline_action();
+        let info = ep.step(a).expect("baseline actions are valid");
+        if let Some(outcome) = info.outcome {
+            return Err(EvalError::EndedEarly {
+                seed,
+                outcome,
+                at: ep.steps,
+                wanted: step,
+            });
+        }
+    }
+    let plan = ep.plan().clone();
+    let w = &ep.world;
+    Ok(TrajectoryDump {
+        seed,
+        step,
+        time_s: w.time,
+        ego: EgoDump {
+            x: w.ego.x,
+            y: w.ego.y,
+            yaw: w.ego.yaw,
+            v: w.ego.v,
+            s: w.ego.s,
+            d: w.ego.d,
+        },
+        npcs: w
+            .npcs
+            .iter()
+            .map(|n| NpcDump {
+                id: n.id,
+                route: w.map.routes[n.route].name,
+                x: n.x,
+                y: n.y,
+                yaw: n.yaw,
+                v: n.v,
+                ignores_ego: n.driver.ignores_ego,
+            })
+            .collect(),
+        baseline_action: plan.baseline_action,
+        candidates: plan.candidates,
+    })
+}
+
+/// Result of the simulator benchmark.
+#[derive(Clone, Debug, Serialize)]
+pub struct Bench {
+    pub decisions_per_s: f64,
+    pub decisions: u64,
+    pub episodes: u64,
+    pub seconds: f64,
+}
+
+/// Run baseline episodes on this thread for about `seconds` and count decisions (planning, collision
+/// checking and physics all included; episode construction too).
+pub fn bench_decisions(sc: &Scenario, seconds: f64) -> Bench {
+    let t0 = std::time::Instant::now();
+    let (mut decisions, mut episodes) = (0u64, 0u64);
+    while t0.elapsed().as_secs_f64() < seconds {
+        let r = run_episode(sc, episode_seed(0xbe9c, episodes), &mut actor::Baseline);
+        decisions += r.steps as u64;
+        episodes += 1;
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    Bench {
+        decisions_per_s: decisions as f64 / secs,
+        decisions,
+        episodes,
+        seconds: secs,
+    }
+}

@@ -1,0 +1,1 @@
+//! Ensemble Q-learner, training-count estimator and the UBRL decision rule (filled by the learner issue).

@@ -1,0 +1,1 @@
+//! Prioritized replay buffer and its iceoryx2/gRPC service (filled by the replay issue).
