@@ -9,10 +9,7 @@ use std::path::Path as FsPath;
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("cannot read config {path}: {source}")]
-    Read {
-        path: String,
-        source: std::io::Error,
-    },
+    Read { path: String, source: std::io::Error },
     #[error("malformed config: {0}")]
     Parse(#[from] toml::de::Error),
     #[error("invalid config: {0}")]
@@ -201,7 +198,7 @@ impl Default for TrafficConfig {
     fn default() -> Self {
         TrafficConfig {
             road_half_length: 90.0,
-            spawn_headway: Range(2.0, 8.0),
+            spawn_headway: Range(1.5, 5.0),
             desired_speed: Range(7.0, 11.0),
             time_headway: Range(1.0, 2.0),
             min_gap: Range(2.0, 4.0),
@@ -319,7 +316,9 @@ impl Config {
             positive(n, v)?;
         }
         if e.wheelbase >= e.length {
-            return Err(ConfigError::Invalid("ego.wheelbase must be shorter than ego.length".into()));
+            return Err(ConfigError::Invalid(
+                "ego.wheelbase must be shorter than ego.length".into(),
+            ));
         }
         e.start_distance.check("ego.start_distance", 0.0, 80.0)?;
         e.start_speed.check("ego.start_speed", 0.0, 15.0)?;
@@ -337,7 +336,9 @@ impl Config {
         let t = &self.traffic;
         positive("traffic.road_half_length", t.road_half_length)?;
         if t.road_half_length < 30.0 {
-            return Err(ConfigError::Invalid("traffic.road_half_length must be at least 30 m".into()));
+            return Err(ConfigError::Invalid(
+                "traffic.road_half_length must be at least 30 m".into(),
+            ));
         }
         t.spawn_headway.check("traffic.spawn_headway", 0.5, 1e6)?;
         t.desired_speed.check("traffic.desired_speed", 0.5, 40.0)?;
@@ -377,7 +378,9 @@ impl Config {
             }
         }
         if !(p.min_speed_kmh.is_finite() && p.max_speed_kmh.is_finite()) || p.min_speed_kmh < 0.0 {
-            return Err(ConfigError::Invalid("planner speeds must be finite and non-negative".into()));
+            return Err(ConfigError::Invalid(
+                "planner speeds must be finite and non-negative".into(),
+            ));
         }
         if p.min_speed_kmh > p.max_speed_kmh {
             return Err(ConfigError::Invalid(format!(
@@ -393,27 +396,36 @@ impl Config {
         positive("planner.t_end", p.t_end)?;
         positive("planner.sample_dt", p.sample_dt)?;
         if p.sample_dt > p.t_end {
-            return Err(ConfigError::Invalid("planner.sample_dt must not exceed planner.t_end".into()));
+            return Err(ConfigError::Invalid(
+                "planner.sample_dt must not exceed planner.t_end".into(),
+            ));
         }
         if (p.t_end / p.sample_dt) > 10_000.0 {
-            return Err(ConfigError::Invalid("planner.t_end / sample_dt exceeds 10000 samples".into()));
+            return Err(ConfigError::Invalid(
+                "planner.t_end / sample_dt exceeds 10000 samples".into(),
+            ));
         }
-        for (n, v) in [
-            ("planner.k_j", p.k_j),
-            ("planner.k_t", p.k_t),
-            ("planner.k_p", p.k_p),
-        ] {
+        for (n, v) in [("planner.k_j", p.k_j), ("planner.k_t", p.k_t), ("planner.k_p", p.k_p)] {
             positive(n, v)?;
         }
         if !(p.collision_margin.is_finite() && p.collision_margin >= 0.0) {
-            return Err(ConfigError::Invalid("planner.collision_margin must be non-negative".into()));
+            return Err(ConfigError::Invalid(
+                "planner.collision_margin must be non-negative".into(),
+            ));
         }
         positive("planner.replan_tolerance", p.replan_tolerance)?;
 
         let o = &self.obs;
-        for (n, r) in [("obs.x_range", o.x_range), ("obs.y_range", o.y_range), ("obs.v_range", o.v_range)] {
+        for (n, r) in [
+            ("obs.x_range", o.x_range),
+            ("obs.y_range", o.y_range),
+            ("obs.v_range", o.v_range),
+        ] {
             if !(r.0.is_finite() && r.1.is_finite() && r.0 < r.1) {
-                return Err(ConfigError::Invalid(format!("{n} must satisfy lo < hi, got [{}, {}]", r.0, r.1)));
+                return Err(ConfigError::Invalid(format!(
+                    "{n} must satisfy lo < hi, got [{}, {}]",
+                    r.0, r.1
+                )));
             }
         }
         if o.left_slots + o.right_slots > 16 {

@@ -137,15 +137,31 @@ impl Episode {
             let p = prev.state_at(self.world.cfg.sim.decision_dt);
             if (p.s - e.s).abs() <= tol && (p.v - e.v).abs() <= tol && (p.d - e.d).abs() <= tol {
                 return FrenetState {
-                    lon: Bc { p: p.s, v: p.s_dot, a: p.a },
-                    lat: Bc { p: p.d, v: p.d_dot, a: p.d_ddot },
+                    lon: Bc {
+                        p: p.s,
+                        v: p.s_dot,
+                        a: p.a,
+                    },
+                    lat: Bc {
+                        p: p.d,
+                        v: p.d_dot,
+                        a: p.d_ddot,
+                    },
                 };
             }
         }
         let rel = crate::geom::wrap_angle(e.yaw - self.world.map.ego_path.pose(e.s).yaw);
         FrenetState {
-            lon: Bc { p: e.s, v: e.v * rel.cos(), a: e.acc },
-            lat: Bc { p: e.d, v: e.v * rel.sin(), a: 0.0 },
+            lon: Bc {
+                p: e.s,
+                v: e.v * rel.cos(),
+                a: e.acc,
+            },
+            lat: Bc {
+                p: e.d,
+                v: e.v * rel.sin(),
+                a: 0.0,
+            },
         }
     }
 
@@ -299,4 +315,156 @@ pub fn episode_seed(base: u64, i: u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
     z ^ (z >> 31)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sc() -> Scenario {
+        Scenario::new(Config::default())
+    }
+
+    #[test]
+    fn same_seed_same_episode_different_seeds_differ() {
+        let sc = sc();
+        let a = run_episode(&sc, 42, &mut Baseline);
+        let b = run_episode(&sc, 42, &mut Baseline);
+        assert_eq!(a, b);
+        let hashes: std::collections::HashSet<u64> = (0..8)
+            .map(|i| run_episode(&sc, episode_seed(7, i), &mut Baseline).hash)
+            .collect();
+        assert_eq!(hashes.len(), 8, "distinct seeds must give distinct episodes");
+        // Clones evolve identically (the oracle's premise).
+        let mut e1 = sc.episode(9);
+        for _ in 0..20 {
+            let a = e1.baseline_action();
+            e1.step(a).unwrap();
+        }
+        let mut e2 = e1.clone();
+        for _ in 0..20 {
+            if e1.outcome().is_some() {
+                break;
+            }
+            let (a1, a2) = (e1.baseline_action(), e2.baseline_action());
+            assert_eq!(a1, a2);
+            assert_eq!(e1.step(a1).unwrap(), e2.step(a2).unwrap());
+        }
+        assert_eq!(e1.hash(), e2.hash());
+    }
+
+    #[test]
+    fn baseline_never_picks_a_flagged_candidate() {
+        let sc = sc();
+        let mut braked_all_flagged = 0;
+        for i in 0..25 {
+            let mut ep = sc.episode(episode_seed(3, i));
+            while ep.outcome().is_none() {
+                let plan = ep.plan();
+                let a = plan.baseline_action;
+                let brake = plan.brake_action();
+                if a == brake {
+                    assert!(
+                        plan.candidates[..brake].iter().all(|c| c.collides),
+                        "braked with a free candidate"
+                    );
+                    braked_all_flagged += 1;
+                } else {
+                    assert!(!plan.candidates[a].collides, "picked a flagged candidate");
+                    // ... and it is the cheapest unflagged one.
+                    let cheaper_free = plan
+                        .by_cost
+                        .iter()
+                        .take_while(|&&i| i != a)
+                        .any(|&i| !plan.candidates[i].collides);
+                    assert!(!cheaper_free);
+                }
+                ep.step(a).unwrap();
+            }
+        }
+        assert!(braked_all_flagged > 0, "the brake fallback was exercised");
+    }
+
+    #[test]
+    fn action_map_is_fixed_and_documented() {
+        let sc = sc();
+        let mut ep = sc.episode(5);
+        let plan = ep.plan().clone();
+        assert_eq!(plan.candidates.len(), 8);
+        for (i, c) in plan.candidates.iter().enumerate() {
+            assert_eq!(c.index, i);
+            if i < 7 {
+                assert!(
+                    (c.v_end * 3.6 - 5.0 * i as f64).abs() < 1e-9,
+                    "action {i} ends at {} km/h",
+                    c.v_end * 3.6
+                );
+                assert_eq!(c.d_end, 0.0);
+                // The end state is met at T.
+                let last = c.traj.points.last().unwrap();
+                assert!((last.t - 6.0).abs() < 1e-9);
+            }
+        }
+        assert!(plan.candidates[7].traj.is_brake());
+        // Cheapest first is the fastest (k_p dominates the cost).
+        assert_eq!(plan.by_cost[0], 6);
+    }
+
+    #[test]
+    fn unknown_action_and_finished_episode_are_errors() {
+        let sc = sc();
+        let mut ep = sc.episode(1);
+        let e = ep.step(8).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "unknown action 8: this configuration has 8 actions (0..=7)"
+        );
+        let r = run_episode(&sc, 1, &mut Baseline);
+        let mut ep = sc.episode(1);
+        for _ in 0..r.steps {
+            let a = ep.baseline_action();
+            ep.step(a).unwrap();
+        }
+        assert!(matches!(ep.step(0), Err(EpisodeError::Finished(_))));
+    }
+
+    #[test]
+    fn observation_layout() {
+        let sc = sc();
+        let mut ep = sc.episode(11);
+        let mut obs = Vec::new();
+        ep.observation(&mut obs);
+        assert_eq!(obs.len(), 16);
+        assert!(obs.iter().all(|v| (0.0..=1.0).contains(v)));
+        // Ego slot: x = +w/2 normalised by [-90, 90]; heading north so vx = 0 -> 0.5.
+        assert!((obs[0] - (1.75 + 90.0) / 180.0).abs() < 1e-3);
+        assert!((obs[2] - 0.5).abs() < 1e-3 && obs[3] > 0.5);
+        // Without traffic every slot is the documented phantom.
+        ep.world.npcs.clear();
+        ep.observation(&mut obs);
+        assert_eq!(&obs[4..8], &[0.0, (60.0 - 1.75) / 90.0, 0.5, 0.5]);
+        assert_eq!(&obs[8..12], &[1.0, (60.0 + 1.75) / 90.0, 0.5, 0.5]);
+        assert_eq!(&obs[8..12], &obs[12..16]);
+        // Slot counts are configurable.
+        let mut cfg = Config::default();
+        cfg.obs.right_slots = 4;
+        let sc2 = Scenario::new(cfg);
+        sc2.episode(11).observation(&mut obs);
+        assert_eq!(obs.len(), 24);
+    }
+
+    #[test]
+    fn oracle_beats_baseline_on_fixed_seeds() {
+        let sc = sc();
+        let seeds: Vec<u64> = (0..40).map(|i| episode_seed(99, i)).collect();
+        let succ = |p: &mut dyn Policy| {
+            seeds
+                .iter()
+                .filter(|&&s| run_episode(&sc, s, p).outcome == Outcome::Success)
+                .count()
+        };
+        let (b, o) = (succ(&mut Baseline), succ(&mut Oracle));
+        assert!(o > b, "oracle {o} vs baseline {b} of 40");
+        assert!(o >= 36, "oracle {o} of 40");
+    }
 }

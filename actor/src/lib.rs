@@ -5,6 +5,7 @@
 //! actions).
 
 pub mod config;
+pub mod control;
 pub mod episode;
 pub mod geom;
 pub mod map;

@@ -77,7 +77,14 @@ impl Map {
         let mut routes = Vec::with_capacity(4);
         // Eastbound straight.
         let p = line_pts((-r_main, -w / 2.0), (r_main, -w / 2.0), STEP);
-        routes.push(finish("east_straight", p, (r_main, -w / 2.0), Approach::FromLeft, None, 0.0));
+        routes.push(finish(
+            "east_straight",
+            p,
+            (r_main, -w / 2.0),
+            Approach::FromLeft,
+            None,
+            0.0,
+        ));
         // Eastbound right turn into the stem's southbound lane: arc around (-w/2 - r, -w/2 - r).
         let c = (-w / 2.0 - small, -w / 2.0 - small);
         let mut p = line_pts((-r_main, -w / 2.0), (c.0, -w / 2.0), STEP);
@@ -85,10 +92,24 @@ impl Map {
         p.extend(arc_pts(c, small, FRAC_PI_2, 0.0, 0.5));
         let t1 = t0 + small * FRAC_PI_2;
         p.extend(line_pts((-w / 2.0, c.1), (-w / 2.0, -stem), STEP));
-        routes.push(finish("east_right", p, (-w / 2.0, -stem), Approach::FromLeft, Some((t0, t1)), v_small));
+        routes.push(finish(
+            "east_right",
+            p,
+            (-w / 2.0, -stem),
+            Approach::FromLeft,
+            Some((t0, t1)),
+            v_small,
+        ));
         // Westbound straight.
         let p = line_pts((r_main, w / 2.0), (-r_main, w / 2.0), STEP);
-        routes.push(finish("west_straight", p, (-r_main, w / 2.0), Approach::FromRight, None, 0.0));
+        routes.push(finish(
+            "west_straight",
+            p,
+            (-r_main, w / 2.0),
+            Approach::FromRight,
+            None,
+            0.0,
+        ));
         // Westbound left turn into the stem: arc around (big - w/2, w/2 - big), crossing the ego's path.
         let c = (big - w / 2.0, w / 2.0 - big);
         let mut p = line_pts((r_main, w / 2.0), (c.0, w / 2.0), STEP);
@@ -96,7 +117,14 @@ impl Map {
         p.extend(arc_pts(c, big, FRAC_PI_2, PI, 0.5));
         let t1 = t0 + big * FRAC_PI_2;
         p.extend(line_pts((-w / 2.0, c.1), (-w / 2.0, -stem), STEP));
-        routes.push(finish("west_left", p, (-w / 2.0, -stem), Approach::FromRight, Some((t0, t1)), v_big));
+        routes.push(finish(
+            "west_left",
+            p,
+            (-w / 2.0, -stem),
+            Approach::FromRight,
+            Some((t0, t1)),
+            v_big,
+        ));
 
         Map {
             lane_width: w,
@@ -136,7 +164,10 @@ mod tests {
         let m = Map::new(&cfg);
         let w = cfg.sim.lane_width;
         let entry = m.ego_path.pose(m.ego_s_entry);
-        assert!((entry.x - w / 2.0).abs() < 1e-6 && (entry.y + w).abs() < 0.05, "{entry:?}");
+        assert!(
+            (entry.x - w / 2.0).abs() < 1e-6 && (entry.y + w).abs() < 0.05,
+            "{entry:?}"
+        );
         let goal = m.ego_path.pose(m.ego_s_goal);
         assert!((goal.x + w + cfg.sim.goal_distance).abs() < 0.1 && (goal.y - w / 2.0).abs() < 0.02);
         // The left arc has curvature about 1 / (1.5 w).
@@ -149,9 +180,14 @@ mod tests {
         let (t0, t1) = wl.turn.unwrap();
         let p0 = wl.path.pose(t0);
         let p1 = wl.path.pose(t1);
-        assert!((p0.y - w / 2.0).abs() < 0.05 && (p1.x + w / 2.0).abs() < 0.05, "{p0:?} {p1:?}");
+        assert!(
+            (p0.y - w / 2.0).abs() < 0.05 && (p1.x + w / 2.0).abs() < 0.05,
+            "{p0:?} {p1:?}"
+        );
         // The westbound left turn crosses the ego's path near the junction centre.
-        let (s, d) = m.ego_path.project(0.0, w / 2.0 - 1.5 * w + (1.5f64 * 1.5 - 1.0).sqrt() * w, 0.0, 200.0);
+        let (s, d) = m
+            .ego_path
+            .project(0.0, w / 2.0 - 1.5 * w + (1.5f64 * 1.5 - 1.0).sqrt() * w, 0.0, 200.0);
         assert!(d.abs() < 0.1 && (s - m.ego_s_entry).abs() < 6.0, "{s} {d}");
     }
 }

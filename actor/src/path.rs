@@ -84,7 +84,10 @@ impl Path {
     /// Fit a natural cubic spline through `pts` (parameterised by chord length) and resample it
     /// every `ds` metres of arc length.
     pub fn spline_through(pts: &[(f64, f64)], ds: f64) -> Path {
-        assert!(pts.len() >= 2 && ds > 0.0, "a path needs two points and a positive step");
+        assert!(
+            pts.len() >= 2 && ds > 0.0,
+            "a path needs two points and a positive step"
+        );
         let mut knots = vec![0.0];
         for w in pts.windows(2) {
             let d = (w[1].0 - w[0].0).hypot(w[1].1 - w[0].1);

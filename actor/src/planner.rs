@@ -137,7 +137,13 @@ pub struct Candidate {
     pub collides: bool,
     /// Time of the first predicted collision, if any.
     pub collision_t: Option<f64>,
+    /// Sampled states `t, x, y, yaw, s, d, v, a` every `sample_dt` from t = 0.
+    #[serde(rename = "samples", serialize_with = "points_only")]
     pub traj: Trajectory,
+}
+
+fn points_only<S: serde::Serializer>(t: &Trajectory, s: S) -> Result<S::Ok, S::Error> {
+    t.points.serialize(s)
 }
 
 /// Everything planned at one decision.
@@ -208,7 +214,11 @@ impl Planner {
         let mut candidates = Vec::with_capacity(self.n_lattice() + 1);
         for i in 0..self.n_lattice() {
             let (d_end, v_end) = self.end_state(i);
-            let lat_end = Bc { p: d_end, v: 0.0, a: 0.0 };
+            let lat_end = Bc {
+                p: d_end,
+                v: 0.0,
+                a: 0.0,
+            };
             let lat = Poly::quintic(start.lat, lat_end, t_end);
             let lon = Poly::quartic(start.lon, v_end, 0.0, t_end);
             let jerk = lat.jerk_sq_integral(t_end) + lon.jerk_sq_integral(t_end);
@@ -243,7 +253,11 @@ impl Planner {
         let stop_t = v0 / b;
         let lon_brake = move |t: f64| {
             let tt = t.min(stop_t);
-            (s0.p + v0 * tt - 0.5 * b * tt * tt, (v0 - b * tt).max(0.0), if t < stop_t { -b } else { 0.0 })
+            (
+                s0.p + v0 * tt - 0.5 * b * tt * tt,
+                (v0 - b * tt).max(0.0),
+                if t < stop_t { -b } else { 0.0 },
+            )
         };
         let lat = Poly { c: best.lat_coeffs };
         let mut brake_traj = self.sample(path, &lat, lon_brake, TrajKind::Brake);
@@ -255,10 +269,17 @@ impl Planner {
             p.x = x;
             p.y = y;
         }
+        // The brake is never ranked by cost (it is the fallback), but it gets an honest one: its
+        // lateral jerk plus the end-speed deviation of stopping.
+        let brake_d_end = brake_traj.points.last().unwrap().d;
+        let brake_jerk = lat.jerk_sq_integral(t_end);
+        let brake_cost = self.cfg.k_j * brake_jerk
+            + self.cfg.k_t * t_end
+            + self.cfg.k_p * (v_target * v_target + brake_d_end * brake_d_end);
         let brake = Candidate {
             index: candidates.len(),
             kind: TrajKind::Brake,
-            d_end: brake_traj.points.last().unwrap().d,
+            d_end: brake_d_end,
             v_end: 0.0,
             lat_bc: [start.lat, lat.bc(t_end)],
             lat_coeffs: lat.c,
@@ -272,8 +293,8 @@ impl Planner {
             ],
             lon_coeffs: [s0.p, v0, -b / 2.0, 0.0, 0.0, 0.0],
             t_end,
-            jerk: 0.0,
-            cost: f64::INFINITY,
+            jerk: brake_jerk,
+            cost: brake_cost,
             collides: false,
             collision_t: None,
             traj: brake_traj,

@@ -113,7 +113,11 @@ mod tests {
 
         let p = Poly::quintic(
             Bc { p: 0.5, v: 0.2, a: 0.1 },
-            Bc { p: -2.0, v: 0.0, a: 0.0 },
+            Bc {
+                p: -2.0,
+                v: 0.0,
+                a: 0.0,
+            },
             6.0,
         );
         let want = [0.5, 0.2, 0.05, -0.1740740741, 0.0405092593, -0.0026234568];
@@ -124,7 +128,16 @@ mod tests {
 
     #[test]
     fn quartic_reference_vector() {
-        let p = Poly::quartic(Bc { p: 0.0, v: 10.0 / 3.6, a: 0.0 }, 30.0 / 3.6, 0.0, 6.0);
+        let p = Poly::quartic(
+            Bc {
+                p: 0.0,
+                v: 10.0 / 3.6,
+                a: 0.0,
+            },
+            30.0 / 3.6,
+            0.0,
+            6.0,
+        );
         assert!(close(p.c[3], 0.1543209877, 1e-9), "{:?}", p.c);
         assert!(close(p.c[4], -0.0128600823, 1e-9));
         assert_eq!(p.c[5], 0.0);
@@ -133,8 +146,16 @@ mod tests {
     #[test]
     fn jerk_integral_matches_quadrature() {
         let p = Poly::quintic(
-            Bc { p: 0.3, v: -1.0, a: 0.7 },
-            Bc { p: 4.0, v: 0.5, a: -0.2 },
+            Bc {
+                p: 0.3,
+                v: -1.0,
+                a: 0.7,
+            },
+            Bc {
+                p: 4.0,
+                v: 0.5,
+                a: -0.2,
+            },
             4.5,
         );
         let n = 20_000;

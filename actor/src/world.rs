@@ -6,6 +6,7 @@
 //! the true future exactly (the oracle relies on this).
 
 use crate::config::Config;
+use crate::control::{pure_pursuit, Bicycle, BicycleLimits, SpeedPid};
 use crate::geom::{wrap_angle, Obb};
 use crate::map::{Approach, Map, EAST_RIGHT, EAST_STRAIGHT, WEST_LEFT, WEST_STRAIGHT};
 use crate::planner::Trajectory;
@@ -68,8 +69,7 @@ pub struct Ego {
     /// Arc length of the projection on the ego reference path, and the signed lateral offset.
     pub s: f64,
     pub d: f64,
-    pid_integral: f64,
-    pid_prev_err: f64,
+    pid: SpeedPid,
 }
 
 /// What ended a step, if anything.
@@ -84,6 +84,7 @@ pub enum Event {
 pub struct World {
     pub cfg: Arc<Config>,
     pub map: Arc<Map>,
+    limits: BicycleLimits,
     rng: ChaCha8Rng,
     pub time: f64,
     pub ego: Ego,
@@ -116,10 +117,17 @@ impl World {
             steer: 0.0,
             s: start_s,
             d: 0.0,
-            pid_integral: 0.0,
-            pid_prev_err: 0.0,
+            pid: SpeedPid::new(cfg.ego.pid_kp, cfg.ego.pid_ki, cfg.ego.pid_kd),
+        };
+        let limits = BicycleLimits {
+            wheelbase: cfg.ego.wheelbase,
+            max_accel: cfg.ego.max_accel,
+            max_brake: cfg.ego.max_brake,
+            max_steer: cfg.ego.max_steer,
+            max_steer_rate: cfg.ego.max_steer_rate,
         };
         let mut w = World {
+            limits,
             cfg,
             map,
             rng,
@@ -176,7 +184,11 @@ impl World {
             Approach::FromLeft => (tc.turn_prob_eastbound, EAST_STRAIGHT, EAST_RIGHT),
             Approach::FromRight => (tc.turn_prob_westbound, WEST_STRAIGHT, WEST_LEFT),
         };
-        let route = if self.rng.gen::<f64>() < turn_p { turning } else { straight };
+        let route = if self.rng.gen::<f64>() < turn_p {
+            turning
+        } else {
+            straight
+        };
         let ignore_prob = uniform(&mut self.rng, tc.ignore_ego_prob);
         let driver = Driver {
             desired_speed: uniform(&mut self.rng, tc.desired_speed),
@@ -226,7 +238,13 @@ impl World {
     }
 
     pub fn ego_obb(&self) -> Obb {
-        Obb::new(self.ego.x, self.ego.y, self.ego.yaw, self.cfg.ego.length, self.cfg.ego.width)
+        Obb::new(
+            self.ego.x,
+            self.ego.y,
+            self.ego.yaw,
+            self.cfg.ego.length,
+            self.cfg.ego.width,
+        )
     }
 
     /// Nearest obstacle in `n`'s forward corridor: (gap in metres, its speed along the route).
@@ -273,10 +291,7 @@ impl World {
             let ec = &self.cfg.ego;
             // The ego's centre and its front bumper: a nose poking into the lane is seen.
             consider(e.x, e.y, e.yaw, e.v, ec.length, ec.width, true);
-            let (fx, fy) = (
-                e.x + e.yaw.cos() * ec.length * 0.4,
-                e.y + e.yaw.sin() * ec.length * 0.4,
-            );
+            let (fx, fy) = (e.x + e.yaw.cos() * ec.length * 0.4, e.y + e.yaw.sin() * ec.length * 0.4);
             consider(fx, fy, e.yaw, e.v, ec.length * 0.2, ec.width, true);
         }
         best
@@ -296,7 +311,8 @@ impl World {
                 return -self.cfg.traffic.max_brake;
             }
             let dv = n.v - lv;
-            let s_star = dr.min_gap + (n.v * dr.time_headway + n.v * dv / (2.0 * (dr.accel * dr.comfort_brake).sqrt())).max(0.0);
+            let s_star =
+                dr.min_gap + (n.v * dr.time_headway + n.v * dv / (2.0 * (dr.accel * dr.comfort_brake).sqrt())).max(0.0);
             a -= dr.accel * (s_star / gap).powi(2);
         }
         a.clamp(-self.cfg.traffic.max_brake, dr.accel)
@@ -320,7 +336,12 @@ impl World {
             }
             let mut npc = self.draw_vehicle(a, 0.0);
             // Enter no faster than the vehicle ahead on this approach allows.
-            if let Some(ahead) = self.npcs.iter().filter(|n| starts.contains(&n.route)).min_by(|a, b| a.s.total_cmp(&b.s)) {
+            if let Some(ahead) = self
+                .npcs
+                .iter()
+                .filter(|n| starts.contains(&n.route))
+                .min_by(|a, b| a.s.total_cmp(&b.s))
+            {
                 if ahead.s < 40.0 {
                     npc.v = npc.v.min(ahead.v + 1.0);
                 }
@@ -373,38 +394,24 @@ impl World {
         let ec = &self.cfg.ego;
         let e = &mut self.ego;
         let (v_ref, a_ff) = traj.speed_at(tau + dt);
-        let err = v_ref - e.v;
-        e.pid_integral = (e.pid_integral + err * dt).clamp(-2.0, 2.0);
-        let derr = (err - e.pid_prev_err) / dt;
-        e.pid_prev_err = err;
-        let mut a_cmd = a_ff + ec.pid_kp * err + ec.pid_ki * e.pid_integral + ec.pid_kd * derr;
+        let mut a_cmd = e.pid.command(v_ref, a_ff, e.v, dt);
         if v_ref < 0.05 && (traj.is_brake() || e.v < 0.5) {
             // Target speed zero: brake firmly and hold still rather than creep.
             a_cmd = -ec.max_brake;
-            e.pid_integral = 0.0;
+            e.pid.reset();
         }
-        let a = a_cmd.clamp(-ec.max_brake, ec.max_accel);
-
-        // Pure Pursuit from the rear axle towards the point `ld` ahead on the planned curve.
         let ld = ec.min_lookahead.max(ec.lookahead_gain * e.v);
         let (tx, ty) = traj.pursuit_point(&self.map.ego_path, e.s + ld);
-        let half = ec.wheelbase / 2.0;
-        let (rx, ry) = (e.x - half * e.yaw.cos(), e.y - half * e.yaw.sin());
-        let alpha = wrap_angle((ty - ry).atan2(tx - rx) - e.yaw);
-        let dist = (tx - rx).hypot(ty - ry).max(0.5);
-        let target = (2.0 * ec.wheelbase * alpha.sin() / dist).atan().clamp(-ec.max_steer, ec.max_steer);
-        let max_d = ec.max_steer_rate * dt;
-        e.steer += (target - e.steer).clamp(-max_d, max_d);
-
-        // Kinematic bicycle about the centre (slip angle beta, rear axle at half the wheelbase).
-        let v1 = (e.v + a * dt).max(0.0);
-        let v_mid = 0.5 * (e.v + v1);
-        let beta = (0.5 * e.steer.tan()).atan();
-        e.x += v_mid * (e.yaw + beta).cos() * dt;
-        e.y += v_mid * (e.yaw + beta).sin() * dt;
-        e.yaw = wrap_angle(e.yaw + v_mid * beta.cos() * e.steer.tan() / ec.wheelbase * dt);
-        e.v = v1;
-        e.acc = a;
+        let steer = pure_pursuit(e.x, e.y, e.yaw, ec.wheelbase, tx, ty);
+        let mut b = Bicycle {
+            x: e.x,
+            y: e.y,
+            yaw: e.yaw,
+            v: e.v,
+            steer: e.steer,
+        };
+        e.acc = b.step(a_cmd, steer, &self.limits, dt);
+        (e.x, e.y, e.yaw, e.v, e.steer) = (b.x, b.y, b.yaw, b.v, b.steer);
         let (s, d) = self.map.ego_path.project(e.x, e.y, e.s - 2.0, e.s + 4.0);
         e.s = s;
         e.d = d;
@@ -461,13 +468,138 @@ fn npc_min_spacing(tc: &crate::config::TrafficConfig) -> f64 {
     tc.min_gap.1 + tc.vehicle_length.1 + 2.0
 }
 
-/// Test-only access to the IDM for the traffic model's unit tests.
+/// Test-only hooks for the traffic model's unit tests.
 #[cfg(test)]
 impl World {
     pub(crate) fn test_idm(&self, i: usize) -> f64 {
         self.idm_accel(i)
     }
-    pub(crate) fn test_leader(&self, i: usize) -> Option<(f64, f64)> {
-        self.leader(i)
+    pub(crate) fn stop_spawning(&mut self) {
+        self.next_spawn = [f64::INFINITY; 2];
+    }
+    pub(crate) fn test_vehicle(&mut self, route: usize, s: f64, v: f64, driver: Driver) -> Npc {
+        let a = self.map.routes[route].approach;
+        let mut n = self.draw_vehicle(a, s);
+        n.route = route;
+        n.v = v;
+        n.length = 4.5;
+        n.driver = driver;
+        self.update_pose(&mut n);
+        n
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::episode::Scenario;
+
+    fn driver(v0: f64) -> Driver {
+        Driver {
+            desired_speed: v0,
+            time_headway: 1.5,
+            min_gap: 2.0,
+            accel: 1.5,
+            comfort_brake: 2.0,
+            ignore_prob: 0.0,
+            ignores_ego: false,
+        }
+    }
+
+    fn long_road() -> Scenario {
+        let mut cfg = Config::default();
+        cfg.traffic.road_half_length = 1500.0;
+        cfg.validate().unwrap();
+        Scenario::new(cfg)
+    }
+
+    /// An episode with no traffic and no spawning; the ego parked far down the stem.
+    fn empty(sc: &Scenario) -> crate::episode::Episode {
+        let mut ep = sc.episode(1);
+        ep.world.npcs.clear();
+        ep.world.stop_spawning();
+        ep
+    }
+
+    fn run_traffic(ep: &mut crate::episode::Episode, seconds: f64) {
+        let brake = ep.plan().candidates.last().unwrap().traj.clone();
+        let steps = (seconds / ep.world.cfg.sim.decision_dt).round() as usize;
+        for _ in 0..steps {
+            ep.world.advance(&brake, 10.0);
+        }
+    }
+
+    #[test]
+    fn idm_free_road() {
+        let sc = long_road();
+        let mut ep = empty(&sc);
+        let n = ep.world.test_vehicle(WEST_STRAIGHT, 5.0, 0.0, driver(10.0));
+        ep.world.npcs.push(n);
+        // From standstill the free-road acceleration is the maximum acceleration.
+        assert!((ep.world.test_idm(0) - 1.5).abs() < 1e-12);
+        ep.world.npcs[0].v = 5.0;
+        let want = 1.5 * (1.0 - 0.5f64.powi(4));
+        assert!((ep.world.test_idm(0) - want).abs() < 1e-12);
+        ep.world.npcs[0].v = 0.0;
+        run_traffic(&mut ep, 60.0);
+        let v = ep.world.npcs[0].v;
+        assert!((v - 10.0).abs() < 0.2 && v <= 10.0 + 1e-9, "free-road speed {v}");
+    }
+
+    #[test]
+    fn idm_equilibrium_gap() {
+        let sc = long_road();
+        let mut ep = empty(&sc);
+        let v = 6.0;
+        let d = driver(10.0);
+        let s_eq = (d.min_gap + v * d.time_headway) / (1.0 - (v / 10.0f64).powi(4)).sqrt();
+        let leader = ep.world.test_vehicle(WEST_STRAIGHT, 200.0, v, driver(v));
+        let follower = ep.world.test_vehicle(WEST_STRAIGHT, 200.0 - 4.5 - s_eq, v, d);
+        ep.world.npcs.push(leader);
+        ep.world.npcs.push(follower);
+        assert!(
+            ep.world.test_idm(1).abs() < 1e-9,
+            "at equilibrium: {}",
+            ep.world.test_idm(1)
+        );
+        ep.world.npcs[1].s -= 1.0;
+        assert!(ep.world.test_idm(1) > 0.0, "a larger gap accelerates");
+        ep.world.npcs[1].s += 2.0;
+        assert!(ep.world.test_idm(1) < 0.0, "a smaller gap brakes");
+        // Start far behind and slow: the gap converges to the equilibrium.
+        ep.world.npcs[1].s = 120.0;
+        ep.world.npcs[1].v = 2.0;
+        run_traffic(&mut ep, 90.0);
+        let (l, f) = (&ep.world.npcs[0], &ep.world.npcs[1]);
+        let gap = l.s - f.s - 4.5;
+        assert!((gap - s_eq).abs() < 0.05 * s_eq, "gap {gap} vs equilibrium {s_eq}");
+        assert!((f.v - v).abs() < 0.05, "follower speed {}", f.v);
+    }
+
+    #[test]
+    fn vehicles_yield_to_the_ego_unless_they_ignore_it() {
+        let sc = Scenario::new(Config::default());
+        for ignores in [false, true] {
+            let mut ep = empty(&sc);
+            // Park the ego across the eastbound lane, 25 m ahead of an eastbound car at 8 m/s.
+            let p = sc.map.ego_path.pose(sc.map.ego_s_entry + 2.0);
+            let e = &mut ep.world.ego;
+            (e.x, e.y, e.yaw, e.v) = (p.x, p.y, p.yaw, 0.0);
+            let mut d = driver(8.0);
+            d.ignores_ego = ignores;
+            let n = ep
+                .world
+                .test_vehicle(EAST_STRAIGHT, sc.cfg.traffic.road_half_length + p.x - 25.0, 8.0, d);
+            ep.world.npcs.push(n);
+            let brake = ep.plan().candidates.last().unwrap().traj.clone();
+            let mut hit = false;
+            for _ in 0..60 {
+                if let Event::Collision { .. } = ep.world.advance(&brake, 10.0) {
+                    hit = true;
+                    break;
+                }
+            }
+            assert_eq!(hit, ignores, "ignores_ego = {ignores}");
+        }
     }
 }

@@ -37,7 +37,11 @@ pub fn run_parallel<P: Policy>(
             });
         }
     });
-    out.into_inner().unwrap().into_iter().map(|r| r.expect("every episode ran")).collect()
+    out.into_inner()
+        .unwrap()
+        .into_iter()
+        .map(|r| r.expect("every episode ran"))
+        .collect()
 }
 
 /// A rate with its 95% Wilson interval.
@@ -87,7 +91,11 @@ impl Report {
         let success = Rate::new(count(&|o| o == Outcome::Success), n);
         let collision = Rate::new(count(&|o| o == Outcome::Collision), n);
         let stuck = Rate::new(count(&|o| o.is_stuck()), n);
-        let succ_times: Vec<f64> = results.iter().filter(|r| r.outcome == Outcome::Success).map(|r| r.sim_time).collect();
+        let succ_times: Vec<f64> = results
+            .iter()
+            .filter(|r| r.outcome == Outcome::Success)
+            .map(|r| r.sim_time)
+            .collect();
         Report {
             policy: policy.to_string(),
             episodes: n,

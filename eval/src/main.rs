@@ -10,7 +10,11 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 #[derive(Parser)]
-#[command(name = "eval", version, about = "Evaluate UBRL driving policies on the T-junction scenario")]
+#[command(
+    name = "eval",
+    version,
+    about = "Evaluate UBRL driving policies on the T-junction scenario"
+)]
 struct Cli {
     /// Scenario config (TOML); defaults are built in.
     #[arg(long, global = true)]

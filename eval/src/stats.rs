@@ -22,10 +22,16 @@ mod tests {
     fn wilson_known_values() {
         // Reference values (R: binom::binom.confint(x, n, method = "wilson")).
         let (lo, hi) = wilson(50, 100, 1.959963984540054);
-        assert!((lo - 0.4038315).abs() < 1e-6 && (hi - 0.5961685).abs() < 1e-6, "{lo} {hi}");
+        assert!(
+            (lo - 0.4038315).abs() < 1e-6 && (hi - 0.5961685).abs() < 1e-6,
+            "{lo} {hi}"
+        );
         let (lo, hi) = wilson(0, 10, 1.959963984540054);
         assert!(lo == 0.0 && (hi - 0.2775328).abs() < 1e-6, "{lo} {hi}");
         let (lo, hi) = wilson(9, 10, 1.959963984540054);
-        assert!((lo - 0.5958500).abs() < 1e-6 && (hi - 0.9821238).abs() < 1e-6, "{lo} {hi}");
+        assert!(
+            (lo - 0.5958500).abs() < 1e-6 && (hi - 0.9821238).abs() < 1e-6,
+            "{lo} {hi}"
+        );
     }
 }
