@@ -35,7 +35,7 @@ impl RateLimitConfig {
         if !(spi.is_finite() && spi >= 0.0) {
             return Err(RateLimitError(format!("samples_per_insert must be >= 0, got {spi}")));
         }
-        if spi > 0.0 && !(self.error_buffer >= spi.max(1.0) + max_batch as f64) {
+        if spi > 0.0 && (self.error_buffer.is_nan() || self.error_buffer < spi.max(1.0) + max_batch as f64) {
             return Err(RateLimitError(format!(
                 "error_buffer {} must be at least max(1, samples_per_insert) + the largest batch ({}) or the two sides can deadlock",
                 self.error_buffer,
@@ -125,7 +125,14 @@ mod tests {
         }
         assert!(taken <= 100 + 8, "took {taken}");
         assert!(r.can_insert(1));
-        assert!(RateLimiter::new(RateLimitConfig { error_buffer: 2.0, ..cfg }, 64).is_err());
+        assert!(RateLimiter::new(
+            RateLimitConfig {
+                error_buffer: 2.0,
+                ..cfg
+            },
+            64
+        )
+        .is_err());
     }
 
     proptest! {

@@ -134,7 +134,10 @@ impl Transition {
     /// Build a record from slices (the actor side). Panics only on programming errors: slices longer
     /// than [`OBS_MAX`].
     pub fn from_parts(state: &[f32], next_state: &[f32]) -> Transition {
-        assert!(state.len() <= OBS_MAX && next_state.len() == state.len(), "observation too long for the record");
+        assert!(
+            state.len() <= OBS_MAX && next_state.len() == state.len(),
+            "observation too long for the record"
+        );
         let mut t = Transition {
             obs_dim: state.len() as u16,
             ..Default::default()
@@ -197,7 +200,12 @@ impl Transition {
         if self.done > 1 {
             return Err(Reject::BadDone(self.done));
         }
-        if self._reserved != 0 || self.state[d..].iter().chain(&self.next_state[d..]).any(|&v| v.to_bits() != 0) {
+        if self._reserved != 0
+            || self.state[d..]
+                .iter()
+                .chain(&self.next_state[d..])
+                .any(|&v| v.to_bits() != 0)
+        {
             return Err(Reject::Reserved);
         }
         Ok(())
@@ -207,7 +215,12 @@ impl Transition {
     pub fn as_bytes(&self) -> &[u8] {
         // SAFETY: `Transition` is `repr(C)`, 304 bytes with no padding (checked at compile time), and
         // every field is plain old data.
-        unsafe { std::slice::from_raw_parts((self as *const Transition).cast::<u8>(), std::mem::size_of::<Transition>()) }
+        unsafe {
+            std::slice::from_raw_parts(
+                (self as *const Transition).cast::<u8>(),
+                std::mem::size_of::<Transition>(),
+            )
+        }
     }
 
     /// Rebuild a record from exactly 304 bytes. Any bit pattern is a valid `Transition` (all fields

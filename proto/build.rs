@@ -1,0 +1,12 @@
+//! Compiles the .proto files with protox (pure Rust, so no system protoc is needed) and generates
+//! tonic clients and servers from the resulting FileDescriptorSet.
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let protos = ["protos/replay.proto"];
+    for p in protos {
+        println!("cargo:rerun-if-changed={p}");
+    }
+    let fds = protox::compile(protos, ["protos"])?;
+    tonic_prost_build::configure().compile_fds(fds)?;
+    Ok(())
+}

@@ -1,0 +1,324 @@
+//! The actor side of the replay ingest path: publish transitions to the replay service over iceoryx2
+//! shared memory, with acknowledged delivery, bounded blocking and dead-node cleanup.
+//!
+//! Guarantees: `push_batch` returns `Ok` only once the batch sits in the service's receive queue
+//! (delivered to at least one subscriber). While the queue is full it blocks up to
+//! `block_timeout`; a service that died is detected (its node is cleaned up) and reported as an error
+//! within `connect_timeout` instead of hanging. A publisher never sends before the service's
+//! subscriber exists (the handshake): a send that reached nobody is retried, never counted.
+//!
+//! **API boundary**: this module and `ipc` are the only ones that touch iceoryx2.
+
+use crate::record::Transition;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::port::BackpressureAction;
+use iceoryx2::prelude::*;
+use std::time::{Duration, Instant};
+
+/// Where and how to publish.
+#[derive(Clone, Debug, PartialEq)]
+pub struct IngestConfig {
+    /// iceoryx2 service name of the transition stream.
+    pub service: String,
+    /// Largest number of transitions in one shared-memory sample.
+    pub max_batch: usize,
+    /// Longest a push waits for room in the service's queue before giving up with an error.
+    pub block_timeout: Duration,
+    /// Longest a push waits for a (re)started service to appear.
+    pub connect_timeout: Duration,
+}
+
+impl Default for IngestConfig {
+    fn default() -> Self {
+        IngestConfig {
+            service: DEFAULT_SERVICE.to_string(),
+            max_batch: 64,
+            block_timeout: Duration::from_secs(2),
+            connect_timeout: Duration::from_secs(5),
+        }
+    }
+}
+
+/// Default iceoryx2 service name of the transition stream (the wake-up event adds `/wake`).
+pub const DEFAULT_SERVICE: &str = "ubrl/replay/transitions/v1";
+
+/// Sizing shared by the service (which creates the iceoryx2 services) and publishers (which open them).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ServiceSizing {
+    pub max_publishers: usize,
+    pub subscriber_buffer: usize,
+}
+
+impl Default for ServiceSizing {
+    fn default() -> Self {
+        ServiceSizing {
+            max_publishers: 64,
+            subscriber_buffer: 256,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum IngestError {
+    #[error("invalid iceoryx2 service name {0:?}")]
+    BadName(String),
+    #[error("no replay service on {service:?} after {waited:?} (is `replay serve` running?)")]
+    NoService { service: String, waited: Duration },
+    #[error("the replay service did not take the batch within {0:?} (queue full or service gone)")]
+    Timeout(Duration),
+    #[error("batch of {got} exceeds max_batch {max}")]
+    TooLarge { got: usize, max: usize },
+    #[error("iceoryx2 error: {0}")]
+    Ipc(String),
+}
+
+fn ipc<E: std::fmt::Debug>(e: E) -> IngestError {
+    IngestError::Ipc(format!("{e:?}"))
+}
+
+struct Ports {
+    // Field order matters: ports drop before their services and node.
+    publisher: iceoryx2::port::publisher::Publisher<ipc::Service, [Transition], ()>,
+    notifier: iceoryx2::port::notifier::Notifier<ipc::Service>,
+    service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [Transition], ()>,
+}
+
+/// Publishes one actor's transitions. Stamps `actor_id` and consecutive `seq` numbers itself, so the
+/// service can prove nothing was lost.
+pub struct Publisher {
+    cfg: IngestConfig,
+    actor_id: u32,
+    next_seq: u64,
+    ports: Option<Ports>,
+    node: Node<ipc::Service>,
+    last_notify: Instant,
+    /// Batches that needed a retry after a timeout or reconnect.
+    pub retries: u64,
+    /// Dead iceoryx2 nodes this publisher removed.
+    pub dead_nodes_cleaned: u64,
+}
+
+/// Keep iceoryx2's own console logger to real problems (it warns about running on its built-in
+/// default config, which is what we intend).
+pub fn quiet_iceoryx2_logs() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| set_log_level(LogLevel::Error));
+}
+
+/// One iceoryx2 node on this machine.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct NodeInfo {
+    pub name: String,
+    pub alive: bool,
+}
+
+/// Every iceoryx2 node on this machine, by name, and whether its process is alive.
+pub fn nodes() -> Vec<NodeInfo> {
+    use iceoryx2::node::NodeView;
+    let mut out = Vec::new();
+    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
+        let (name, alive) = match &state {
+            NodeState::Alive(v) => (v.details().as_ref().map(|d| d.name().to_string()), true),
+            NodeState::Dead(v) => (v.details().as_ref().map(|d| d.name().to_string()), false),
+            _ => (None, false),
+        };
+        out.push(NodeInfo {
+            name: name.unwrap_or_default(),
+            alive,
+        });
+        CallbackProgression::Continue
+    });
+    out
+}
+
+/// The iceoryx2 node name of actor `id` (so tools and tests can find it).
+pub fn actor_node_name(id: u32) -> String {
+    format!("ubrl-actor-{id}")
+}
+
+/// Remove the resources of iceoryx2 nodes whose process died. Returns how many were cleaned.
+pub fn clean_dead_nodes() -> u64 {
+    let mut n = 0;
+    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state {
+            if view.try_remove_stale_resources().is_ok() {
+                n += 1;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    n
+}
+
+pub(crate) fn service_names(base: &str) -> Result<(ServiceName, ServiceName), IngestError> {
+    let data = ServiceName::new(base).map_err(|_| IngestError::BadName(base.to_string()))?;
+    let wake = format!("{base}/wake");
+    let wake = ServiceName::new(&wake).map_err(|_| IngestError::BadName(wake.clone()))?;
+    Ok((data, wake))
+}
+
+impl Publisher {
+    /// Open the transition stream as actor `actor_id`. Waits up to `connect_timeout` for the service.
+    pub fn connect(cfg: IngestConfig, actor_id: u32) -> Result<Publisher, IngestError> {
+        quiet_iceoryx2_logs();
+        let name = NodeName::new(&actor_node_name(actor_id)).map_err(ipc)?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(ipc)?;
+        let mut p = Publisher {
+            cfg,
+            actor_id,
+            next_seq: 0,
+            ports: None,
+            node,
+            last_notify: Instant::now(),
+            retries: 0,
+            dead_nodes_cleaned: 0,
+        };
+        p.ensure_connected()?;
+        Ok(p)
+    }
+
+    pub fn actor_id(&self) -> u32 {
+        self.actor_id
+    }
+
+    /// Sequence number the next transition will carry (= transitions delivered so far).
+    pub fn next_seq(&self) -> u64 {
+        self.next_seq
+    }
+
+    fn open_ports(&self) -> Result<Option<Ports>, IngestError> {
+        let (data, wake) = service_names(&self.cfg.service)?;
+        let service = match self
+            .node
+            .service_builder(&data)
+            .publish_subscribe::<[Transition]>()
+            .open()
+        {
+            Ok(s) => s,
+            Err(_) => return Ok(None),
+        };
+        let event = match self.node.service_builder(&wake).event().open() {
+            Ok(e) => e,
+            Err(_) => return Ok(None),
+        };
+        let timeout = self.cfg.block_timeout;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(self.cfg.max_batch)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(move |info| {
+                // Block while the service drains its queue, but never forever: a subscriber that died
+                // with a full queue would otherwise hang this actor.
+                if info.elapsed_time < timeout {
+                    BackpressureAction::Retry
+                } else {
+                    BackpressureAction::DiscardDataAndFail
+                }
+            })
+            .create()
+            .map_err(ipc)?;
+        let notifier = event.notifier_builder().create().map_err(ipc)?;
+        Ok(Some(Ports {
+            publisher,
+            notifier,
+            service,
+        }))
+    }
+
+    /// Wait (bounded) until the service exists and its subscriber is connected.
+    fn ensure_connected(&mut self) -> Result<(), IngestError> {
+        let t0 = Instant::now();
+        loop {
+            if self.ports.is_none() {
+                self.ports = self.open_ports()?;
+            }
+            if let Some(p) = &self.ports {
+                if p.service.dynamic_config().number_of_subscribers() > 0 {
+                    p.publisher.update_connections().map_err(ipc)?;
+                    return Ok(());
+                }
+            }
+            if t0.elapsed() >= self.cfg.connect_timeout {
+                return Err(IngestError::NoService {
+                    service: self.cfg.service.clone(),
+                    waited: self.cfg.connect_timeout,
+                });
+            }
+            self.dead_nodes_cleaned += clean_dead_nodes();
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
+    /// Publish one transition (see [`push_batch`](Self::push_batch)).
+    pub fn push(&mut self, t: &Transition) -> Result<(), IngestError> {
+        self.push_batch(std::slice::from_ref(t))
+    }
+
+    /// Publish up to `max_batch` transitions as one shared-memory sample. On `Ok` every one of them is
+    /// in the service's queue; on `Err` none is, and the same batch may be pushed again (sequence
+    /// numbers are only consumed on success).
+    pub fn push_batch(&mut self, ts: &[Transition]) -> Result<(), IngestError> {
+        if ts.is_empty() {
+            return Ok(());
+        }
+        if ts.len() > self.cfg.max_batch {
+            return Err(IngestError::TooLarge {
+                got: ts.len(),
+                max: self.cfg.max_batch,
+            });
+        }
+        let deadline = Instant::now() + self.cfg.block_timeout + self.cfg.connect_timeout;
+        loop {
+            self.ensure_connected()?;
+            let ports = self.ports.as_ref().unwrap();
+            let sample = ports.publisher.loan_slice_uninit(ts.len()).map_err(ipc)?;
+            let seq0 = self.next_seq;
+            let actor = self.actor_id;
+            let sample = sample.write_from_fn(|i| {
+                let mut t = ts[i];
+                t.actor_id = actor;
+                t.seq = seq0 + i as u64;
+                t
+            });
+            let outcome = sample.send();
+            if let Ok(n) = outcome {
+                if n > 0 {
+                    self.next_seq += ts.len() as u64;
+                    self.wake();
+                    return Ok(());
+                }
+            }
+            // Not delivered: either nobody took it (the subscriber has not attached this connection
+            // yet, or left), or the queue stayed full for `block_timeout`. Keep this port: samples
+            // already queued on its connection live as long as it does, so dropping it would lose
+            // them. Only a subscriber that is gone for good makes us reconnect.
+            self.retries += 1;
+            self.dead_nodes_cleaned += clean_dead_nodes();
+            if ports.service.dynamic_config().number_of_subscribers() == 0 {
+                self.ports = None;
+            }
+            if Instant::now() >= deadline {
+                tracing::warn!(actor = self.actor_id, seq = seq0, "giving up on a batch: {outcome:?}");
+                return Err(IngestError::Timeout(self.cfg.block_timeout));
+            }
+            if outcome.is_ok() {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+    }
+
+    /// Wake the service's ingest thread; rate-limited so small pushes do not cost a syscall each (the
+    /// service also polls every few milliseconds, which bounds the latency of a skipped wake-up).
+    fn wake(&mut self) {
+        if self.last_notify.elapsed() >= Duration::from_micros(500) {
+            if let Some(p) = &self.ports {
+                let _ = p.notifier.notify();
+            }
+            self.last_notify = Instant::now();
+        }
+    }
+}

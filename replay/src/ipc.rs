@@ -1,0 +1,119 @@
+//! The service side of the iceoryx2 ingest path: create the transition stream and its wake-up
+//! event, then drain them on a WaitSet (woken by publishers' notifications, plus a short interval so a
+//! skipped notification costs at most a couple of milliseconds, never a busy loop).
+//!
+//! **API boundary**: with `ingest`, the only module that touches iceoryx2.
+
+use crate::ingest::{clean_dead_nodes, service_names, IngestError, ServiceSizing};
+use crate::record::Transition;
+use iceoryx2::prelude::*;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+fn ipc<E: std::fmt::Debug>(e: E) -> IngestError {
+    IngestError::Ipc(format!("{e:?}"))
+}
+
+/// What the sink tells the receive loop after each batch.
+pub enum Flow {
+    /// Keep receiving.
+    Continue,
+    /// Stop receiving for now (for example the rate limiter refuses inserts); the loop sleeps briefly
+    /// and asks again, leaving the rest in the queue so publishers feel the backpressure.
+    Pause,
+}
+
+/// Counters of the receive loop.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct IpcStats {
+    pub samples: u64,
+    pub dead_nodes_cleaned: u64,
+}
+
+/// Run the receive loop until `stop` is set. `ready` is called once the subscriber exists (publishers
+/// can connect from then on). `sink` gets every received batch; `can_take` is asked before each
+/// receive; `tick` runs about every 100 ms.
+pub fn serve(
+    base: &str,
+    sizing: ServiceSizing,
+    stop: &AtomicBool,
+    ready: impl FnOnce(),
+    mut can_take: impl FnMut() -> Flow,
+    mut sink: impl FnMut(&[Transition]),
+    mut tick: impl FnMut(&IpcStats),
+) -> Result<IpcStats, IngestError> {
+    crate::ingest::quiet_iceoryx2_logs();
+    let (data, wake) = service_names(base)?;
+    let mut stats = IpcStats {
+        dead_nodes_cleaned: clean_dead_nodes(),
+        ..Default::default()
+    };
+    let node = NodeBuilder::new()
+        .name(&NodeName::new("ubrl-replay").map_err(ipc)?)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(ipc)?;
+    let service = node
+        .service_builder(&data)
+        .publish_subscribe::<[Transition]>()
+        .enable_safe_overflow(false)
+        .max_publishers(sizing.max_publishers)
+        .max_subscribers(4)
+        .max_nodes(sizing.max_publishers + 8)
+        .subscriber_max_buffer_size(sizing.subscriber_buffer)
+        .history_size(0)
+        .open_or_create()
+        .map_err(ipc)?;
+    let event = node
+        .service_builder(&wake)
+        .event()
+        .max_notifiers(sizing.max_publishers)
+        .max_listeners(4)
+        .max_nodes(sizing.max_publishers + 8)
+        .open_or_create()
+        .map_err(ipc)?;
+    let subscriber = service
+        .subscriber_builder()
+        .buffer_size(sizing.subscriber_buffer)
+        .create()
+        .map_err(ipc)?;
+    let listener = event.listener_builder().create().map_err(ipc)?;
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(ipc)?;
+    let _wake_guard = waitset.attach_notification(&listener).map_err(ipc)?;
+    let _tick_guard = waitset.attach_interval(Duration::from_millis(2)).map_err(ipc)?;
+    ready();
+    let mut last_tick = Instant::now();
+    let mut last_clean = Instant::now();
+    while !stop.load(Ordering::Relaxed) {
+        waitset
+            .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_millis(50))
+            .map_err(ipc)?;
+        listener.try_wait(|_| {}).map_err(ipc)?;
+        'drain: loop {
+            if let Flow::Pause = can_take() {
+                std::thread::sleep(Duration::from_millis(1));
+                break 'drain;
+            }
+            match subscriber.receive().map_err(ipc)? {
+                Some(sample) => {
+                    stats.samples += 1;
+                    sink(&sample);
+                }
+                None => break 'drain,
+            }
+        }
+        if last_clean.elapsed() >= Duration::from_secs(1) {
+            // Publishers that died leave their nodes behind; remove them so their slots free up.
+            stats.dead_nodes_cleaned += clean_dead_nodes();
+            last_clean = Instant::now();
+        }
+        if last_tick.elapsed() >= Duration::from_millis(100) {
+            tick(&stats);
+            last_tick = Instant::now();
+        }
+    }
+    Ok(stats)
+}

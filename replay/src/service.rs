@@ -1,0 +1,711 @@
+//! The replay service: the shared buffer state, validation and loss accounting of incoming
+//! transitions, the gRPC API, snapshots, and the process lifecycle of `replay serve`.
+
+use crate::buffer::{Batch, BufferConfig, PrioritizedBuffer};
+use crate::ingest::{IngestConfig, ServiceSizing};
+use crate::ratelimit::{RateLimitConfig, RateLimiter};
+use crate::record::{Reject, Shape, Transition};
+use crate::{ipc, wire};
+use proto::replay::replay_server::{Replay, ReplayServer};
+use proto::replay::{
+    PushReply, PushRequest, SampleReply, SampleRequest, StatsReply, StatsRequest, UpdatePrioritiesReply,
+    UpdatePrioritiesRequest,
+};
+use proto::tonic::{self, Request, Response, Status, Streaming};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error("invalid replay config: {0}")]
+    Config(String),
+    #[error("cannot read {path}: {source}")]
+    Read { path: String, source: std::io::Error },
+    #[error("cannot write snapshot {path}: {source}")]
+    Write { path: String, source: std::io::Error },
+    #[error("refusing to restore from {path}: {reason}")]
+    Restore { path: String, reason: String },
+    #[error("cannot bind {addr}: {source}")]
+    Bind { addr: SocketAddr, source: std::io::Error },
+    #[error(transparent)]
+    Ingest(#[from] crate::ingest::IngestError),
+    #[error("grpc server failed: {0}")]
+    Grpc(String),
+}
+
+/// Everything `replay serve` needs. Loaded from TOML (unknown fields refused) and/or flags, then
+/// validated once.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServeConfig {
+    /// gRPC listen address. Loopback unless told otherwise; anything else needs `token`.
+    pub grpc_addr: SocketAddr,
+    /// Bearer token every gRPC call must carry (`authorization: Bearer <token>`).
+    pub token: Option<String>,
+    /// iceoryx2 service name of the transition stream.
+    pub ipc_service: String,
+    pub max_publishers: usize,
+    /// Shared-memory samples (each up to 64 transitions) the service's queue holds.
+    pub subscriber_buffer: usize,
+    pub capacity: usize,
+    pub alpha: f64,
+    pub eps: f64,
+    pub samples_per_insert: f64,
+    pub min_size_to_sample: u64,
+    pub error_buffer: f64,
+    /// Largest batch `Sample` serves.
+    pub max_sample_batch: usize,
+    /// Snapshot file; written every `snapshot_every` inserts and on SIGTERM.
+    pub snapshot: Option<PathBuf>,
+    pub snapshot_every: u64,
+    /// What valid transitions look like (from the scenario config by default).
+    pub obs_dim: usize,
+    pub n_actions: usize,
+    pub n_heads: usize,
+    pub seed: u64,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        let sc = actor::Config::default();
+        ServeConfig {
+            grpc_addr: "127.0.0.1:50051".parse().unwrap(),
+            token: None,
+            ipc_service: crate::ingest::DEFAULT_SERVICE.to_string(),
+            max_publishers: ServiceSizing::default().max_publishers,
+            subscriber_buffer: ServiceSizing::default().subscriber_buffer,
+            capacity: 1_000_000,
+            alpha: 0.9,
+            eps: 1e-6,
+            samples_per_insert: 0.0,
+            min_size_to_sample: 64,
+            error_buffer: 0.0,
+            max_sample_batch: 4096,
+            snapshot: None,
+            snapshot_every: 100_000,
+            obs_dim: sc.obs_dim(),
+            n_actions: sc.n_actions(),
+            n_heads: 10,
+            seed: 0,
+        }
+    }
+}
+
+impl ServeConfig {
+    pub fn validate(&self) -> Result<(), ServiceError> {
+        let bad = |m: String| Err(ServiceError::Config(m));
+        self.buffer_config()
+            .validate()
+            .map_err(|e| ServiceError::Config(e.to_string()))?;
+        self.rate_config()
+            .validate(self.max_sample_batch)
+            .map_err(|e| ServiceError::Config(e.to_string()))?;
+        if !self.grpc_addr.ip().is_loopback() && self.token.as_deref().is_none_or(str::is_empty) {
+            return bad(format!(
+                "grpc_addr {} is not loopback: set a token (--token) before exposing the service",
+                self.grpc_addr
+            ));
+        }
+        if self.max_publishers < 1 || self.max_publishers > 4096 {
+            return bad(format!(
+                "max_publishers must be in 1..=4096, got {}",
+                self.max_publishers
+            ));
+        }
+        if self.subscriber_buffer < 1 {
+            return bad("subscriber_buffer must be at least 1".into());
+        }
+        if self.obs_dim == 0 || self.obs_dim > crate::OBS_MAX {
+            return bad(format!(
+                "obs_dim must be in 1..={}, got {}",
+                crate::OBS_MAX,
+                self.obs_dim
+            ));
+        }
+        if self.n_actions == 0 || self.n_actions > 256 {
+            return bad(format!("n_actions must be in 1..=256, got {}", self.n_actions));
+        }
+        if self.n_heads == 0 || self.n_heads > crate::HEADS_MAX {
+            return bad(format!(
+                "n_heads must be in 1..={}, got {}",
+                crate::HEADS_MAX,
+                self.n_heads
+            ));
+        }
+        if self.max_sample_batch == 0 {
+            return bad("max_sample_batch must be at least 1".into());
+        }
+        if self.snapshot.is_some() && self.snapshot_every == 0 {
+            return bad("snapshot_every must be at least 1".into());
+        }
+        Ok(())
+    }
+
+    pub fn buffer_config(&self) -> BufferConfig {
+        BufferConfig {
+            capacity: self.capacity,
+            alpha: self.alpha,
+            eps: self.eps,
+        }
+    }
+
+    pub fn rate_config(&self) -> RateLimitConfig {
+        RateLimitConfig {
+            samples_per_insert: self.samples_per_insert,
+            min_size: self.min_size_to_sample,
+            error_buffer: self.error_buffer,
+        }
+    }
+
+    pub fn shape(&self) -> Shape {
+        Shape {
+            obs_dim: self.obs_dim,
+            n_actions: self.n_actions,
+            n_heads: self.n_heads,
+        }
+    }
+
+    pub fn sizing(&self) -> ServiceSizing {
+        ServiceSizing {
+            max_publishers: self.max_publishers,
+            subscriber_buffer: self.subscriber_buffer,
+        }
+    }
+
+    pub fn ingest_config(&self) -> IngestConfig {
+        IngestConfig {
+            service: self.ipc_service.clone(),
+            ..Default::default()
+        }
+    }
+}
+
+/// Where a transition came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Source {
+    Ipc,
+    Grpc,
+}
+
+/// Counters the `Stats` RPC reports.
+#[derive(Clone, Debug, Default)]
+pub struct ServiceStats {
+    pub received_ipc: u64,
+    pub received_grpc: u64,
+    pub rejected: [u64; Reject::LABELS.len()],
+    pub malformed_batches: u64,
+    pub lost: u64,
+    pub duplicates: u64,
+    pub snapshots_written: u64,
+    pub dead_nodes_cleaned: u64,
+}
+
+/// The buffer plus everything guarded by the same lock.
+pub struct State {
+    pub buffer: PrioritizedBuffer,
+    pub limiter: RateLimiter,
+    pub stats: ServiceStats,
+    shape: Shape,
+    rng: ChaCha8Rng,
+    /// Next expected sequence number per actor.
+    actors: HashMap<u32, u64>,
+    /// After a restore, the first sequence number seen from an actor sets its baseline.
+    restored: bool,
+    since_snapshot: u64,
+    valid: Vec<Transition>,
+    batch: Batch,
+}
+
+/// Result of handing a batch to [`State::ingest`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct IngestOutcome {
+    pub accepted: u64,
+    pub rejected: [u64; Reject::LABELS.len()],
+}
+
+impl State {
+    pub fn new(cfg: &ServeConfig, buffer: PrioritizedBuffer, restored: bool) -> Result<State, ServiceError> {
+        let c = buffer.counters();
+        let limiter = RateLimiter::new(cfg.rate_config(), cfg.max_sample_batch)
+            .map_err(|e| ServiceError::Config(e.to_string()))?
+            .with_counts(c.inserted, c.sampled);
+        Ok(State {
+            buffer,
+            limiter,
+            stats: ServiceStats::default(),
+            shape: cfg.shape(),
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed),
+            actors: HashMap::new(),
+            restored,
+            since_snapshot: 0,
+            valid: Vec::new(),
+            batch: Batch::default(),
+        })
+    }
+
+    /// Validate, de-duplicate and insert a batch. Invalid records are counted per reason and logged;
+    /// the rest go in.
+    pub fn ingest(&mut self, ts: &[Transition], src: Source) -> IngestOutcome {
+        let mut out = IngestOutcome::default();
+        self.valid.clear();
+        for t in ts {
+            match src {
+                Source::Ipc => self.stats.received_ipc += 1,
+                Source::Grpc => self.stats.received_grpc += 1,
+            }
+            // Sequence accounting first: a record that arrived is not lost, even if it is invalid.
+            let restored = self.restored;
+            let expected = self
+                .actors
+                .entry(t.actor_id)
+                .or_insert(if restored { t.seq } else { 0 });
+            if t.seq < *expected {
+                if t.seq == 0 {
+                    // A restarted actor starts counting again.
+                    *expected = 0;
+                } else {
+                    // A retried batch that had in fact arrived: keep the first copy.
+                    self.stats.duplicates += 1;
+                    continue;
+                }
+            }
+            if t.seq > *expected {
+                self.stats.lost += t.seq - *expected;
+                tracing::warn!(
+                    actor = t.actor_id,
+                    expected = *expected,
+                    got = t.seq,
+                    "sequence gap: transitions lost"
+                );
+            }
+            *expected = t.seq + 1;
+            if let Err(r) = t.validate(&self.shape) {
+                let k = Reject::LABELS.iter().position(|l| *l == r.label()).unwrap();
+                out.rejected[k] += 1;
+                self.stats.rejected[k] += 1;
+                let n = self.stats.rejected[k];
+                if n <= 5 || n.is_power_of_two() {
+                    tracing::warn!(
+                        actor = t.actor_id,
+                        seq = t.seq,
+                        reason = r.label(),
+                        count = n,
+                        "rejected transition: {r}"
+                    );
+                }
+                continue;
+            }
+            self.valid.push(*t);
+        }
+        if !self.valid.is_empty() {
+            self.buffer.insert_batch(&self.valid);
+            let n = self.valid.len() as u64;
+            self.limiter.inserted(n);
+            self.since_snapshot += n;
+            out.accepted = n;
+        }
+        out
+    }
+
+    /// Sample under the rate limiter; `None` when it (or the minimum size) says wait.
+    pub fn try_sample(&mut self, n: usize, beta: f32) -> Result<Option<SampleReply>, Status> {
+        if !self.limiter.can_sample(n as u64) || self.buffer.is_empty() {
+            return Ok(None);
+        }
+        let mut batch = std::mem::take(&mut self.batch);
+        let r = self.buffer.sample_into(n, beta, &mut self.rng, &mut batch);
+        let reply = r.map(|_| SampleReply {
+            batch: Some(wire::to_columns(&batch.items)),
+            keys: batch.keys.clone(),
+            weights: batch.weights.clone(),
+        });
+        self.batch = batch;
+        let reply = reply.map_err(|e| Status::invalid_argument(e.to_string()))?;
+        self.limiter.sampled(n as u64);
+        Ok(Some(reply))
+    }
+
+    pub fn stats_reply(&self) -> StatsReply {
+        let c = self.buffer.counters();
+        StatsReply {
+            size: self.buffer.len() as u64,
+            capacity: self.buffer.config().capacity as u64,
+            inserted: c.inserted,
+            sampled: c.sampled,
+            evicted: c.evicted,
+            priority_updates: c.priority_updates,
+            stale_updates: c.stale_updates,
+            rejected: Reject::LABELS
+                .iter()
+                .zip(self.stats.rejected)
+                .map(|(l, n)| (l.to_string(), n))
+                .chain(std::iter::once((
+                    "malformed_batch".to_string(),
+                    self.stats.malformed_batches,
+                )))
+                .collect(),
+            lost: self.stats.lost,
+            received_ipc: self.stats.received_ipc,
+            received_grpc: self.stats.received_grpc,
+            actors_seen: self.actors.len() as u64,
+            snapshots_written: self.stats.snapshots_written,
+            total_priority: self.buffer.total_priority(),
+            dead_nodes_cleaned: self.stats.dead_nodes_cleaned,
+            duplicates: self.stats.duplicates,
+        }
+    }
+}
+
+pub type Shared = Arc<Mutex<State>>;
+
+// ---- snapshots ------------------------------------------------------------------------------------
+
+/// Write `bytes` to `path` atomically: temp file, fsync, rename, fsync of the directory.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ServiceError> {
+    use std::io::Write;
+    let err = |source| ServiceError::Write {
+        path: path.display().to_string(),
+        source,
+    };
+    let tmp = path.with_extension("tmp");
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(err)?;
+    }
+    let mut f = std::fs::File::create(&tmp).map_err(err)?;
+    f.write_all(bytes).map_err(err)?;
+    f.sync_all().map_err(err)?;
+    drop(f);
+    std::fs::rename(&tmp, path).map_err(err)?;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+    }
+    Ok(())
+}
+
+/// Encode under the lock, write outside it.
+pub fn snapshot(shared: &Shared, path: &Path) -> Result<usize, ServiceError> {
+    let bytes = {
+        let mut st = shared.lock().unwrap();
+        st.since_snapshot = 0;
+        st.buffer.encode()
+    };
+    write_atomic(path, &bytes)?;
+    shared.lock().unwrap().stats.snapshots_written += 1;
+    Ok(bytes.len())
+}
+
+/// Load a snapshot, refusing anything truncated, corrupt, or incompatible with `cfg`.
+pub fn restore(cfg: &ServeConfig, path: &Path) -> Result<PrioritizedBuffer, ServiceError> {
+    let refuse = |reason: String| ServiceError::Restore {
+        path: path.display().to_string(),
+        reason,
+    };
+    let bytes = std::fs::read(path).map_err(|source| ServiceError::Read {
+        path: path.display().to_string(),
+        source,
+    })?;
+    let buf = PrioritizedBuffer::decode(&bytes).map_err(|e| refuse(e.to_string()))?;
+    let bc = buf.config();
+    if bc.capacity != cfg.capacity {
+        return Err(refuse(format!(
+            "snapshot capacity {} differs from configured {}",
+            bc.capacity, cfg.capacity
+        )));
+    }
+    let shape = cfg.shape();
+    let first = buf.counters().inserted.saturating_sub(buf.len() as u64);
+    for k in first..first + buf.len() as u64 {
+        if let Some(t) = buf.get(k) {
+            t.validate(&shape)
+                .map_err(|r| refuse(format!("item {k} does not fit this configuration: {r}")))?;
+        }
+    }
+    Ok(buf)
+}
+
+// ---- gRPC -----------------------------------------------------------------------------------------
+
+#[derive(Clone)]
+pub struct ReplayGrpc {
+    shared: Shared,
+    max_batch: usize,
+}
+
+#[tonic::async_trait]
+impl Replay for ReplayGrpc {
+    async fn sample(&self, req: Request<SampleRequest>) -> Result<Response<SampleReply>, Status> {
+        let r = req.into_inner();
+        let n = r.batch_size as usize;
+        if n == 0 || n > self.max_batch {
+            return Err(Status::invalid_argument(format!(
+                "batch_size must be in 1..={}, got {n}",
+                self.max_batch
+            )));
+        }
+        if !(r.beta.is_finite() && (0.0..=1.0).contains(&r.beta)) {
+            return Err(Status::invalid_argument(format!(
+                "beta must lie in [0, 1], got {}",
+                r.beta
+            )));
+        }
+        let deadline = Instant::now() + Duration::from_millis(r.wait_ms.min(60_000) as u64);
+        loop {
+            if let Some(reply) = self.shared.lock().unwrap().try_sample(n, r.beta)? {
+                return Ok(Response::new(reply));
+            }
+            if Instant::now() >= deadline {
+                let st = self.shared.lock().unwrap();
+                let (ins, smp) = st.limiter.counts();
+                return Err(Status::unavailable(format!(
+                    "cannot sample {n} yet: {} stored, {ins} inserted and {smp} sampled so far (minimum size or samples-per-insert limit)",
+                    st.buffer.len()
+                )));
+            }
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+    }
+
+    async fn update_priorities(
+        &self,
+        req: Request<UpdatePrioritiesRequest>,
+    ) -> Result<Response<UpdatePrioritiesReply>, Status> {
+        let r = req.into_inner();
+        let mut st = self.shared.lock().unwrap();
+        let (applied, stale) = st
+            .buffer
+            .update_priorities(&r.keys, &r.priorities)
+            .map_err(|e| Status::invalid_argument(e.to_string()))?;
+        Ok(Response::new(UpdatePrioritiesReply { applied, stale }))
+    }
+
+    async fn stats(&self, _req: Request<StatsRequest>) -> Result<Response<StatsReply>, Status> {
+        Ok(Response::new(self.shared.lock().unwrap().stats_reply()))
+    }
+
+    async fn push(&self, req: Request<Streaming<PushRequest>>) -> Result<Response<PushReply>, Status> {
+        let mut stream = req.into_inner();
+        let mut reply = PushReply::default();
+        let mut rejected = [0u64; Reject::LABELS.len()];
+        while let Some(msg) = stream.message().await? {
+            let cols = msg.batch.unwrap_or_default();
+            let ts = match wire::from_columns(&cols) {
+                Ok(ts) => ts,
+                Err(e) => {
+                    self.shared.lock().unwrap().stats.malformed_batches += 1;
+                    tracing::warn!("refused malformed push batch: {e}");
+                    return Err(Status::invalid_argument(format!("malformed batch: {e}")));
+                }
+            };
+            // Respect the rate limiter: wait (without holding the lock) until inserts are allowed.
+            loop {
+                if self.shared.lock().unwrap().limiter.can_insert(ts.len() as u64) {
+                    break;
+                }
+                tokio::time::sleep(Duration::from_millis(1)).await;
+            }
+            let out = self.shared.lock().unwrap().ingest(&ts, Source::Grpc);
+            reply.accepted += out.accepted;
+            for (k, n) in out.rejected.iter().enumerate() {
+                rejected[k] += n;
+                reply.rejected += n;
+            }
+        }
+        reply.rejected_by_reason = Reject::LABELS
+            .iter()
+            .zip(rejected)
+            .filter(|(_, n)| *n > 0)
+            .map(|(l, n)| (l.to_string(), n))
+            .collect();
+        Ok(Response::new(reply))
+    }
+}
+
+/// Checks `authorization: Bearer <token>` on every call when a token is configured.
+#[derive(Clone)]
+pub struct Auth(Option<Arc<str>>);
+
+impl tonic::service::Interceptor for Auth {
+    fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
+        let Some(token) = &self.0 else { return Ok(req) };
+        let got = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
+        match got.and_then(|v| v.strip_prefix("Bearer ")) {
+            Some(t) if constant_time_eq(t.as_bytes(), token.as_bytes()) => Ok(req),
+            Some(_) => Err(Status::unauthenticated("wrong bearer token")),
+            None => Err(Status::unauthenticated(
+                "missing bearer token (authorization: Bearer <token>)",
+            )),
+        }
+    }
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// Largest gRPC message either side accepts (a 4096-batch of 32-float observations is ~1.3 MB).
+pub const MAX_MESSAGE: usize = 64 << 20;
+
+// ---- the process ----------------------------------------------------------------------------------
+
+/// A running service (used by `replay serve` and by in-process benchmarks and tests).
+pub struct Running {
+    pub shared: Shared,
+    pub grpc_addr: SocketAddr,
+    stop: Arc<AtomicBool>,
+    ipc_thread: Option<std::thread::JoinHandle<Result<(), ServiceError>>>,
+    shutdown_tx: Option<tokio::sync::oneshot::Sender<()>>,
+    server: Option<tokio::task::JoinHandle<Result<(), tonic::transport::Error>>>,
+    snapshot_path: Option<PathBuf>,
+}
+
+/// Build the state (restoring if asked), start the iceoryx2 receive thread and the gRPC server on
+/// the current tokio runtime, and return once both accept traffic.
+pub async fn start(cfg: ServeConfig, restore_from: Option<&Path>) -> Result<Running, ServiceError> {
+    cfg.validate()?;
+    let (buffer, restored) = match restore_from {
+        Some(p) => (restore(&cfg, p)?, true),
+        None => (
+            PrioritizedBuffer::new(cfg.buffer_config()).map_err(|e| ServiceError::Config(e.to_string()))?,
+            false,
+        ),
+    };
+    let shared: Shared = Arc::new(Mutex::new(State::new(&cfg, buffer, restored)?));
+    let stop = Arc::new(AtomicBool::new(false));
+
+    // iceoryx2 receive loop on its own thread (its ports are not Send).
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
+    let ipc_thread = {
+        let (shared, stop, cfg) = (shared.clone(), stop.clone(), cfg.clone());
+        std::thread::Builder::new()
+            .name("replay-ipc".into())
+            .spawn(move || {
+                let ready_tx2 = ready_tx.clone();
+                let snapshot_every = cfg.snapshot_every;
+                let r = ipc::serve(
+                    &cfg.ipc_service,
+                    cfg.sizing(),
+                    &stop,
+                    || {
+                        let _ = ready_tx.send(Ok(()));
+                    },
+                    || {
+                        if shared.lock().unwrap().limiter.can_insert(64) {
+                            ipc::Flow::Continue
+                        } else {
+                            ipc::Flow::Pause
+                        }
+                    },
+                    |ts| {
+                        shared.lock().unwrap().ingest(ts, Source::Ipc);
+                    },
+                    |stats| {
+                        let due = {
+                            let mut st = shared.lock().unwrap();
+                            st.stats.dead_nodes_cleaned = stats.dead_nodes_cleaned;
+                            st.since_snapshot >= snapshot_every
+                        };
+                        if let (true, Some(p)) = (due, &cfg.snapshot) {
+                            if let Err(e) = snapshot(&shared, p) {
+                                tracing::error!("periodic snapshot failed: {e}");
+                            }
+                        }
+                    },
+                );
+                if let Err(e) = &r {
+                    let _ = ready_tx2.send(Err(e.to_string()));
+                }
+                r.map(|_| ()).map_err(ServiceError::from)
+            })
+            .expect("spawn the ipc thread")
+    };
+    match tokio::task::spawn_blocking(move || ready_rx.recv()).await {
+        Ok(Ok(Ok(()))) => {}
+        Ok(Ok(Err(e))) => return Err(ServiceError::Config(format!("iceoryx2 ingest failed to start: {e}"))),
+        _ => return Err(ServiceError::Config("iceoryx2 ingest thread died at start".into())),
+    }
+
+    let listener = tokio::net::TcpListener::bind(cfg.grpc_addr)
+        .await
+        .map_err(|source| ServiceError::Bind {
+            addr: cfg.grpc_addr,
+            source,
+        })?;
+    let grpc_addr = listener.local_addr().map_err(|source| ServiceError::Bind {
+        addr: cfg.grpc_addr,
+        source,
+    })?;
+    let server = ReplayServer::new(ReplayGrpc {
+        shared: shared.clone(),
+        max_batch: cfg.max_sample_batch,
+    })
+    .max_decoding_message_size(MAX_MESSAGE)
+    .max_encoding_message_size(MAX_MESSAGE);
+    let svc = tonic::service::interceptor::InterceptedService::new(server, Auth(cfg.token.as_deref().map(Arc::from)));
+    let (shutdown_tx, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(
+        tonic::transport::Server::builder()
+            .add_service(svc)
+            .serve_with_incoming_shutdown(nodelay(listener), async {
+                let _ = shutdown_rx.await;
+            }),
+    );
+    Ok(Running {
+        shared,
+        grpc_addr,
+        stop,
+        ipc_thread: Some(ipc_thread),
+        shutdown_tx: Some(shutdown_tx),
+        server: Some(server),
+        snapshot_path: cfg.snapshot.clone(),
+    })
+}
+
+/// Accepted connections with Nagle off: small request/reply messages must not wait for delayed ACKs
+/// (without this a `Sample` round trip costs ~40 ms).
+fn nodelay(
+    listener: tokio::net::TcpListener,
+) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+    use tokio_stream::StreamExt;
+    tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
+        let s = s?;
+        s.set_nodelay(true)?;
+        Ok(s)
+    })
+}
+
+impl Running {
+    /// Stop both front ends, then write the final snapshot (if configured).
+    pub async fn shutdown(mut self) -> Result<(), ServiceError> {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(tx) = self.shutdown_tx.take() {
+            let _ = tx.send(());
+        }
+        if let Some(s) = self.server.take() {
+            match s.await {
+                Ok(Ok(())) => {}
+                Ok(Err(e)) => return Err(ServiceError::Grpc(e.to_string())),
+                Err(e) => return Err(ServiceError::Grpc(e.to_string())),
+            }
+        }
+        if let Some(t) = self.ipc_thread.take() {
+            let r = tokio::task::spawn_blocking(move || t.join()).await;
+            match r {
+                Ok(Ok(res)) => res?,
+                _ => return Err(ServiceError::Grpc("ipc thread panicked".into())),
+            }
+        }
+        if let Some(p) = self.snapshot_path.take() {
+            snapshot(&self.shared, &p)?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,486 @@
+//! End-to-end tests of the replay service with real processes: `replay serve`, `replay synth`
+//! publishers over iceoryx2 shared memory, and gRPC clients over loopback.
+//!
+//! The tests run one at a time (they share the machine's iceoryx2 namespace) and each checks that it
+//! left no iceoryx2 segment, node or process behind.
+
+use proto::replay::{PushRequest, SampleRequest, StatsReply, StatsRequest, UpdatePrioritiesRequest};
+use replay::client;
+use std::collections::BTreeSet;
+use std::io::{BufRead, BufReader};
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+static SERIAL: Mutex<()> = Mutex::new(());
+const BIN: &str = env!("CARGO_BIN_EXE_replay");
+
+/// A child process that is killed (SIGKILL) and reaped if the test does not stop it itself.
+struct Proc(Option<Child>);
+
+impl Proc {
+    fn pid(&self) -> i32 {
+        self.0.as_ref().unwrap().id() as i32
+    }
+    fn signal(&self, sig: i32) {
+        unsafe { libc::kill(self.pid(), sig) };
+    }
+    /// Wait for exit with a deadline; panics (after killing) if it does not come.
+    fn wait(mut self, limit: Duration) -> std::process::Output {
+        let mut c = self.0.take().unwrap();
+        let t0 = Instant::now();
+        loop {
+            if c.try_wait().unwrap().is_some() {
+                return c.wait_with_output().unwrap();
+            }
+            if t0.elapsed() > limit {
+                let _ = c.kill();
+                let out = c.wait_with_output().unwrap();
+                panic!(
+                    "process did not exit within {limit:?}; stderr: {}",
+                    String::from_utf8_lossy(&out.stderr)
+                );
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.0.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn unique(tag: &str) -> String {
+    format!("ubrl/test/{}/{tag}", std::process::id())
+}
+
+fn tmp(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("ubrl-replay-e2e-{}-{tag}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Start `replay serve` and return it with its gRPC address (read from its ready line).
+fn serve(service: &str, extra: &[&str]) -> (Proc, String) {
+    let mut c = Command::new(BIN)
+        .args(["serve", "--grpc-addr", "127.0.0.1:0", "--ipc-service", service])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let stdout = c.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let line = rx
+        .recv_timeout(Duration::from_secs(20))
+        .expect("replay serve printed its ready line");
+    let addr = line
+        .strip_prefix("replay ready: grpc ")
+        .and_then(|r| r.split_whitespace().next())
+        .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
+        .to_string();
+    (Proc(Some(c)), addr)
+}
+
+fn synth(service: &str, actor: u32, count: u64, extra: &[&str]) -> Proc {
+    Proc(Some(
+        Command::new(BIN)
+            .args(["synth", "--actor-id", &actor.to_string(), "--count", &count.to_string()])
+            .args(["--ipc-service", service])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    ))
+}
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+fn stats(addr: &str) -> StatsReply {
+    rt().block_on(async {
+        let mut c = client::connect(addr, None).await.unwrap();
+        c.stats(StatsRequest {}).await.unwrap().into_inner()
+    })
+}
+
+fn wait_for(addr: &str, what: &str, limit: Duration, ok: impl Fn(&StatsReply) -> bool) -> StatsReply {
+    let t0 = Instant::now();
+    loop {
+        let s = stats(addr);
+        if ok(&s) {
+            return s;
+        }
+        assert!(t0.elapsed() < limit, "timed out waiting for {what}: {s:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// iceoryx2 artefacts on this machine: shared-memory segments (except the global management
+/// segment iceoryx2 keeps for the whole machine) and node/service entries.
+fn iceoryx2_artefacts() -> BTreeSet<String> {
+    let mut out = BTreeSet::new();
+    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+        for e in rd.flatten() {
+            let n = e.file_name().to_string_lossy().to_string();
+            if n.starts_with("iox2_") && !n.ends_with("global_mgmt") {
+                out.insert(format!("/dev/shm/{n}"));
+            }
+        }
+    }
+    for dir in ["/tmp/iceoryx2/nodes", "/tmp/iceoryx2/services"] {
+        if let Ok(rd) = std::fs::read_dir(dir) {
+            for e in rd.flatten() {
+                out.insert(format!("{dir}/{}", e.file_name().to_string_lossy()));
+            }
+        }
+    }
+    out
+}
+
+fn assert_no_leftovers(before: &BTreeSet<String>) {
+    // Give exiting processes a moment, then clean after any that were SIGKILLed (as the service does).
+    let t0 = Instant::now();
+    loop {
+        replay::ingest::clean_dead_nodes();
+        let now = iceoryx2_artefacts();
+        let new: Vec<_> = now.difference(before).collect();
+        if new.is_empty() {
+            return;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(5), "left behind: {new:?}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn sigterm_and_wait(p: Proc) -> std::process::Output {
+    p.signal(libc::SIGTERM);
+    let out = p.wait(Duration::from_secs(20));
+    assert!(out.status.success(), "service exit: {:?}", out.status);
+    out
+}
+
+#[test]
+fn four_publishers_lose_nothing_and_samples_match() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
+    let svc = unique("four");
+    let (server, addr) = serve(&svc, &["--capacity", "100000", "--min-size-to-sample", "1"]);
+    let pubs: Vec<Proc> = (0..4).map(|a| synth(&svc, a, 20_000, &["--batch", "64"])).collect();
+    for p in pubs {
+        let out = p.wait(Duration::from_secs(60));
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    let s = wait_for(&addr, "80000 inserts", Duration::from_secs(20), |s| {
+        s.inserted >= 80_000
+    });
+    assert_eq!(s.inserted, 80_000);
+    assert_eq!(s.lost, 0);
+    assert_eq!(s.duplicates, 0);
+    assert_eq!(s.received_ipc, 80_000);
+    assert_eq!(s.actors_seen, 4);
+    assert!(s.rejected.values().all(|&n| n == 0), "{:?}", s.rejected);
+
+    rt().block_on(async {
+        let mut c = client::connect(&addr, None).await.unwrap();
+        for _ in 0..20 {
+            let r = c
+                .sample(SampleRequest {
+                    batch_size: 64,
+                    beta: 0.4,
+                    wait_ms: 1000,
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            assert_eq!(r.keys.len(), 64);
+            assert!(r.weights.iter().all(|w| *w > 0.0 && *w <= 1.0));
+            let got = replay::wire::from_columns(r.batch.as_ref().unwrap()).unwrap();
+            for t in got {
+                // Exactly what the publisher sent for (actor, seq).
+                let want = replay::synth::transition(t.actor_id, t.seq, 16);
+                assert_eq!(t, want);
+            }
+        }
+        let r = c
+            .update_priorities(UpdatePrioritiesRequest {
+                keys: vec![0, 1, u64::MAX - 5],
+                priorities: vec![2.0, 3.0, 1.0],
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!((r.applied, r.stale), (2, 1));
+        let e = c
+            .update_priorities(UpdatePrioritiesRequest {
+                keys: vec![0],
+                priorities: vec![f32::NAN],
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().contains("not a finite"), "{}", e.message());
+        let e = c
+            .sample(SampleRequest {
+                batch_size: 0,
+                beta: 0.4,
+                wait_ms: 0,
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    });
+    sigterm_and_wait(server);
+    assert_no_leftovers(&before);
+}
+
+#[test]
+fn killed_publisher_does_not_stop_the_others_and_is_cleaned_up() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
+    let svc = unique("kill-pub");
+    let (server, addr) = serve(&svc, &["--capacity", "200000"]);
+    let victim = synth(&svc, 7, 100_000_000, &["--batch", "8", "--pause-us", "500"]);
+    let others: Vec<Proc> = (0..2).map(|a| synth(&svc, a, 30_000, &["--pause-us", "200"])).collect();
+    wait_for(&addr, "the victim to publish", Duration::from_secs(20), |s| {
+        s.actors_seen >= 3
+    });
+    victim.signal(libc::SIGKILL);
+    let _ = victim.wait(Duration::from_secs(5));
+    for p in others {
+        let out = p.wait(Duration::from_secs(60));
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    let s = wait_for(&addr, "the others' transitions", Duration::from_secs(20), |s| {
+        s.inserted >= 60_000
+    });
+    assert_eq!(s.lost, 0);
+    // The killed actor's stale iceoryx2 node is removed while the service runs (the service's
+    // periodic sweep, or iceoryx2's own dead-publisher handling, whichever sees it first).
+    let victim_node = replay::ingest::actor_node_name(7);
+    let t0 = Instant::now();
+    while replay::ingest::nodes().iter().any(|n| n.name == victim_node) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "stale node of the killed actor remains"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert!(replay::ingest::nodes()
+        .iter()
+        .any(|n| n.name == "ubrl-replay" && n.alive));
+    // The killed actor restarts under the same id and is taken again from seq 0.
+    let again = synth(&svc, 7, 1000, &[]);
+    let out = again.wait(Duration::from_secs(30));
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let s2 = wait_for(&addr, "the restarted actor", Duration::from_secs(10), |x| {
+        x.inserted >= s.inserted + 1000
+    });
+    assert_eq!(s2.lost, 0);
+    assert_eq!(s2.duplicates, 0);
+    sigterm_and_wait(server);
+    assert_no_leftovers(&before);
+}
+
+#[test]
+fn killed_service_does_not_hang_blocked_publishers() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
+    let d = tmp("blocked");
+    let cfg = d.join("replay.toml");
+    // A rate limit that stops taking inserts after ~100 items (nobody samples), and a tiny queue: the
+    // publisher blocks.
+    std::fs::write(
+        &cfg,
+        "capacity = 10000\nsamples_per_insert = 1.0\nmin_size_to_sample = 10\nerror_buffer = 65.0\nmax_sample_batch = 64\nsubscriber_buffer = 4\n",
+    )
+    .unwrap();
+    let svc = unique("blocked");
+    let (server, addr) = serve(&svc, &["--config", cfg.to_str().unwrap()]);
+    let p = synth(&svc, 1, 1_000_000, &["--batch", "16", "--block-timeout", "1.0"]);
+    wait_for(&addr, "the limiter to stop inserts", Duration::from_secs(20), |s| {
+        s.inserted >= 10
+    });
+    std::thread::sleep(Duration::from_millis(500));
+    let inserted = stats(&addr).inserted;
+    assert!(inserted < 1_000, "the limiter holds inserts back ({inserted})");
+    server.signal(libc::SIGKILL);
+    let _ = server.wait(Duration::from_secs(5));
+    let t0 = Instant::now();
+    let out = p.wait(Duration::from_secs(30));
+    assert!(!out.status.success(), "a publisher without a service must fail");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("replay service"), "{err}");
+    assert!(t0.elapsed() < Duration::from_secs(20), "gave up in {:?}", t0.elapsed());
+    assert_no_leftovers(&before);
+    std::fs::remove_dir_all(d).unwrap();
+}
+
+#[test]
+fn garbage_is_rejected_counted_and_survived() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
+    let svc = unique("garbage");
+    let (server, addr) = serve(&svc, &["--capacity", "10000", "--token", "s3cret"]);
+    let out = synth(&svc, 3, 1000, &["--garbage-every", "10"]).wait(Duration::from_secs(30));
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    rt().block_on(async {
+        // Without the token, and with a wrong one: refused.
+        let mut anon = client::connect(&addr, None).await.unwrap();
+        let e = anon.stats(StatsRequest {}).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::Unauthenticated);
+        let mut wrong = client::connect(&addr, Some("guess")).await.unwrap();
+        assert_eq!(
+            wrong.stats(StatsRequest {}).await.unwrap_err().code(),
+            tonic::Code::Unauthenticated
+        );
+
+        let mut c = client::connect(&addr, Some("s3cret")).await.unwrap();
+        let s = loop {
+            let s = c.stats(StatsRequest {}).await.unwrap().into_inner();
+            if s.received_ipc >= 1000 {
+                break s;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        };
+        assert_eq!(s.inserted, 900);
+        assert_eq!(s.rejected["non_finite"], 100);
+        assert_eq!(s.lost, 0, "rejected records arrived; they are not lost");
+
+        // A ragged batch over gRPC is refused as malformed; the service keeps serving.
+        let mut cols = replay::wire::to_columns(&[replay::synth::transition(9, 0, 16)]);
+        cols.rewards.clear();
+        let e = c
+            .push(tokio_stream::iter(vec![PushRequest { batch: Some(cols) }]))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        // Out-of-range content is counted per reason.
+        let mut t = replay::synth::transition(9, 0, 16);
+        t.action = 99;
+        let mut u = replay::synth::transition(9, 1, 16);
+        u.mask = 0xffff;
+        let ok = replay::synth::transition(9, 2, 16);
+        let r = c
+            .push(tokio_stream::iter(vec![PushRequest {
+                batch: Some(replay::wire::to_columns(&[t, u, ok])),
+            }]))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!((r.accepted, r.rejected), (1, 2));
+        assert_eq!(r.rejected_by_reason["action_out_of_range"], 1);
+        assert_eq!(r.rejected_by_reason["mask_out_of_range"], 1);
+        let s = c.stats(StatsRequest {}).await.unwrap().into_inner();
+        assert_eq!(s.inserted, 901);
+        assert_eq!(s.rejected["malformed_batch"], 1);
+        assert_eq!(s.received_grpc, 3);
+    });
+    // Raw garbage bytes on the gRPC port do not take the service down either.
+    {
+        use std::io::Write;
+        let mut sock = std::net::TcpStream::connect(&addr).unwrap();
+        let _ = sock.write_all(b"GET / HTTP/1.1\r\nHost: x\r\n\r\n\x00\xff garbage");
+    }
+    rt().block_on(async {
+        let mut c = client::connect(&addr, Some("s3cret")).await.unwrap();
+        assert!(c.stats(StatsRequest {}).await.is_ok());
+    });
+    sigterm_and_wait(server);
+    assert_no_leftovers(&before);
+}
+
+#[test]
+fn snapshot_restore_and_refusal_of_bad_snapshots() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
+    let d = tmp("snap");
+    let snap = d.join("buffer.snap");
+    let snap_s = snap.to_str().unwrap().to_string();
+    let svc = unique("snap");
+    let args = ["--capacity", "50000", "--snapshot", &snap_s, "--snapshot-every", "5000"];
+    let (server, addr) = serve(&svc, &args);
+    // Slow enough that the periodic check (every 100 ms) sees two 5000-insert marks.
+    let out = synth(&svc, 0, 12_000, &["--pause-us", "3000"]).wait(Duration::from_secs(60));
+    assert!(out.status.success());
+    let s = wait_for(&addr, "periodic snapshots", Duration::from_secs(20), |s| {
+        s.inserted == 12_000 && s.snapshots_written >= 2
+    });
+    let total_priority = s.total_priority;
+    sigterm_and_wait(server);
+    assert!(snap.exists());
+
+    // Restore: everything comes back.
+    let mut rargs = args.to_vec();
+    rargs.push("--restore");
+    let (server, addr) = serve(&svc, &rargs);
+    let s = stats(&addr);
+    assert_eq!((s.size, s.inserted), (12_000, 12_000));
+    assert!((s.total_priority - total_priority).abs() < 1e-6 * total_priority);
+    // A restored service keeps taking the same actor's stream without inventing losses.
+    let out = synth(&svc, 5, 100, &[]).wait(Duration::from_secs(30));
+    assert!(out.status.success());
+    wait_for(&addr, "new inserts after restore", Duration::from_secs(10), |s| {
+        s.inserted == 12_100
+    });
+    sigterm_and_wait(server);
+
+    // Truncated and corrupted snapshots are refused with a clear error, nothing half-loaded.
+    let bytes = std::fs::read(&snap).unwrap();
+    for (what, data, msg) in [
+        ("truncated", bytes[..bytes.len() / 2].to_vec(), "truncated"),
+        (
+            "corrupt",
+            {
+                let mut b = bytes.clone();
+                let k = b.len() / 3;
+                b[k] ^= 0x55;
+                b
+            },
+            "checksum mismatch",
+        ),
+    ] {
+        std::fs::write(&snap, &data).unwrap();
+        let out = Command::new(BIN)
+            .args(["serve", "--grpc-addr", "127.0.0.1:0", "--ipc-service", &svc])
+            .args(&rargs)
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{what} snapshot accepted");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains("refusing to restore") && err.contains(msg),
+            "{what}: {err}"
+        );
+    }
+    assert_no_leftovers(&before);
+    std::fs::remove_dir_all(d).unwrap();
+}
+
+#[test]
+fn exposing_the_service_requires_a_token() {
+    let out = Command::new(BIN)
+        .args(["serve", "--grpc-addr", "0.0.0.0:0", "--ipc-service", &unique("expose")])
+        .env_remove("UBRL_TOKEN")
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("set a token"));
+}
