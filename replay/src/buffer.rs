@@ -350,7 +350,7 @@ const ENTRY: usize = 8 + 8 + std::mem::size_of::<Transition>();
 impl PrioritizedBuffer {
     /// Serialise everything (items, priorities, ids, counters) into one checksummed byte string.
     /// Layout: magic, version, record size, config, next id, max priority, counters, item count, then
-    /// per stored slot in slot order (id, leaf value p^alpha, 304-byte record), then CRC-32 of all of it.
+    /// per stored slot in slot order (id, leaf value p^alpha, 312-byte record), then CRC-32 of all of it.
     pub fn encode(&self) -> Vec<u8> {
         let mut b = Vec::with_capacity(HEADER + self.len * ENTRY + 4);
         b.extend_from_slice(MAGIC);

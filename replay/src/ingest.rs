@@ -9,7 +9,7 @@
 //!
 //! **API boundary**: this module and `ipc` are the only ones that touch iceoryx2.
 
-use crate::record::Transition;
+use crate::record::{Ack, Transition};
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::port::BackpressureAction;
 use iceoryx2::prelude::*;
@@ -66,6 +66,8 @@ pub enum IngestError {
     NoService { service: String, waited: Duration },
     #[error("the replay service did not take the batch within {0:?} (queue full or service gone)")]
     Timeout(Duration),
+    #[error("the replay service acknowledged {acked} of {sent} transitions within {waited:?}")]
+    Unacknowledged { sent: u64, acked: u64, waited: Duration },
     #[error("batch of {got} exceeds max_batch {max}")]
     TooLarge { got: usize, max: usize },
     #[error("iceoryx2 error: {0}")]
@@ -80,6 +82,7 @@ struct Ports {
     // Field order matters: ports drop before their services and node.
     publisher: iceoryx2::port::publisher::Publisher<ipc::Service, [Transition], ()>,
     notifier: iceoryx2::port::notifier::Notifier<ipc::Service>,
+    acks: iceoryx2::port::subscriber::Subscriber<ipc::Service, [Ack], ()>,
     service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [Transition], ()>,
 }
 
@@ -88,7 +91,10 @@ struct Ports {
 pub struct Publisher {
     cfg: IngestConfig,
     actor_id: u32,
+    incarnation: u32,
     next_seq: u64,
+    /// Highest `next_seq` the service has acknowledged for this incarnation.
+    acked: u64,
     ports: Option<Ports>,
     node: Node<ipc::Service>,
     last_notify: Instant,
@@ -136,6 +142,28 @@ pub fn actor_node_name(id: u32) -> String {
     format!("ubrl-actor-{id}")
 }
 
+/// A random, non-zero id for one start of a publisher.
+fn new_incarnation() -> u32 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u32(std::process::id());
+    h.write_u128(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos()),
+    );
+    (h.finish() as u32).max(1)
+}
+
+impl Drop for Publisher {
+    fn drop(&mut self) {
+        // Best effort: give the service a moment to take what is still queued on our port.
+        if self.ports.is_some() && self.acked < self.next_seq {
+            let _ = self.flush(Duration::from_secs(1));
+        }
+    }
+}
+
 /// Remove the resources of iceoryx2 nodes whose process died. Returns how many were cleaned.
 pub fn clean_dead_nodes() -> u64 {
     let mut n = 0;
@@ -150,11 +178,17 @@ pub fn clean_dead_nodes() -> u64 {
     n
 }
 
-pub(crate) fn service_names(base: &str) -> Result<(ServiceName, ServiceName), IngestError> {
-    let data = ServiceName::new(base).map_err(|_| IngestError::BadName(base.to_string()))?;
-    let wake = format!("{base}/wake");
-    let wake = ServiceName::new(&wake).map_err(|_| IngestError::BadName(wake.clone()))?;
-    Ok((data, wake))
+/// Samples of acknowledgements each publisher's subscriber keeps (older ones are overwritten).
+pub(crate) const ACK_BUFFER: usize = 8;
+
+/// The three iceoryx2 services of one stream: data, wake-up event, acknowledgements.
+pub(crate) fn service_names(base: &str) -> Result<(ServiceName, ServiceName, ServiceName), IngestError> {
+    let name = |n: String| ServiceName::new(&n).map_err(|_| IngestError::BadName(n.clone()));
+    Ok((
+        name(base.to_string())?,
+        name(format!("{base}/wake"))?,
+        name(format!("{base}/acks"))?,
+    ))
 }
 
 impl Publisher {
@@ -170,7 +204,9 @@ impl Publisher {
         let mut p = Publisher {
             cfg,
             actor_id,
+            incarnation: new_incarnation(),
             next_seq: 0,
+            acked: 0,
             ports: None,
             node,
             last_notify: Instant::now(),
@@ -191,7 +227,7 @@ impl Publisher {
     }
 
     fn open_ports(&self) -> Result<Option<Ports>, IngestError> {
-        let (data, wake) = service_names(&self.cfg.service)?;
+        let (data, wake, ack_name) = service_names(&self.cfg.service)?;
         let service = match self
             .node
             .service_builder(&data)
@@ -205,6 +241,15 @@ impl Publisher {
             Ok(e) => e,
             Err(_) => return Ok(None),
         };
+        let ack_service = match self.node.service_builder(&ack_name).publish_subscribe::<[Ack]>().open() {
+            Ok(s) => s,
+            Err(_) => return Ok(None),
+        };
+        let acks = ack_service
+            .subscriber_builder()
+            .buffer_size(ACK_BUFFER)
+            .create()
+            .map_err(ipc)?;
         let timeout = self.cfg.block_timeout;
         let publisher = service
             .publisher_builder()
@@ -225,6 +270,7 @@ impl Publisher {
         Ok(Some(Ports {
             publisher,
             notifier,
+            acks,
             service,
         }))
     }
@@ -277,10 +323,11 @@ impl Publisher {
             let ports = self.ports.as_ref().unwrap();
             let sample = ports.publisher.loan_slice_uninit(ts.len()).map_err(ipc)?;
             let seq0 = self.next_seq;
-            let actor = self.actor_id;
+            let (actor, incarnation) = (self.actor_id, self.incarnation);
             let sample = sample.write_from_fn(|i| {
                 let mut t = ts[i];
                 t.actor_id = actor;
+                t.incarnation = incarnation;
                 t.seq = seq0 + i as u64;
                 t
             });
@@ -308,6 +355,38 @@ impl Publisher {
             if outcome.is_ok() {
                 std::thread::sleep(Duration::from_millis(1));
             }
+        }
+    }
+
+    /// Wait until the service acknowledges every transition pushed so far (it has taken them out of
+    /// its queue and accounted for them). Call before exiting: what sits in shared memory lives only as
+    /// long as this publisher's port.
+    pub fn flush(&mut self, timeout: Duration) -> Result<(), IngestError> {
+        let t0 = Instant::now();
+        loop {
+            if let Some(p) = &self.ports {
+                while let Ok(Some(sample)) = p.acks.receive() {
+                    for a in sample.iter() {
+                        if a.actor_id == self.actor_id && a.incarnation == self.incarnation {
+                            self.acked = self.acked.max(a.next_seq);
+                        }
+                    }
+                }
+            }
+            if self.acked >= self.next_seq {
+                return Ok(());
+            }
+            if t0.elapsed() >= timeout {
+                return Err(IngestError::Unacknowledged {
+                    sent: self.next_seq,
+                    acked: self.acked,
+                    waited: timeout,
+                });
+            }
+            if let Some(p) = &self.ports {
+                let _ = p.notifier.notify();
+            }
+            std::thread::sleep(Duration::from_millis(1));
         }
     }
 

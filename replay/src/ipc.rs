@@ -4,8 +4,8 @@
 //!
 //! **API boundary**: with `ingest`, the only module that touches iceoryx2.
 
-use crate::ingest::{clean_dead_nodes, service_names, IngestError, ServiceSizing};
-use crate::record::Transition;
+use crate::ingest::{clean_dead_nodes, service_names, IngestError, ServiceSizing, ACK_BUFFER};
+use crate::record::{Ack, Transition};
 use iceoryx2::prelude::*;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -32,7 +32,9 @@ pub struct IpcStats {
 
 /// Run the receive loop until `stop` is set. `ready` is called once the subscriber exists (publishers
 /// can connect from then on). `sink` gets every received batch; `can_take` is asked before each
-/// receive; `tick` runs about every 100 ms.
+/// receive; `acks(all)` returns the acknowledgements to publish after each drain (all of them on the
+/// periodic tick, so a publisher that missed one gets it again); `tick` runs about every 100 ms.
+#[allow(clippy::too_many_arguments)]
 pub fn serve(
     base: &str,
     sizing: ServiceSizing,
@@ -40,10 +42,11 @@ pub fn serve(
     ready: impl FnOnce(),
     mut can_take: impl FnMut() -> Flow,
     mut sink: impl FnMut(&[Transition]),
+    mut acks: impl FnMut(bool) -> Vec<Ack>,
     mut tick: impl FnMut(&IpcStats),
 ) -> Result<IpcStats, IngestError> {
     crate::ingest::quiet_iceoryx2_logs();
-    let (data, wake) = service_names(base)?;
+    let (data, wake, ack_name) = service_names(base)?;
     let mut stats = IpcStats {
         dead_nodes_cleaned: clean_dead_nodes(),
         ..Default::default()
@@ -72,6 +75,32 @@ pub fn serve(
         .max_nodes(sizing.max_publishers + 8)
         .open_or_create()
         .map_err(ipc)?;
+    // Acknowledgements: latest value wins, so safe overflow is on and a slow actor never blocks us.
+    let ack_service = node
+        .service_builder(&ack_name)
+        .publish_subscribe::<[Ack]>()
+        .enable_safe_overflow(true)
+        .max_publishers(2)
+        .max_subscribers(sizing.max_publishers + 4)
+        .max_nodes(sizing.max_publishers + 8)
+        .subscriber_max_buffer_size(ACK_BUFFER)
+        .history_size(0)
+        .open_or_create()
+        .map_err(ipc)?;
+    let ack_publisher = ack_service
+        .publisher_builder()
+        .initial_max_slice_len(sizing.max_publishers * 4)
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .create()
+        .map_err(ipc)?;
+    let send_acks = |list: Vec<Ack>| -> Result<(), IngestError> {
+        if list.is_empty() {
+            return Ok(());
+        }
+        let sample = ack_publisher.loan_slice_uninit(list.len()).map_err(ipc)?;
+        sample.write_from_slice(&list).send().map_err(ipc)?;
+        Ok(())
+    };
     let subscriber = service
         .subscriber_builder()
         .buffer_size(sizing.subscriber_buffer)
@@ -105,6 +134,8 @@ pub fn serve(
                 None => break 'drain,
             }
         }
+        let periodic = last_tick.elapsed() >= Duration::from_millis(100);
+        send_acks(acks(periodic))?;
         if last_clean.elapsed() >= Duration::from_secs(1) {
             // Publishers that died leave their nodes behind; remove them so their slots free up.
             stats.dead_nodes_cleaned += clean_dead_nodes();

@@ -212,8 +212,10 @@ fn synth(
             std::thread::sleep(std::time::Duration::from_micros(pause_us));
         }
     }
+    p.flush(std::time::Duration::from_secs(10))
+        .context("waiting for the service to acknowledge everything")?;
     println!(
-        "synth {actor_id} sent {sent} in {:.3} s ({} retries, {} dead nodes cleaned)",
+        "synth {actor_id} sent {sent} in {:.3} s, all acknowledged ({} retries, {} dead nodes cleaned)",
         t0.elapsed().as_secs_f64(),
         p.retries,
         p.dead_nodes_cleaned

@@ -1,6 +1,6 @@
 //! The transition record: the one wire format between actors, the replay service and the learner.
 //!
-//! Layout (`#[repr(C)]`, 304 bytes, little-endian on every supported target, no padding):
+//! Layout (`#[repr(C)]`, 312 bytes, little-endian on every supported target, no padding):
 //!
 //! | offset | field | type | meaning |
 //! |---|---|---|---|
@@ -13,12 +13,13 @@
 //! | 280 | `seq` | `u64` | per-actor sequence number, consecutive from 0 (loss detection) |
 //! | 288 | `actor_id` | `u32` | |
 //! | 292 | `step` | `u32` | decision index inside the episode |
-//! | 296 | `obs_dim` | `u16` | observation length, at most [`OBS_MAX`] |
-//! | 298 | `mask` | `u16` | bootstrap mask, bit k = head k trains on this transition |
-//! | 300 | `action` | `u8` | a_t |
-//! | 301 | `next_baseline_action` | `u8` | π_rb(s_{t+1}), the paper's TD-target action |
-//! | 302 | `done` | `u8` | 1 if s_{t+1} is terminal, else 0 |
-//! | 303 | `_reserved` | `u8` | must be 0 |
+//! | 296 | `incarnation` | `u32` | random per publisher start: tells a restarted actor from a late packet |
+//! | 300 | `obs_dim` | `u16` | observation length, at most [`OBS_MAX`] |
+//! | 302 | `mask` | `u16` | bootstrap mask, bit k = head k trains on this transition |
+//! | 304 | `action` | `u8` | a_t |
+//! | 305 | `next_baseline_action` | `u8` | π_rb(s_{t+1}), the paper's TD-target action |
+//! | 306 | `done` | `u8` | 1 if s_{t+1} is terminal, else 0 |
+//! | 307 | `_reserved` | `[u8; 5]` | must be 0 (pads the record to 312 bytes) |
 //!
 //! The iceoryx2 type name is `ubrl::Transition/v1`; changing the layout means a new name.
 
@@ -42,15 +43,27 @@ pub struct Transition {
     pub seq: u64,
     pub actor_id: u32,
     pub step: u32,
+    pub incarnation: u32,
     pub obs_dim: u16,
     pub mask: u16,
     pub action: u8,
     pub next_baseline_action: u8,
     pub done: u8,
-    pub _reserved: u8,
+    pub _reserved: [u8; 5],
 }
 
-const _: () = assert!(std::mem::size_of::<Transition>() == 304);
+const _: () = assert!(std::mem::size_of::<Transition>() == 312);
+
+/// The service's acknowledgement to one publisher: everything of `incarnation` below `next_seq`
+/// has arrived. Published on `<service>/acks`, latest value wins.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[type_name("ubrl::Ack/v1")]
+#[repr(C)]
+pub struct Ack {
+    pub next_seq: u64,
+    pub actor_id: u32,
+    pub incarnation: u32,
+}
 
 impl Default for Transition {
     fn default() -> Self {
@@ -64,12 +77,13 @@ impl Default for Transition {
             seq: 0,
             actor_id: 0,
             step: 0,
+            incarnation: 0,
             obs_dim: 0,
             mask: 0,
             action: 0,
             next_baseline_action: 0,
             done: 0,
-            _reserved: 0,
+            _reserved: [0; 5],
         }
     }
 }
@@ -200,7 +214,7 @@ impl Transition {
         if self.done > 1 {
             return Err(Reject::BadDone(self.done));
         }
-        if self._reserved != 0
+        if self._reserved != [0; 5]
             || self.state[d..]
                 .iter()
                 .chain(&self.next_state[d..])
@@ -213,7 +227,7 @@ impl Transition {
 
     /// The record's bytes (its wire form; used by snapshots).
     pub fn as_bytes(&self) -> &[u8] {
-        // SAFETY: `Transition` is `repr(C)`, 304 bytes with no padding (checked at compile time), and
+        // SAFETY: `Transition` is `repr(C)`, 312 bytes with no padding (checked at compile time), and
         // every field is plain old data.
         unsafe {
             std::slice::from_raw_parts(
@@ -223,7 +237,7 @@ impl Transition {
         }
     }
 
-    /// Rebuild a record from exactly 304 bytes. Any bit pattern is a valid `Transition` (all fields
+    /// Rebuild a record from exactly 312 bytes. Any bit pattern is a valid `Transition` (all fields
     /// are integers or floats), so this cannot produce an invalid value; `validate` judges content.
     pub fn from_bytes(b: &[u8]) -> Option<Transition> {
         if b.len() != std::mem::size_of::<Transition>() {
@@ -267,8 +281,9 @@ mod tests {
         let base = &t as *const Transition as usize;
         assert_eq!(&t.reward as *const f32 as usize - base, 256);
         assert_eq!(&t.seq as *const u64 as usize - base, 280);
-        assert_eq!(&t.obs_dim as *const u16 as usize - base, 296);
-        assert_eq!(&t._reserved as *const u8 as usize - base, 303);
+        assert_eq!(&t.incarnation as *const u32 as usize - base, 296);
+        assert_eq!(&t.obs_dim as *const u16 as usize - base, 300);
+        assert_eq!(&t._reserved as *const [u8; 5] as usize - base, 307);
         assert_eq!(Transition::from_bytes(t.as_bytes()), Some(t));
         assert_eq!(Transition::from_bytes(&t.as_bytes()[1..]), None);
     }

@@ -4,7 +4,7 @@
 use crate::buffer::{Batch, BufferConfig, PrioritizedBuffer};
 use crate::ingest::{IngestConfig, ServiceSizing};
 use crate::ratelimit::{RateLimitConfig, RateLimiter};
-use crate::record::{Reject, Shape, Transition};
+use crate::record::{Ack, Reject, Shape, Transition};
 use crate::{ipc, wire};
 use proto::replay::replay_server::{Replay, ReplayServer};
 use proto::replay::{
@@ -214,8 +214,10 @@ pub struct State {
     pub stats: ServiceStats,
     shape: Shape,
     rng: ChaCha8Rng,
-    /// Next expected sequence number per actor.
-    actors: HashMap<u32, u64>,
+    /// Per actor: the incarnation last seen and the next expected sequence number.
+    actors: HashMap<u32, (u32, u64)>,
+    /// Actors whose acknowledgement changed since the last `acks` call.
+    dirty_acks: std::collections::BTreeSet<u32>,
     /// After a restore, the first sequence number seen from an actor sets its baseline.
     restored: bool,
     since_snapshot: u64,
@@ -243,6 +245,7 @@ impl State {
             shape: cfg.shape(),
             rng: ChaCha8Rng::seed_from_u64(cfg.seed),
             actors: HashMap::new(),
+            dirty_acks: Default::default(),
             restored,
             since_snapshot: 0,
             valid: Vec::new(),
@@ -262,19 +265,19 @@ impl State {
             }
             // Sequence accounting first: a record that arrived is not lost, even if it is invalid.
             let restored = self.restored;
-            let expected = self
+            let entry = self
                 .actors
                 .entry(t.actor_id)
-                .or_insert(if restored { t.seq } else { 0 });
+                .or_insert((t.incarnation, if restored { t.seq } else { 0 }));
+            if entry.0 != t.incarnation {
+                // A restarted actor (new incarnation) counts from zero again.
+                *entry = (t.incarnation, 0);
+            }
+            let expected = &mut entry.1;
             if t.seq < *expected {
-                if t.seq == 0 {
-                    // A restarted actor starts counting again.
-                    *expected = 0;
-                } else {
-                    // A retried batch that had in fact arrived: keep the first copy.
-                    self.stats.duplicates += 1;
-                    continue;
-                }
+                // A retried batch whose first copy had in fact arrived: keep the first copy.
+                self.stats.duplicates += 1;
+                continue;
             }
             if t.seq > *expected {
                 self.stats.lost += t.seq - *expected;
@@ -286,6 +289,7 @@ impl State {
                 );
             }
             *expected = t.seq + 1;
+            self.dirty_acks.insert(t.actor_id);
             if let Err(r) = t.validate(&self.shape) {
                 let k = Reject::LABELS.iter().position(|l| *l == r.label()).unwrap();
                 out.rejected[k] += 1;
@@ -330,6 +334,25 @@ impl State {
         let reply = reply.map_err(|e| Status::invalid_argument(e.to_string()))?;
         self.limiter.sampled(n as u64);
         Ok(Some(reply))
+    }
+
+    /// Acknowledgements to publish: those that changed, or all of them when `all`.
+    pub fn acks(&mut self, all: bool) -> Vec<Ack> {
+        let ack = |(&actor_id, &(incarnation, next_seq)): (&u32, &(u32, u64))| Ack {
+            next_seq,
+            actor_id,
+            incarnation,
+        };
+        let out = if all {
+            self.actors.iter().map(ack).collect()
+        } else {
+            self.dirty_acks
+                .iter()
+                .filter_map(|id| self.actors.get_key_value(id).map(ack))
+                .collect()
+        };
+        self.dirty_acks.clear();
+        out
     }
 
     pub fn stats_reply(&self) -> StatsReply {
@@ -607,6 +630,7 @@ pub async fn start(cfg: ServeConfig, restore_from: Option<&Path>) -> Result<Runn
                     |ts| {
                         shared.lock().unwrap().ingest(ts, Source::Ipc);
                     },
+                    |all| shared.lock().unwrap().acks(all),
                     |stats| {
                         let due = {
                             let mut st = shared.lock().unwrap();
