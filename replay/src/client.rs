@@ -77,6 +77,7 @@ pub struct GrpcPusher {
     rt: tokio::runtime::Runtime,
     client: Client,
     actor_id: u32,
+    incarnation: u32,
     next_seq: u64,
 }
 
@@ -91,6 +92,7 @@ impl GrpcPusher {
             rt,
             client,
             actor_id,
+            incarnation: crate::ingest::new_incarnation(),
             next_seq: 0,
         })
     }
@@ -100,6 +102,7 @@ impl GrpcPusher {
         let mut stamped: Vec<Transition> = ts.to_vec();
         for (i, t) in stamped.iter_mut().enumerate() {
             t.actor_id = self.actor_id;
+            t.incarnation = self.incarnation;
             t.seq = self.next_seq + i as u64;
         }
         let msgs: Vec<PushRequest> = stamped

@@ -143,7 +143,7 @@ pub fn actor_node_name(id: u32) -> String {
 }
 
 /// A random, non-zero id for one start of a publisher.
-fn new_incarnation() -> u32 {
+pub(crate) fn new_incarnation() -> u32 {
     use std::hash::{BuildHasher, Hasher};
     let mut h = std::collections::hash_map::RandomState::new().build_hasher();
     h.write_u32(std::process::id());

@@ -24,8 +24,10 @@ enum Cmd {
     Serve(ServeArgs),
     /// Synthetic actor: publish N valid transitions over iceoryx2 (tests and load generation).
     Synth {
+        /// Actor id stamped on every transition.
         #[arg(long)]
         actor_id: u32,
+        /// Number of transitions to publish.
         #[arg(long)]
         count: u64,
         /// Transitions per shared-memory sample.
@@ -48,13 +50,16 @@ enum Cmd {
     },
     /// Print the service's Stats as JSON.
     Stats {
+        /// gRPC address of the service.
         #[arg(long, default_value = "127.0.0.1:50051")]
         addr: String,
+        /// Bearer token, if the service requires one.
         #[arg(long, env = "UBRL_TOKEN")]
         token: Option<String>,
     },
     /// Buffer, ingest and gRPC benchmarks.
     Bench {
+        /// Also write the figures as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
         /// Items stored for the sample+update benchmark.
@@ -63,6 +68,7 @@ enum Cmd {
         /// Transitions per actor process in the ingest benchmark.
         #[arg(long, default_value_t = 1_000_000)]
         ingest_per_actor: u64,
+        /// Actor processes in the ingest benchmark.
         #[arg(long, default_value_t = 4)]
         actors: u32,
     },
@@ -85,13 +91,16 @@ struct ServeArgs {
     /// iceoryx2 service name of the transition stream.
     #[arg(long)]
     ipc_service: Option<String>,
+    /// Transitions the buffer holds (FIFO eviction beyond).
     #[arg(long)]
     capacity: Option<usize>,
+    /// Transitions that must have been inserted before the first Sample is served.
     #[arg(long)]
     min_size_to_sample: Option<u64>,
     /// Snapshot file, written every --snapshot-every inserts and on SIGTERM.
     #[arg(long)]
     snapshot: Option<PathBuf>,
+    /// Write the snapshot every this many inserts.
     #[arg(long)]
     snapshot_every: Option<u64>,
     /// Load the buffer from --snapshot before serving (refused if it is truncated or corrupt).

@@ -713,11 +713,17 @@ impl Running {
         if let Some(tx) = self.shutdown_tx.take() {
             let _ = tx.send(());
         }
-        if let Some(s) = self.server.take() {
-            match s.await {
-                Ok(Ok(())) => {}
+        if let Some(mut s) = self.server.take() {
+            // Graceful shutdown waits for open connections; an idle client (a learner, an actor's
+            // pusher) would hold it forever, so give in-flight calls a moment and then stop.
+            match tokio::time::timeout(Duration::from_secs(2), &mut s).await {
+                Ok(Ok(Ok(()))) => {}
+                Ok(Ok(Err(e))) => return Err(ServiceError::Grpc(e.to_string())),
                 Ok(Err(e)) => return Err(ServiceError::Grpc(e.to_string())),
-                Err(e) => return Err(ServiceError::Grpc(e.to_string())),
+                Err(_) => {
+                    tracing::info!("closing idle gRPC connections");
+                    s.abort();
+                }
             }
         }
         if let Some(t) = self.ipc_thread.take() {

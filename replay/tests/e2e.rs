@@ -115,8 +115,12 @@ fn rt() -> tokio::runtime::Runtime {
 }
 
 fn stats(addr: &str) -> StatsReply {
+    stats_with(addr, None)
+}
+
+fn stats_with(addr: &str, token: Option<&str>) -> StatsReply {
     rt().block_on(async {
-        let mut c = client::connect(addr, None).await.unwrap();
+        let mut c = client::connect(addr, token).await.unwrap();
         c.stats(StatsRequest {}).await.unwrap().into_inner()
     })
 }
@@ -393,6 +397,18 @@ fn garbage_is_rejected_counted_and_survived() {
         assert_eq!(s.rejected["malformed_batch"], 1);
         assert_eq!(s.received_grpc, 3);
     });
+    // An actor on another machine pushes over gRPC with the blocking pusher.
+    let mut pusher = client::GrpcPusher::connect(&addr, Some("s3cret"), 11).unwrap();
+    let batch: Vec<replay::Transition> = (0..500).map(|i| replay::synth::transition(11, i, 16)).collect();
+    assert_eq!(pusher.push_batch(&batch).unwrap(), (500, 0));
+    assert_eq!(pusher.push_batch(&batch[..100]).unwrap(), (100, 0));
+    let s = stats_with(&addr, Some("s3cret"));
+    assert_eq!(s.inserted, 1501);
+    assert_eq!(s.lost, 0);
+    assert!(client::GrpcPusher::connect(&addr, Some("nope"), 12)
+        .unwrap()
+        .push_batch(&batch[..1])
+        .is_err());
     // Raw garbage bytes on the gRPC port do not take the service down either.
     {
         use std::io::Write;
