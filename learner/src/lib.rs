@@ -1,1 +1,7 @@
-//! Ensemble Q-learner, training-count estimator and the UBRL decision rule (filled by the learner issue).
+//! The learner: the training-count estimator N_t(s, a), the UBRL decision and exploration rules, and
+//! (in later modules) the ten-head ensemble, training and checkpoints.
+//!
+//! **Invariant**: `counts` and `ubrl` are pure (no IO, no clocks).
+
+pub mod counts;
+pub mod ubrl;

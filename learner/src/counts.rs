@@ -1,0 +1,303 @@
+//! The training-count estimator N_t(s, a) (paper section III.D, Eq. visit_times_thres): how many times
+//! a state-action pair has been *trained* (sampled into an update batch), over a discretised state.
+//!
+//! Discretisation: every observation number is already normalised into [0, 1] (see `actor::obs`), so
+//! the paper's step 0.1·(max − min) is `1 / bins` with `bins = 10`; cell index
+//! `min(floor(v · bins), bins − 1)` per dimension, plus the action. Cells live in an R-tree (`rstar`),
+//! one entry per distinct cell with its count, so memory grows with distinct cells, not with samples,
+//! and a box of neighbouring cells can be queried (`radius` cells in every dimension).
+
+use rstar::primitives::GeomWithData;
+use rstar::{RTree, AABB};
+
+/// Observation dimensions a cell can hold (the record's maximum) plus one for the action.
+pub const CELL_DIMS: usize = replay_obs_max() + 1;
+
+const fn replay_obs_max() -> usize {
+    32
+}
+
+/// A discretised (state, action) pair: small integer coordinates, unused dimensions zero. Stored as
+/// f32 because the R-tree multiplies extents over all dimensions (an integer area overflows).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Cell(pub [f32; CELL_DIMS]);
+
+impl rstar::Point for Cell {
+    type Scalar = f32;
+    const DIMENSIONS: usize = CELL_DIMS;
+    fn generate(mut f: impl FnMut(usize) -> f32) -> Self {
+        let mut c = [0.0; CELL_DIMS];
+        for (i, v) in c.iter_mut().enumerate() {
+            *v = f(i);
+        }
+        Cell(c)
+    }
+    fn nth(&self, i: usize) -> f32 {
+        self.0[i]
+    }
+    fn nth_mut(&mut self, i: usize) -> &mut f32 {
+        &mut self.0[i]
+    }
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum CountError {
+    #[error("invalid count config: {0}")]
+    Config(String),
+    #[error("corrupt count table: {0}")]
+    Corrupt(String),
+}
+
+/// Discretisation settings.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CountConfig {
+    /// Cells per observation dimension (10 = the paper's 0.1·(max − min)).
+    pub bins: u32,
+    /// Query a box of ±radius cells around the pair (0 = the pair's own cell).
+    pub radius: u32,
+}
+
+impl Default for CountConfig {
+    fn default() -> Self {
+        CountConfig { bins: 10, radius: 0 }
+    }
+}
+
+type Entry = GeomWithData<Cell, u32>;
+
+/// N_t(s, a) over discretised cells.
+#[derive(Clone, Debug)]
+pub struct TrainCounts {
+    cfg: CountConfig,
+    obs_dim: usize,
+    tree: RTree<Entry>,
+    total: u64,
+}
+
+impl TrainCounts {
+    pub fn new(cfg: CountConfig, obs_dim: usize) -> Result<TrainCounts, CountError> {
+        if cfg.bins < 1 || cfg.bins > 1000 {
+            return Err(CountError::Config(format!(
+                "bins must be in 1..=1000, got {}",
+                cfg.bins
+            )));
+        }
+        if obs_dim == 0 || obs_dim > CELL_DIMS - 1 {
+            return Err(CountError::Config(format!(
+                "obs_dim must be in 1..={}, got {obs_dim}",
+                CELL_DIMS - 1
+            )));
+        }
+        Ok(TrainCounts {
+            cfg,
+            obs_dim,
+            tree: RTree::new(),
+            total: 0,
+        })
+    }
+
+    pub fn config(&self) -> CountConfig {
+        self.cfg
+    }
+
+    /// The cell of `(s, a)`.
+    pub fn cell(&self, s: &[f32], a: usize) -> Cell {
+        let mut c = [0f32; CELL_DIMS];
+        let b = self.cfg.bins as f32;
+        for (k, &v) in s.iter().take(self.obs_dim).enumerate() {
+            c[k] = ((v.clamp(0.0, 1.0) * b).floor()).min(b - 1.0);
+        }
+        c[CELL_DIMS - 1] = a as f32;
+        Cell(c)
+    }
+
+    /// Count one training use of `(s, a)`.
+    pub fn record(&mut self, s: &[f32], a: usize) {
+        let c = self.cell(s, a);
+        self.total += 1;
+        if let Some(e) = self.tree.locate_at_point_mut(&c) {
+            e.data += 1;
+        } else {
+            self.tree.insert(Entry::new(c, 1));
+        }
+    }
+
+    /// N_t(s, a): the count of the pair's cell, or of the box of ±radius cells around it.
+    pub fn count(&self, s: &[f32], a: usize) -> u32 {
+        let c = self.cell(s, a);
+        if self.cfg.radius == 0 {
+            return self.tree.locate_at_point(&c).map_or(0, |e| e.data);
+        }
+        let r = self.cfg.radius as f32;
+        let mut lo = c;
+        let mut hi = c;
+        for k in 0..self.obs_dim {
+            lo.0[k] -= r;
+            hi.0[k] += r;
+        }
+        self.tree
+            .locate_in_envelope(&AABB::from_corners(lo, hi))
+            .map(|e| e.data)
+            .fold(0u32, u32::saturating_add)
+    }
+
+    /// Distinct cells stored.
+    pub fn cells(&self) -> usize {
+        self.tree.size()
+    }
+
+    /// Training uses recorded.
+    pub fn total(&self) -> u64 {
+        self.total
+    }
+
+    /// Approximate resident size: entries plus the R-tree's node overhead (about a third again).
+    pub fn memory_bytes(&self) -> usize {
+        self.cells() * std::mem::size_of::<Entry>() * 4 / 3
+    }
+
+    /// Compact binary form (checkpoints, the broadcast to actors): magic, version, config, obs_dim,
+    /// total, cell count, then (the obs_dim + 1 used coordinates as u16, count u32) per cell, CRC-32.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut b = Vec::with_capacity(32 + self.cells() * (2 * (self.obs_dim + 1) + 4));
+        b.extend_from_slice(b"UBRLCNT1");
+        b.extend_from_slice(&self.cfg.bins.to_le_bytes());
+        b.extend_from_slice(&self.cfg.radius.to_le_bytes());
+        b.extend_from_slice(&(self.obs_dim as u32).to_le_bytes());
+        b.extend_from_slice(&self.total.to_le_bytes());
+        b.extend_from_slice(&(self.cells() as u64).to_le_bytes());
+        for e in self.tree.iter() {
+            let c = e.geom();
+            for k in 0..self.obs_dim {
+                b.extend_from_slice(&(c.0[k] as u16).to_le_bytes());
+            }
+            b.extend_from_slice(&(c.0[CELL_DIMS - 1] as u16).to_le_bytes());
+            b.extend_from_slice(&e.data.to_le_bytes());
+        }
+        let crc = crc32(&b);
+        b.extend_from_slice(&crc.to_le_bytes());
+        b
+    }
+
+    pub fn from_bytes(b: &[u8]) -> Result<TrainCounts, CountError> {
+        let bad = |m: String| CountError::Corrupt(m);
+        if b.len() < 40 || &b[..8] != b"UBRLCNT1" {
+            return Err(bad("not a count table (bad magic or too short)".into()));
+        }
+        let (body, tail) = b.split_at(b.len() - 4);
+        if crc32(body) != u32::from_le_bytes(tail.try_into().unwrap()) {
+            return Err(bad("checksum mismatch".into()));
+        }
+        let u32_at = |o: usize| u32::from_le_bytes(body[o..o + 4].try_into().unwrap());
+        let u64_at = |o: usize| u64::from_le_bytes(body[o..o + 8].try_into().unwrap());
+        let cfg = CountConfig {
+            bins: u32_at(8),
+            radius: u32_at(12),
+        };
+        let obs_dim = u32_at(16) as usize;
+        let mut t = TrainCounts::new(cfg, obs_dim).map_err(|e| bad(e.to_string()))?;
+        t.total = u64_at(20);
+        let n = u64_at(28) as usize;
+        let rec = 2 * (obs_dim + 1) + 4;
+        if body.len() != 36 + n.saturating_mul(rec) {
+            return Err(bad(format!("length {} does not match {n} cells", b.len())));
+        }
+        let mut entries = Vec::with_capacity(n);
+        for i in 0..n {
+            let o = 36 + i * rec;
+            let mut c = [0f32; CELL_DIMS];
+            for (k, v) in c.iter_mut().take(obs_dim).enumerate() {
+                *v = u16::from_le_bytes(body[o + 2 * k..o + 2 * k + 2].try_into().unwrap()) as f32;
+            }
+            let a = o + 2 * obs_dim;
+            c[CELL_DIMS - 1] = u16::from_le_bytes(body[a..a + 2].try_into().unwrap()) as f32;
+            entries.push(Entry::new(Cell(c), u32_at(a + 2)));
+        }
+        t.tree = RTree::bulk_load(entries);
+        Ok(t)
+    }
+}
+
+/// CRC-32 (IEEE), bitwise: the tables are small and this keeps the crate's dependencies lean.
+fn crc32(data: &[u8]) -> u32 {
+    let mut crc = !0u32;
+    for &b in data {
+        crc ^= b as u32;
+        for _ in 0..8 {
+            crc = if crc & 1 != 0 {
+                (crc >> 1) ^ 0xEDB8_8320
+            } else {
+                crc >> 1
+            };
+        }
+    }
+    !crc
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn counts_cells_not_samples() {
+        let mut t = TrainCounts::new(CountConfig::default(), 4).unwrap();
+        let s = [0.01, 0.52, 0.99, 1.0];
+        for _ in 0..5 {
+            t.record(&s, 3);
+        }
+        // Same cell (every coordinate within the same tenth), same action: counted together.
+        t.record(&[0.09, 0.55, 0.91, 0.95], 3);
+        assert_eq!(t.count(&s, 3), 6);
+        assert_eq!(t.count(&s, 2), 0, "other actions are separate");
+        assert_eq!(t.count(&[0.11, 0.52, 0.99, 1.0], 3), 0, "the neighbouring cell");
+        assert_eq!(t.cells(), 1);
+        assert_eq!(t.total(), 6);
+        let wide = TrainCounts {
+            cfg: CountConfig { bins: 10, radius: 1 },
+            ..t.clone()
+        };
+        assert_eq!(
+            wide.count(&[0.11, 0.52, 0.99, 1.0], 3),
+            6,
+            "the box reaches the neighbour"
+        );
+    }
+
+    #[test]
+    fn round_trip_and_corruption() {
+        let mut t = TrainCounts::new(CountConfig::default(), 16).unwrap();
+        for i in 0..200 {
+            let s: Vec<f32> = (0..16).map(|k| ((i * 7 + k * 3) % 10) as f32 / 10.0).collect();
+            t.record(&s, i % 8);
+        }
+        let b = t.to_bytes();
+        let back = TrainCounts::from_bytes(&b).unwrap();
+        assert_eq!(back.cells(), t.cells());
+        assert_eq!(back.total(), t.total());
+        let probe: Vec<f32> = (0..16).map(|k| ((7 + k * 3) % 10) as f32 / 10.0).collect();
+        assert_eq!(back.count(&probe, 1), t.count(&probe, 1));
+        assert!(TrainCounts::from_bytes(&b[..b.len() - 3]).is_err());
+        let mut c = b.clone();
+        c[50] ^= 1;
+        assert_eq!(
+            TrainCounts::from_bytes(&c).unwrap_err(),
+            CountError::Corrupt("checksum mismatch".into())
+        );
+        assert!(TrainCounts::new(CountConfig { bins: 0, radius: 0 }, 16).is_err());
+    }
+
+    proptest! {
+        #[test]
+        fn count_equals_number_of_records_in_the_cell(pts in prop::collection::vec((prop::collection::vec(0.0..=1.0f32, 3), 0usize..3), 1..60)) {
+            let mut t = TrainCounts::new(CountConfig::default(), 3).unwrap();
+            for (s, a) in &pts { t.record(s, *a); }
+            for (s, a) in &pts {
+                let want = pts.iter().filter(|(s2, a2)| a2 == a && t.cell(s2, *a2) == t.cell(s, *a)).count() as u32;
+                prop_assert_eq!(t.count(s, *a), want);
+            }
+            prop_assert_eq!(t.total(), pts.len() as u64);
+        }
+    }
+}

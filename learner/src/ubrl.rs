@@ -1,0 +1,342 @@
+//! The UBRL decision rule (paper Alg. 2, Eqs. confidence/switch1/visit_times_thres/max_confidence)
+//! and the lattice-guarded exploration rule (Alg. 1). Pure functions of a Q table (heads × actions),
+//! the baseline action and the training counts.
+
+use rand::Rng;
+use serde::Serialize;
+
+/// Q-values of every head for every action at one state: `q[head][action]`.
+pub type QTable<'a> = &'a [Vec<f32>];
+
+/// Thresholds of the bound.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UbrlParams {
+    /// P_o must exceed this (the share of heads that prefer a_rl to a_rb). 1 ⇒ never RL.
+    pub p_thres: f32,
+    /// Both N_t(s, a_rl) and N_t(s, a_rb) must reach this.
+    pub n_thres: u32,
+}
+
+impl Default for UbrlParams {
+    fn default() -> Self {
+        // The authors' code: "better" in more than 5 of 10 heads, and 40 training uses at test time.
+        UbrlParams {
+            p_thres: 0.5,
+            n_thres: 40,
+        }
+    }
+}
+
+/// Why the baseline action was used.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Fallback {
+    /// No action is preferred to a_rb by any head (a_rl = a_rb).
+    NoBetterAction,
+    /// Mean Q of a_rl below that of a_rb.
+    MeanQ,
+    /// P_o <= p_thres.
+    Vote,
+    /// N_t(s, a_rl) < n_thres.
+    CountRl,
+    /// N_t(s, a_rb) < n_thres.
+    CountRb,
+}
+
+/// Which branch acted, and every number that decided it.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Decision {
+    pub action: usize,
+    pub a_rl: usize,
+    pub a_rb: usize,
+    /// `None` when the RL action was used.
+    pub fallback: Option<Fallback>,
+    pub p_o: f32,
+    pub mean_q_rl: f32,
+    pub mean_q_rb: f32,
+    /// Variance across heads of Q(s, a_rl) and Q(s, a_rb).
+    pub var_q_rl: f32,
+    pub var_q_rb: f32,
+    pub n_rl: u32,
+    pub n_rb: u32,
+}
+
+impl Decision {
+    pub fn used_rl(&self) -> bool {
+        self.fallback.is_none()
+    }
+}
+
+pub fn mean_var(q: QTable, a: usize) -> (f32, f32) {
+    let n = q.len() as f32;
+    let mean = q.iter().map(|h| h[a]).sum::<f32>() / n;
+    let var = q.iter().map(|h| (h[a] - mean).powi(2)).sum::<f32>() / n;
+    (mean, var)
+}
+
+/// a_rl by vote: the action the most heads rate strictly above a_rb. Ties go to the higher mean Q,
+/// then to the lower index; a_rb itself gets no votes, so with no vote at all a_rl = a_rb.
+pub fn vote(q: QTable, a_rb: usize) -> (usize, u32) {
+    let n_actions = q[0].len();
+    let mut best = (a_rb, 0u32, f32::NEG_INFINITY);
+    for a in 0..n_actions {
+        if a == a_rb {
+            continue;
+        }
+        let votes = q.iter().filter(|h| h[a] > h[a_rb]).count() as u32;
+        if votes == 0 {
+            continue;
+        }
+        let mean = mean_var(q, a).0;
+        if votes > best.1 || (votes == best.1 && mean > best.2) {
+            best = (a, votes, mean);
+        }
+    }
+    (best.0, best.1)
+}
+
+/// The UBRL action at one state. `count(a)` is N_t(s, a).
+pub fn decide(q: QTable, a_rb: usize, count: impl Fn(usize) -> u32, p: &UbrlParams) -> Decision {
+    let (a_rl, votes) = vote(q, a_rb);
+    let (mean_q_rl, var_q_rl) = mean_var(q, a_rl);
+    let (mean_q_rb, var_q_rb) = mean_var(q, a_rb);
+    let p_o = votes as f32 / q.len() as f32;
+    let (n_rl, n_rb) = (count(a_rl), count(a_rb));
+    let fallback = if a_rl == a_rb {
+        Some(Fallback::NoBetterAction)
+    } else if mean_q_rl < mean_q_rb {
+        Some(Fallback::MeanQ)
+    } else if p_o <= p.p_thres {
+        Some(Fallback::Vote)
+    } else if n_rl < p.n_thres {
+        Some(Fallback::CountRl)
+    } else if n_rb < p.n_thres {
+        Some(Fallback::CountRb)
+    } else {
+        None
+    };
+    Decision {
+        action: if fallback.is_none() { a_rl } else { a_rb },
+        a_rl,
+        a_rb,
+        fallback,
+        p_o,
+        mean_q_rl,
+        mean_q_rb,
+        var_q_rl,
+        var_q_rb,
+        n_rl,
+        n_rb,
+    }
+}
+
+/// The paper's DRL comparison policy: argmax of the heads' mean Q (ties to the lower index).
+pub fn drl_action(q: QTable) -> usize {
+    let n_actions = q[0].len();
+    (0..n_actions)
+        .map(|a| (a, mean_var(q, a).0))
+        .fold((0, f32::NEG_INFINITY), |b, (a, m)| if m > b.1 { (a, m) } else { b })
+        .0
+}
+
+/// Exploration settings (paper Alg. 1 and Table I).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExploreParams {
+    /// Variance threshold on Q(s, a_rb) across heads (the authors threshold the variance: 0.05).
+    pub sigma_thres: f32,
+    /// N_t(s, a_rb) must exceed this (the authors used 30 while training).
+    pub n_thres: u32,
+    /// ε-greedy schedule: ε = max(eps_end, eps_start · (1 − frames / eps_frames)).
+    pub eps_start: f32,
+    pub eps_end: f32,
+    pub eps_frames: u64,
+}
+
+impl Default for ExploreParams {
+    fn default() -> Self {
+        ExploreParams {
+            sigma_thres: 0.05,
+            n_thres: 30,
+            eps_start: 0.2,
+            eps_end: 0.01,
+            eps_frames: 300_000,
+        }
+    }
+}
+
+impl ExploreParams {
+    pub fn epsilon(&self, frames: u64) -> f32 {
+        (self.eps_start * (1.0 - frames as f32 / self.eps_frames.max(1) as f32)).max(self.eps_end)
+    }
+}
+
+/// What the exploring actor did.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ExploreBranch {
+    /// The gate was closed: the baseline action.
+    Baseline,
+    /// Head k's greedy action.
+    Greedy,
+    /// A uniformly random action.
+    Random,
+}
+
+/// Lattice-guarded exploration: the baseline action until the ensemble agrees on Q(s, a_rb)
+/// (variance below `sigma_thres`) and the pair has been trained more than `n_thres` times; then
+/// ε-greedy on the episode's head `k`.
+pub fn explore(
+    q: QTable,
+    k: usize,
+    a_rb: usize,
+    n_rb: u32,
+    frames: u64,
+    p: &ExploreParams,
+    rng: &mut impl Rng,
+) -> (usize, ExploreBranch) {
+    let (_, var) = mean_var(q, a_rb);
+    if !(var < p.sigma_thres && n_rb > p.n_thres) {
+        return (a_rb, ExploreBranch::Baseline);
+    }
+    if rng.gen::<f32>() < p.epsilon(frames) {
+        return (rng.gen_range(0..q[0].len()), ExploreBranch::Random);
+    }
+    let head = &q[k];
+    let a = (0..head.len()).fold(0, |b, a| if head[a] > head[b] { a } else { b });
+    (a, ExploreBranch::Greedy)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    fn table(rows: &[&[f32]]) -> Vec<Vec<f32>> {
+        rows.iter().map(|r| r.to_vec()).collect()
+    }
+
+    /// 10 heads, 4 actions; every head rates action 2 best and a_rb = 0 worst.
+    fn unanimous() -> Vec<Vec<f32>> {
+        (0..10).map(|h| vec![0.1, 0.3, 0.9 + h as f32 * 0.001, 0.2]).collect()
+    }
+
+    #[test]
+    fn p_thres_one_is_always_the_baseline() {
+        let q = unanimous();
+        let d = decide(
+            &q,
+            0,
+            |_| 1000,
+            &UbrlParams {
+                p_thres: 1.0,
+                n_thres: 0,
+            },
+        );
+        assert_eq!(d.action, 0);
+        assert_eq!(d.fallback, Some(Fallback::Vote));
+        assert_eq!(d.p_o, 1.0);
+    }
+
+    #[test]
+    fn counts_below_n_thres_give_the_baseline() {
+        let q = unanimous();
+        let d = decide(
+            &q,
+            0,
+            |a| if a == 2 { 5 } else { 1000 },
+            &UbrlParams {
+                p_thres: 0.5,
+                n_thres: 40,
+            },
+        );
+        assert_eq!((d.action, d.fallback), (0, Some(Fallback::CountRl)));
+        let d = decide(
+            &q,
+            0,
+            |a| if a == 0 { 39 } else { 1000 },
+            &UbrlParams {
+                p_thres: 0.5,
+                n_thres: 40,
+            },
+        );
+        assert_eq!((d.action, d.fallback), (0, Some(Fallback::CountRb)));
+    }
+
+    #[test]
+    fn unanimous_well_counted_better_action_is_taken() {
+        let q = unanimous();
+        let d = decide(&q, 0, |_| 40, &UbrlParams::default());
+        assert_eq!(d.action, 2);
+        assert!(d.used_rl());
+        assert_eq!(d.a_rl, 2);
+        assert!(d.mean_q_rl > d.mean_q_rb);
+    }
+
+    #[test]
+    fn mean_q_and_vote_conditions() {
+        // 6 of 10 heads slightly prefer action 1, 4 heads strongly prefer a_rb: the vote says 1 but
+        // the mean says a_rb.
+        let mut q = vec![vec![0.5f32, 0.51]; 6];
+        q.extend(vec![vec![0.9f32, 0.1]; 4]);
+        let d = decide(
+            &q,
+            0,
+            |_| 100,
+            &UbrlParams {
+                p_thres: 0.5,
+                n_thres: 0,
+            },
+        );
+        assert_eq!((d.a_rl, d.action, d.fallback), (1, 0, Some(Fallback::MeanQ)));
+        // 5 of 10 heads: P_o = 0.5 is not > 0.5.
+        let mut q = vec![vec![0.5f32, 0.9]; 5];
+        q.extend(vec![vec![0.5f32, 0.4]; 5]);
+        let d = decide(&q, 0, |_| 100, &UbrlParams::default());
+        assert_eq!(d.fallback, Some(Fallback::Vote));
+        // Nobody prefers anything to a_rb.
+        let q = table(&[&[0.9, 0.1], &[0.9, 0.1]]);
+        assert_eq!(
+            decide(&q, 0, |_| 100, &UbrlParams::default()).fallback,
+            Some(Fallback::NoBetterAction)
+        );
+    }
+
+    #[test]
+    fn ties_go_to_higher_mean_then_lower_index() {
+        // Actions 1 and 2 both beat a_rb in every head; 2 has the higher mean.
+        let q = vec![vec![0.0f32, 0.5, 0.6]; 10];
+        assert_eq!(vote(&q, 0), (2, 10));
+        // Equal means: the lower index.
+        let q = vec![vec![0.0f32, 0.5, 0.5]; 10];
+        assert_eq!(vote(&q, 0), (1, 10));
+        // Ties in Q against a_rb are not votes (strictly better only).
+        let q = vec![vec![0.5f32, 0.5]; 10];
+        assert_eq!(vote(&q, 0), (0, 0));
+    }
+
+    #[test]
+    fn exploration_gate() {
+        let p = ExploreParams::default();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        // Heads disagree about a_rb: baseline.
+        let q: Vec<Vec<f32>> = (0..10).map(|h| vec![h as f32 / 10.0, 1.0]).collect();
+        assert_eq!(explore(&q, 3, 0, 1000, 0, &p, &mut rng).1, ExploreBranch::Baseline);
+        // They agree but the pair is rarely trained: baseline.
+        let q = vec![vec![0.5f32, 0.9]; 10];
+        assert_eq!(explore(&q, 3, 0, 30, 0, &p, &mut rng).1, ExploreBranch::Baseline);
+        // Open gate: mostly head k's greedy action, sometimes random (eps 0.2 at frame 0).
+        let picks: Vec<_> = (0..1000).map(|_| explore(&q, 3, 0, 31, 0, &p, &mut rng)).collect();
+        let random = picks.iter().filter(|p| p.1 == ExploreBranch::Random).count();
+        assert!((150..250).contains(&random), "{random}");
+        assert!(picks.iter().filter(|p| p.1 == ExploreBranch::Greedy).all(|p| p.0 == 1));
+        assert!((p.epsilon(300_000) - 0.01).abs() < 1e-6);
+    }
+
+    #[test]
+    fn drl_is_argmax_of_mean() {
+        let q = table(&[&[0.1, 0.9, 0.5], &[0.3, 0.2, 0.6]]);
+        assert_eq!(drl_action(&q), 1);
+    }
+}
