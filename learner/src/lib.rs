@@ -4,4 +4,5 @@
 //! **Invariant**: `counts` and `ubrl` are pure (no IO, no clocks).
 
 pub mod counts;
+pub mod net;
 pub mod ubrl;

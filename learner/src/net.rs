@@ -1,0 +1,692 @@
+//! The ten-head ensemble Q-network (paper section III.C / IV.B.5): forward and backward passes written
+//! out over `matrixmultiply` GEMMs (strided, so every transpose is free), heads in parallel, and an
+//! Adam optimizer whose moments we own (so they go into checkpoints). candle-core carries the
+//! checkpoints: one safetensors file whose tensors are named by path, `online.fc{l}.weight`
+//! `[E, in, out]` / `online.fc{l}.bias` `[E, out]` (and `target.…`, `adam_m.…`, `adam_v.…`), so the
+//! file reads as the network it is and loads anywhere. (candle's own batched matmul and autograd
+//! measured 27 updates/s here against this module's figure in the README.)
+//!
+//! Initialisation (uniform, so untrained heads disagree): hidden layers U(±sqrt(6/in)) (He-uniform
+//! for ReLU) with biases U(±1/sqrt(in)); the output layer U(±1/sqrt(H)) with biases U(0, 1). The
+//! measured variance across heads of an untrained ensemble's Q-values is far above σ_thres = 0.05
+//! (`untrained_heads_disagree` checks > 0.1).
+
+use candle_core::{DType, Device, Tensor};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::HashMap;
+
+#[derive(Debug, thiserror::Error)]
+pub enum NetError {
+    #[error("tensor error: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("invalid network config: {0}")]
+    Config(String),
+    #[error("checkpoint {path}: {reason}")]
+    Checkpoint { path: String, reason: String },
+}
+
+/// Shape of the ensemble and of its training.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NetConfig {
+    pub heads: usize,
+    pub hidden: usize,
+    pub obs_dim: usize,
+    pub n_actions: usize,
+}
+
+/// How the TD target picks the next action.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TargetMode {
+    /// r + γ·Q'(s', π_rb(s')): the paper's Methods equation, with the stored next baseline action.
+    Baseline,
+    /// Double DQN: r + γ·Q'(s', argmax_a Q(s', a)), per head (the authors' code, the paper's case study).
+    Double,
+}
+
+/// Optimizer and TD settings (paper Table I; Adam ε and clipping from the authors' code).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub lr: f64,
+    pub gamma: f32,
+    pub adam_beta1: f64,
+    pub adam_beta2: f64,
+    pub adam_eps: f64,
+    /// Global gradient-norm clip.
+    pub grad_clip: f64,
+    /// Copy online → target every this many updates.
+    pub target_every: u64,
+    pub target_mode: TargetMode,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            lr: 5e-4,
+            gamma: 0.995,
+            adam_beta1: 0.9,
+            adam_beta2: 0.999,
+            adam_eps: 1e-4,
+            grad_clip: 10.0,
+            target_every: 50,
+            target_mode: TargetMode::Double,
+        }
+    }
+}
+
+pub const LAYERS: usize = 4;
+
+/// One head: weights `w[l]` row-major `[in, out]`, biases `b[l]` `[out]`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HeadParams {
+    pub w: Vec<Vec<f32>>,
+    pub b: Vec<Vec<f32>>,
+}
+
+impl HeadParams {
+    fn zeros(dims: &[(usize, usize); LAYERS]) -> HeadParams {
+        HeadParams {
+            w: dims.iter().map(|&(i, o)| vec![0.0; i * o]).collect(),
+            b: dims.iter().map(|&(_, o)| vec![0.0; o]).collect(),
+        }
+    }
+}
+
+fn dims(cfg: &NetConfig) -> [(usize, usize); LAYERS] {
+    let h = cfg.hidden;
+    [(cfg.obs_dim, h), (h, h), (h, h), (h, cfg.n_actions)]
+}
+
+/// `c[m×n] = a[m×k]·b[k×n] (+ c if accumulate)`, with explicit strides so transposes cost nothing.
+#[allow(clippy::too_many_arguments)]
+fn gemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    rsa: usize,
+    csa: usize,
+    b: &[f32],
+    rsb: usize,
+    csb: usize,
+    c: &mut [f32],
+) {
+    debug_assert!(c.len() >= m * n);
+    // SAFETY: the slices cover every element the strides address (checked by the callers' shapes),
+    // and `c` does not alias `a` or `b`.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            rsa as isize,
+            csa as isize,
+            b.as_ptr(),
+            rsb as isize,
+            csb as isize,
+            0.0,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        )
+    }
+}
+
+/// Forward pass of one head on `n` rows of `x`; `acts[l]` receives layer l's input (for backward),
+/// the returned buffer holds the `[n, A]` Q-values.
+fn head_forward(
+    p: &HeadParams,
+    d: &[(usize, usize); LAYERS],
+    x: &[f32],
+    n: usize,
+    acts: &mut [Vec<f32>; LAYERS],
+) -> Vec<f32> {
+    acts[0].clear();
+    acts[0].extend_from_slice(&x[..n * d[0].0]);
+    let mut out = Vec::new();
+    for l in 0..LAYERS {
+        let (i, o) = d[l];
+        let mut z = vec![0f32; n * o];
+        if n == 1 {
+            // Matrix-vector: a row-major axpy per input keeps the inner loop contiguous and
+            // vectorised; GEMM's packing would cost more than the product itself.
+            for (xi, wrow) in acts[l].iter().zip(p.w[l].chunks_exact(o)) {
+                if *xi == 0.0 {
+                    // About half the hidden units are off after ReLU: their rows contribute nothing.
+                    continue;
+                }
+                for (zv, wv) in z.iter_mut().zip(wrow) {
+                    *zv += xi * wv;
+                }
+            }
+        } else {
+            gemm(n, i, o, &acts[l], i, 1, &p.w[l], o, 1, &mut z);
+        }
+        let bias = &p.b[l];
+        for row in z.chunks_exact_mut(o) {
+            for (v, b) in row.iter_mut().zip(bias) {
+                *v += b;
+                if l + 1 < LAYERS && *v < 0.0 {
+                    *v = 0.0;
+                }
+            }
+        }
+        if l + 1 < LAYERS {
+            acts[l + 1] = z;
+        } else {
+            out = z;
+        }
+    }
+    out
+}
+
+/// Gradients of one head given dL/dQ `g: [n, A]` and the stored layer inputs.
+fn head_backward(
+    p: &HeadParams,
+    d: &[(usize, usize); LAYERS],
+    acts: &[Vec<f32>; LAYERS],
+    mut g: Vec<f32>,
+    n: usize,
+    grads: &mut HeadParams,
+) {
+    for l in (0..LAYERS).rev() {
+        let (i, o) = d[l];
+        // dW = acts[l]^T · g  ([i, n] · [n, o]); acts[l] is [n, i] row-major, read transposed.
+        gemm(i, n, o, &acts[l], 1, i, &g, o, 1, &mut grads.w[l]);
+        let gb = &mut grads.b[l];
+        gb.iter_mut().for_each(|v| *v = 0.0);
+        for row in g.chunks_exact(o) {
+            for (acc, v) in gb.iter_mut().zip(row) {
+                *acc += v;
+            }
+        }
+        if l > 0 {
+            // dX = g · W^T ([n, o] · [o, i]); W is [i, o] row-major, read transposed. Then ReLU mask.
+            let mut gx = vec![0f32; n * i];
+            gemm(n, o, i, &g, o, 1, &p.w[l], 1, o, &mut gx);
+            for (v, a) in gx.iter_mut().zip(&acts[l]) {
+                if *a <= 0.0 {
+                    *v = 0.0;
+                }
+            }
+            g = gx;
+        }
+    }
+}
+
+/// Everything one head owns: online and target weights, Adam moments, scratch.
+#[derive(Clone, Debug)]
+struct Head {
+    online: HeadParams,
+    target: HeadParams,
+    m: HeadParams,
+    v: HeadParams,
+    grads: HeadParams,
+    acts: [Vec<f32>; LAYERS],
+}
+
+/// One batch for a training step, column by column (row-major states).
+#[derive(Clone, Debug, Default)]
+pub struct TrainBatch {
+    pub states: Vec<f32>,
+    pub next_states: Vec<f32>,
+    pub actions: Vec<u8>,
+    pub rewards: Vec<f32>,
+    pub dones: Vec<bool>,
+    pub next_baseline_actions: Vec<u8>,
+    /// Bootstrap masks, bit e = head e learns from this transition.
+    pub masks: Vec<u16>,
+    /// Importance-sampling weights.
+    pub weights: Vec<f32>,
+}
+
+impl TrainBatch {
+    pub fn len(&self) -> usize {
+        self.actions.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+}
+
+/// What one update reports.
+#[derive(Clone, Debug, Default)]
+pub struct StepReport {
+    pub loss: f32,
+    /// New priorities: |mean over the masked heads of the TD error| + 1e-6 per transition.
+    pub priorities: Vec<f32>,
+    pub grad_norm: f32,
+}
+
+/// The ensemble with its target networks and optimizer state. Heads are independent through the
+/// forward, backward and Adam passes, so a step runs them in parallel (rayon), each head's weights
+/// (about 0.5 MB at H = 256) staying in its core's cache; only the gradient-norm clip is global.
+pub struct Ensemble {
+    pub cfg: NetConfig,
+    pub train: TrainConfig,
+    heads: Vec<Head>,
+    pub updates: u64,
+}
+
+fn huber_grad(td: f32) -> f32 {
+    td.clamp(-1.0, 1.0)
+}
+
+fn huber(td: f32) -> f32 {
+    let a = td.abs();
+    if a <= 1.0 {
+        0.5 * td * td
+    } else {
+        a - 0.5
+    }
+}
+
+fn argmax(v: &[f32]) -> usize {
+    (0..v.len()).fold(0, |b, a| if v[a] > v[b] { a } else { b })
+}
+
+impl Ensemble {
+    pub fn new(cfg: NetConfig, train: TrainConfig, seed: u64) -> Result<Ensemble, NetError> {
+        if cfg.heads == 0 || cfg.heads > 16 || cfg.hidden == 0 || cfg.obs_dim == 0 || cfg.n_actions < 2 {
+            return Err(NetError::Config(format!(
+                "{cfg:?}: need 1..=16 heads, a hidden width, inputs and >= 2 actions"
+            )));
+        }
+        let d = dims(&cfg);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let heads = (0..cfg.heads)
+            .map(|_| {
+                let mut p = HeadParams::zeros(&d);
+                for (l, &(i, _)) in d.iter().enumerate() {
+                    let last = l == LAYERS - 1;
+                    let wl = if last {
+                        1.0 / (i as f32).sqrt()
+                    } else {
+                        (6.0 / i as f32).sqrt()
+                    };
+                    p.w[l].iter_mut().for_each(|v| *v = rng.gen_range(-wl..wl));
+                    let bl = 1.0 / (i as f32).sqrt();
+                    p.b[l].iter_mut().for_each(|v| {
+                        *v = if last {
+                            rng.gen_range(0.0..1.0)
+                        } else {
+                            rng.gen_range(-bl..bl)
+                        }
+                    });
+                }
+                Head {
+                    target: p.clone(),
+                    m: HeadParams::zeros(&d),
+                    v: HeadParams::zeros(&d),
+                    grads: HeadParams::zeros(&d),
+                    acts: Default::default(),
+                    online: p,
+                }
+            })
+            .collect();
+        Ok(Ensemble {
+            cfg,
+            train,
+            heads,
+            updates: 0,
+        })
+    }
+
+    /// Q-values of every head for a batch of observations (row-major `[n, obs_dim]`): `[E][n][A]`.
+    pub fn q_batch(&self, obs: &[f32]) -> Result<Vec<Vec<Vec<f32>>>, NetError> {
+        let n = obs.len() / self.cfg.obs_dim;
+        let d = dims(&self.cfg);
+        Ok(self
+            .heads
+            .iter()
+            .map(|h| {
+                let mut acts: [Vec<f32>; LAYERS] = Default::default();
+                let q = head_forward(&h.online, &d, obs, n, &mut acts);
+                q.chunks_exact(self.cfg.n_actions).map(|r| r.to_vec()).collect()
+            })
+            .collect())
+    }
+
+    /// Q-values of every head at one observation: `q[head][action]`.
+    pub fn q(&self, obs: &[f32]) -> Result<Vec<Vec<f32>>, NetError> {
+        Ok(self
+            .q_batch(&obs[..self.cfg.obs_dim])?
+            .into_iter()
+            .map(|mut h| h.remove(0))
+            .collect())
+    }
+
+    /// One TD update on `batch`; returns the loss, new priorities and the pre-clip gradient norm.
+    pub fn step(&mut self, batch: &TrainBatch) -> Result<StepReport, NetError> {
+        use rayon::prelude::*;
+        let (a_n, bsz) = (self.cfg.n_actions, batch.len());
+        let d = dims(&self.cfg);
+        let msum: f32 = batch.masks.iter().map(|m| m.count_ones() as f32).sum::<f32>().max(1.0);
+        let (gamma, mode) = (self.train.gamma, self.train.target_mode);
+        // Phase 1 (parallel over heads): forward, TD errors, backward.
+        let per_head: Vec<(Vec<f32>, f32, f64)> = self
+            .heads
+            .par_iter_mut()
+            .enumerate()
+            .map(|(e, h)| {
+                let q = head_forward(&h.online, &d, &batch.states, bsz, &mut h.acts);
+                let mut scratch: [Vec<f32>; LAYERS] = Default::default();
+                let qt = head_forward(&h.target, &d, &batch.next_states, bsz, &mut scratch);
+                let qo = match mode {
+                    TargetMode::Double => Some(head_forward(&h.online, &d, &batch.next_states, bsz, &mut scratch)),
+                    TargetMode::Baseline => None,
+                };
+                let mut g = vec![0f32; bsz * a_n];
+                let mut tds = Vec::with_capacity(bsz);
+                let mut loss = 0f32;
+                for i in 0..bsz {
+                    let a_next = match &qo {
+                        Some(qo) => argmax(&qo[i * a_n..(i + 1) * a_n]),
+                        None => batch.next_baseline_actions[i] as usize,
+                    };
+                    let not_done = if batch.dones[i] { 0.0 } else { 1.0 };
+                    let y = batch.rewards[i] + gamma * not_done * qt[i * a_n + a_next];
+                    let a = batch.actions[i] as usize;
+                    let td = q[i * a_n + a] - y;
+                    tds.push(td);
+                    if batch.masks[i] >> e & 1 == 1 {
+                        let w = batch.weights[i];
+                        loss += w * huber(td) / msum;
+                        g[i * a_n + a] = w * huber_grad(td) / msum;
+                    }
+                }
+                let acts = std::mem::take(&mut h.acts);
+                head_backward(&h.online, &d, &acts, g, bsz, &mut h.grads);
+                h.acts = acts;
+                let sq: f64 = h
+                    .grads
+                    .w
+                    .iter()
+                    .chain(&h.grads.b)
+                    .flatten()
+                    .map(|&v| (v as f64) * (v as f64))
+                    .sum();
+                (tds, loss, sq)
+            })
+            .collect();
+        let norm = per_head.iter().map(|p| p.2).sum::<f64>().sqrt();
+        let scale = if norm > self.train.grad_clip {
+            (self.train.grad_clip / norm) as f32
+        } else {
+            1.0
+        };
+        // Phase 2 (parallel over heads): Adam.
+        let t = (self.updates + 1) as i32;
+        let tc = self.train;
+        let lr_t = (tc.lr * (1.0 - tc.adam_beta2.powi(t)).sqrt() / (1.0 - tc.adam_beta1.powi(t))) as f32;
+        let (b1, b2, eps) = (tc.adam_beta1 as f32, tc.adam_beta2 as f32, tc.adam_eps as f32);
+        self.heads.par_iter_mut().for_each(|h| {
+            let Head {
+                online, m, v, grads, ..
+            } = h;
+            for (((p, m), v), g) in online
+                .w
+                .iter_mut()
+                .chain(online.b.iter_mut())
+                .zip(m.w.iter_mut().chain(m.b.iter_mut()))
+                .zip(v.w.iter_mut().chain(v.b.iter_mut()))
+                .zip(grads.w.iter().chain(grads.b.iter()))
+            {
+                for (((p, m), v), g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+                    let g = g * scale;
+                    *m = b1 * *m + (1.0 - b1) * g;
+                    *v = b2 * *v + (1.0 - b2) * g * g;
+                    *p -= lr_t * *m / (v.sqrt() + eps);
+                }
+            }
+        });
+        self.updates += 1;
+        if self.updates % self.train.target_every == 0 {
+            for h in &mut self.heads {
+                h.target = h.online.clone();
+            }
+        }
+        let loss = per_head.iter().map(|p| p.1).sum();
+        let priorities = (0..bsz)
+            .map(|i| {
+                let (mut s, mut k, mut all) = (0f32, 0f32, 0f32);
+                for (e, p) in per_head.iter().enumerate() {
+                    all += p.0[i];
+                    if batch.masks[i] >> e & 1 == 1 {
+                        s += p.0[i];
+                        k += 1.0;
+                    }
+                }
+                let mean = if k > 0.0 { s / k } else { all / per_head.len() as f32 };
+                mean.abs() + 1e-6
+            })
+            .collect();
+        Ok(StepReport {
+            loss,
+            priorities,
+            grad_norm: norm as f32,
+        })
+    }
+
+    /// All tensors by checkpoint name: `{online,target,adam_m,adam_v}.fc{1..4}.{weight,bias}`, weights
+    /// `[E, in, out]`, biases `[E, out]`.
+    pub fn tensors(&self) -> Result<HashMap<String, Tensor>, NetError> {
+        let d = dims(&self.cfg);
+        let e = self.cfg.heads;
+        let mut map = HashMap::new();
+        let parts: [(&str, fn(&Head) -> &HeadParams); 4] = [
+            ("online", |h| &h.online),
+            ("target", |h| &h.target),
+            ("adam_m", |h| &h.m),
+            ("adam_v", |h| &h.v),
+        ];
+        for (prefix, get) in parts {
+            for (l, &(i, o)) in d.iter().enumerate() {
+                let w: Vec<f32> = self.heads.iter().flat_map(|h| get(h).w[l].iter().copied()).collect();
+                let b: Vec<f32> = self.heads.iter().flat_map(|h| get(h).b[l].iter().copied()).collect();
+                map.insert(
+                    format!("{prefix}.fc{}.weight", l + 1),
+                    Tensor::from_vec(w, (e, i, o), &Device::Cpu)?,
+                );
+                map.insert(
+                    format!("{prefix}.fc{}.bias", l + 1),
+                    Tensor::from_vec(b, (e, o), &Device::Cpu)?,
+                );
+            }
+        }
+        Ok(map)
+    }
+
+    /// Write weights, target and optimizer moments as one safetensors file (atomically).
+    pub fn save(&self, path: &std::path::Path) -> Result<(), NetError> {
+        let tmp = path.with_extension("safetensors.tmp");
+        candle_core::safetensors::save(&self.tensors()?, &tmp)?;
+        std::fs::rename(&tmp, path).map_err(|e| NetError::Checkpoint {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+        Ok(())
+    }
+
+    /// Load a file written by [`save`](Self::save); every tensor's presence, dtype and shape is checked
+    /// against `cfg` before anything is built.
+    pub fn load(
+        cfg: NetConfig,
+        train: TrainConfig,
+        updates: u64,
+        path: &std::path::Path,
+    ) -> Result<Ensemble, NetError> {
+        let p = path.display().to_string();
+        let bad = |reason: String| NetError::Checkpoint {
+            path: p.clone(),
+            reason,
+        };
+        let bytes = std::fs::read(path).map_err(|e| bad(e.to_string()))?;
+        let map = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+            .map_err(|e| bad(format!("not a readable safetensors file ({e})")))?;
+        let d = dims(&cfg);
+        let e = cfg.heads;
+        let mut net = Ensemble::new(cfg, train, 0)?;
+        net.updates = updates;
+        for (prefix, which) in [("online", 0), ("target", 1), ("adam_m", 2), ("adam_v", 3)] {
+            for (l, &(i, o)) in d.iter().enumerate() {
+                for (kind, shape) in [("weight", vec![e, i, o]), ("bias", vec![e, o])] {
+                    let name = format!("{prefix}.fc{}.{kind}", l + 1);
+                    let t = map.get(&name).ok_or_else(|| bad(format!("missing tensor {name}")))?;
+                    if t.dims() != shape.as_slice() || t.dtype() != DType::F32 {
+                        return Err(bad(format!(
+                            "tensor {name} has shape {:?} ({:?}), expected {shape:?} (f32)",
+                            t.dims(),
+                            t.dtype()
+                        )));
+                    }
+                    let flat = t.flatten_all()?.to_vec1::<f32>()?;
+                    let per = flat.len() / e;
+                    for (h, chunk) in net.heads.iter_mut().zip(flat.chunks_exact(per)) {
+                        let hp = match which {
+                            0 => &mut h.online,
+                            1 => &mut h.target,
+                            2 => &mut h.m,
+                            _ => &mut h.v,
+                        };
+                        let dst = if kind == "weight" { &mut hp.w[l] } else { &mut hp.b[l] };
+                        dst.copy_from_slice(chunk);
+                    }
+                }
+            }
+        }
+        Ok(net)
+    }
+
+    /// Gradient of the last step (tests).
+    #[cfg(test)]
+    fn grad_w(&self, l: usize, e: usize) -> &[f32] {
+        &self.heads[e].grads.w[l]
+    }
+
+    #[cfg(test)]
+    fn set_w(&mut self, l: usize, e: usize, k: usize, v: f32) {
+        self.heads[e].online.w[l][k] = v;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg() -> NetConfig {
+        NetConfig {
+            heads: 10,
+            hidden: 64,
+            obs_dim: 16,
+            n_actions: 8,
+        }
+    }
+
+    fn batch(n: usize, seed: u64) -> TrainBatch {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        TrainBatch {
+            states: (0..n * 16).map(|_| rng.gen()).collect(),
+            next_states: (0..n * 16).map(|_| rng.gen()).collect(),
+            actions: (0..n).map(|_| rng.gen_range(0..8)).collect(),
+            rewards: (0..n).map(|_| rng.gen_range(0..2) as f32).collect(),
+            dones: (0..n).map(|_| rng.gen_bool(0.3)).collect(),
+            next_baseline_actions: (0..n).map(|_| rng.gen_range(0..8)).collect(),
+            masks: (0..n).map(|_| rng.gen::<u16>() & 0x3ff).collect(),
+            weights: (0..n).map(|_| rng.gen_range(0.2..1.0)).collect(),
+        }
+    }
+
+    #[test]
+    fn untrained_heads_disagree() {
+        let net = Ensemble::new(NetConfig { hidden: 256, ..cfg() }, TrainConfig::default(), 1).unwrap();
+        let b = batch(200, 2);
+        let q = net.q_batch(&b.states).unwrap();
+        let mut var_sum = 0.0;
+        for i in 0..200 {
+            for a in 0..8 {
+                let vals: Vec<f32> = (0..10).map(|e| q[e][i][a]).collect();
+                let m = vals.iter().sum::<f32>() / 10.0;
+                var_sum += vals.iter().map(|v| (v - m).powi(2)).sum::<f32>() / 10.0;
+            }
+        }
+        let mean_var = var_sum / (200.0 * 8.0);
+        assert!(mean_var > 0.1, "mean variance across heads {mean_var}");
+    }
+
+    /// The hand-written backward pass against central finite differences of the loss.
+    #[test]
+    fn gradients_match_finite_differences() {
+        let c = NetConfig {
+            heads: 3,
+            hidden: 8,
+            obs_dim: 16,
+            n_actions: 8,
+        };
+        let train = TrainConfig {
+            lr: 0.0,
+            target_mode: TargetMode::Baseline,
+            grad_clip: 1e9,
+            ..Default::default()
+        };
+        let b = batch(5, 3);
+        let base = Ensemble::new(c, train, 4).unwrap();
+        let loss_with = |l: usize, e: usize, k: usize, delta: f32| -> f64 {
+            let mut n = Ensemble::new(c, train, 4).unwrap();
+            let w0 = base.heads[e].online.w[l][k];
+            n.set_w(l, e, k, w0 + delta);
+            n.step(&b).unwrap().loss as f64
+        };
+        let mut n = Ensemble::new(c, train, 4).unwrap();
+        n.step(&b).unwrap();
+        for (l, e, k) in [(0usize, 0usize, 5usize), (1, 1, 17), (2, 2, 40), (3, 1, 9)] {
+            let analytic = n.grad_w(l, e)[k] as f64;
+            let h = 1e-2f32;
+            let numeric = (loss_with(l, e, k, h) - loss_with(l, e, k, -h)) / (2.0 * h as f64);
+            assert!(
+                (numeric - analytic).abs() < 1e-4 + 0.02 * analytic.abs(),
+                "layer {l} head {e} weight {k}: numeric {numeric} analytic {analytic}"
+            );
+        }
+    }
+
+    #[test]
+    fn learns_a_fixed_target_and_checkpoints_round_trip() {
+        // Terminal transitions with reward 1 for action 2 and 0 otherwise: Q(s, a) -> r.
+        let mut net = Ensemble::new(cfg(), TrainConfig::default(), 5).unwrap();
+        let mut b = batch(64, 6);
+        for i in 0..64 {
+            b.dones[i] = true;
+            b.rewards[i] = (b.actions[i] == 2) as u8 as f32;
+            b.masks[i] = 0x3ff;
+            b.weights[i] = 1.0;
+        }
+        let first = net.step(&b).unwrap().loss;
+        let mut last = first;
+        for _ in 0..300 {
+            last = net.step(&b).unwrap().loss;
+        }
+        assert!(last < 0.1 * first, "loss {first} -> {last}");
+        let dir = std::env::temp_dir().join(format!("ubrl-net-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("ensemble.safetensors");
+        net.save(&p).unwrap();
+        let back = Ensemble::load(cfg(), TrainConfig::default(), net.updates, &p).unwrap();
+        assert_eq!(back.q(&b.states[..16]).unwrap(), net.q(&b.states[..16]).unwrap());
+        // Wrong shapes and truncation are refused clearly.
+        let e = Ensemble::load(NetConfig { hidden: 32, ..cfg() }, TrainConfig::default(), 0, &p)
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("has shape"), "{e}");
+        let bytes = std::fs::read(&p).unwrap();
+        std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
+        let e = Ensemble::load(cfg(), TrainConfig::default(), 0, &p).err().unwrap();
+        assert!(e.to_string().contains("not a readable safetensors"), "{e}");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}
