@@ -446,7 +446,7 @@ impl Ensemble {
             }
         });
         self.updates += 1;
-        if self.updates % self.train.target_every == 0 {
+        if self.updates.is_multiple_of(self.train.target_every) {
             for h in &mut self.heads {
                 h.target = h.online.clone();
             }
@@ -479,7 +479,8 @@ impl Ensemble {
         let d = dims(&self.cfg);
         let e = self.cfg.heads;
         let mut map = HashMap::new();
-        let parts: [(&str, fn(&Head) -> &HeadParams); 4] = [
+        type Part = fn(&Head) -> &HeadParams;
+        let parts: [(&str, Part); 4] = [
             ("online", |h| &h.online),
             ("target", |h| &h.target),
             ("adam_m", |h| &h.m),
@@ -610,7 +611,7 @@ mod tests {
         let mut var_sum = 0.0;
         for i in 0..200 {
             for a in 0..8 {
-                let vals: Vec<f32> = (0..10).map(|e| q[e][i][a]).collect();
+                let vals: Vec<f32> = q.iter().map(|head| head[i][a]).collect();
                 let m = vals.iter().sum::<f32>() / 10.0;
                 var_sum += vals.iter().map(|v| (v - m).powi(2)).sum::<f32>() / 10.0;
             }
