@@ -59,6 +59,28 @@ enum Cmd {
         #[arg(long)]
         json: PathBuf,
     },
+    /// Baseline, DRL and UBRL on the same seeds for every stage checkpoint of a run.
+    Stages {
+        /// Run folder (the one holding `stages/`).
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long, default_value_t = 1000)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// UBRL's P_o threshold.
+        #[arg(long, default_value_t = 0.5)]
+        p_thres: f32,
+        /// UBRL's training-count threshold.
+        #[arg(long, default_value_t = 40)]
+        n_thres: u32,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Also write the table as JSON here (default: <run>/stages.json).
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Single-thread baseline decisions per second, planning and physics included.
     Bench {
         #[arg(long, default_value_t = 5.0)]
@@ -143,6 +165,23 @@ fn main() -> Result<()> {
                 dump.baseline_action,
                 json.display()
             );
+        }
+        Cmd::Stages {
+            run,
+            episodes,
+            seed,
+            p_thres,
+            n_thres,
+            threads,
+            json,
+        } => {
+            let threads = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let params = learner::ubrl::UbrlParams { p_thres, n_thres };
+            let rows = eval::stages::evaluate(&run, episodes, seed, threads, params, |what| progress(episodes, what))?;
+            print!("{}", eval::stages::render(&rows));
+            let out = json.unwrap_or_else(|| run.join("stages.json"));
+            write_json(&out, &rows)?;
+            println!("wrote {}", out.display());
         }
         Cmd::Bench { seconds, json } => {
             if !(seconds.is_finite() && seconds > 0.0) {

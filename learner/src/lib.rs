@@ -5,4 +5,6 @@
 
 pub mod counts;
 pub mod net;
+pub mod policy;
+pub mod train;
 pub mod ubrl;

@@ -16,6 +16,35 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
+    /// Single-process training: simulated actors, the replay buffer and the learner in one process;
+    /// writes a stage checkpoint every `stage_every` frames under runs/<NAME>/stages/.
+    Train {
+        /// Run name (output under --runs-dir/NAME).
+        #[arg(long)]
+        run: String,
+        /// Frames to collect (overrides the run config).
+        #[arg(long)]
+        frames: Option<u64>,
+        /// Simulated actors (overrides the run config).
+        #[arg(long)]
+        actors: Option<usize>,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Stage checkpoint interval in frames (overrides the run config).
+        #[arg(long)]
+        stage_every: Option<u64>,
+        /// Updates per collected frame (overrides the run config).
+        #[arg(long)]
+        replay_ratio: Option<f64>,
+        /// Training config (TOML, fields of RunConfig).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Scenario config (TOML).
+        #[arg(long)]
+        scenario_config: Option<PathBuf>,
+        #[arg(long, default_value = "runs")]
+        runs_dir: PathBuf,
+    },
     /// Update-step throughput (E=10, 4 FC layers, H=256, B=64, Double DQN + Adam) and batch-1
     /// all-heads inference latency.
     Bench {
@@ -34,6 +63,84 @@ enum Cmd {
 
 fn main() -> Result<()> {
     match Cli::parse().cmd {
+        Cmd::Train {
+            run,
+            frames,
+            actors,
+            seed,
+            stage_every,
+            replay_ratio,
+            config,
+            scenario_config,
+            runs_dir,
+        } => {
+            let mut rc = match &config {
+                Some(p) => toml::from_str::<learner::train::RunConfig>(
+                    &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+                )
+                .with_context(|| format!("parsing {}", p.display()))?,
+                None => Default::default(),
+            };
+            if let Some(v) = frames {
+                rc.frames = v;
+            }
+            if let Some(v) = actors {
+                rc.actors = v;
+            }
+            if let Some(v) = seed {
+                rc.seed = v;
+            }
+            if let Some(v) = stage_every {
+                rc.stage_every = v;
+            }
+            if let Some(v) = replay_ratio {
+                rc.replay_ratio = v;
+            }
+            let sc = match &scenario_config {
+                Some(p) => actor::Config::load(p).with_context(|| format!("loading {}", p.display()))?,
+                None => actor::Config::default(),
+            };
+            let dir = runs_dir.join(&run);
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            let pb = indicatif::ProgressBar::new(rc.frames);
+            pb.set_style(
+                indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} frames {per_sec} eta {eta} | {msg}")
+                    .unwrap(),
+            );
+            let t0 = Instant::now();
+            let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+            let stages = learner::train::train(&sc, &rc, &dir, |p| {
+                if !tty && p.frames.is_multiple_of(10_000) {
+                    eprintln!(
+                        "frames {} updates {} episodes {} recent success {:.1}% RL acting {:.1}% ({:.0} s)",
+                        p.frames,
+                        p.updates,
+                        p.episodes,
+                        100.0 * p.recent_success,
+                        100.0 * p.rl_share,
+                        t0.elapsed().as_secs_f64()
+                    );
+                }
+                pb.set_position(p.frames);
+                pb.set_message(format!(
+                    "{} updates ({:.0}/s), {} episodes, recent success {:.1}%, RL acting {:.1}%",
+                    p.updates,
+                    p.updates as f64 / t0.elapsed().as_secs_f64(),
+                    p.episodes,
+                    100.0 * p.recent_success,
+                    100.0 * p.rl_share
+                ));
+            })?;
+            pb.finish();
+            println!(
+                "trained {} frames in {:.1} s; {} stages under {}",
+                rc.frames,
+                t0.elapsed().as_secs_f64(),
+                stages.len(),
+                dir.join("stages").display()
+            );
+            Ok(())
+        }
         Cmd::Bench {
             json,
             seconds,

@@ -1,0 +1,159 @@
+//! `eval stages`: baseline, DRL and UBRL on the same seeds at every stage checkpoint of a run.
+
+use crate::{run_parallel, Report};
+use anyhow::{bail, Context, Result};
+use indicatif::ProgressBar;
+use learner::policy::{Drl, Ubrl, UbrlStats};
+use learner::train::Stage;
+use learner::ubrl::UbrlParams;
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug, Serialize)]
+pub struct StageRow {
+    pub stage: String,
+    pub frames: u64,
+    pub updates: u64,
+    pub baseline: Report,
+    pub drl: Option<Report>,
+    pub ubrl: Option<Report>,
+    /// Share of UBRL's decisions taken by the RL branch.
+    pub ubrl_rl_share: Option<f64>,
+    /// Why this stage could not be evaluated, if it could not.
+    pub error: Option<String>,
+}
+
+/// Stage folders of a run, in order of frames.
+pub fn stage_dirs(run: &Path) -> Result<Vec<PathBuf>> {
+    let dir = run.join("stages");
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.is_dir())
+        .collect();
+    v.sort();
+    if v.is_empty() {
+        bail!("no stage checkpoints under {}", dir.display());
+    }
+    Ok(v)
+}
+
+pub fn evaluate(
+    run: &Path,
+    episodes: usize,
+    seed: u64,
+    threads: usize,
+    params: UbrlParams,
+    bar: impl Fn(&str) -> ProgressBar,
+) -> Result<Vec<StageRow>> {
+    let dirs = stage_dirs(run)?;
+    // The scenario comes from the first stage that loads; the baseline is evaluated once.
+    let mut baseline: Option<Report> = None;
+    let mut rows = Vec::new();
+    for dir in dirs {
+        let name = dir.file_name().unwrap().to_string_lossy().to_string();
+        let stage = match Stage::load(&dir) {
+            Ok(s) => s,
+            Err(e) => {
+                rows.push(StageRow {
+                    stage: name,
+                    frames: 0,
+                    updates: 0,
+                    baseline: baseline
+                        .clone()
+                        .unwrap_or_else(|| Report::new("baseline", seed, &[], 0.0)),
+                    drl: None,
+                    ubrl: None,
+                    ubrl_rl_share: None,
+                    error: Some(e),
+                });
+                continue;
+            }
+        };
+        let sc = actor::Scenario::new(stage.meta.scenario.clone());
+        let base = match &baseline {
+            Some(b) => b.clone(),
+            None => {
+                let pb = bar("baseline");
+                let t = std::time::Instant::now();
+                let r = run_parallel(&sc, seed, episodes, threads, || actor::Baseline, || pb.inc(1));
+                pb.finish_and_clear();
+                let rep = Report::new("baseline", seed, &r, t.elapsed().as_secs_f64());
+                baseline = Some(rep.clone());
+                rep
+            }
+        };
+        let pb = bar(&format!("{name} drl"));
+        let t = std::time::Instant::now();
+        let r = run_parallel(&sc, seed, episodes, threads, || Drl::new(&stage.net), || pb.inc(1));
+        pb.finish_and_clear();
+        let drl = Report::new("drl", seed, &r, t.elapsed().as_secs_f64());
+        let stats = UbrlStats::default();
+        let pb = bar(&format!("{name} ubrl"));
+        let t = std::time::Instant::now();
+        let r = run_parallel(
+            &sc,
+            seed,
+            episodes,
+            threads,
+            || {
+                let mut p = Ubrl::new(&stage.net, &stage.counts, params);
+                p.stats = Some(&stats);
+                p
+            },
+            || pb.inc(1),
+        );
+        pb.finish_and_clear();
+        let ubrl = Report::new("ubrl", seed, &r, t.elapsed().as_secs_f64());
+        rows.push(StageRow {
+            stage: name,
+            frames: stage.meta.frames,
+            updates: stage.meta.updates,
+            baseline: base,
+            drl: Some(drl),
+            ubrl: Some(ubrl),
+            ubrl_rl_share: Some(stats.rl_share()),
+            error: None,
+        });
+    }
+    Ok(rows)
+}
+
+pub fn render(rows: &[StageRow]) -> String {
+    let mut s = String::from(
+        "stage      frames   updates  baseline           drl                ubrl               ubrl RL share\n",
+    );
+    let cell = |r: &Report| {
+        format!(
+            "{:5.1}% [{:4.1},{:5.1}]",
+            100.0 * r.success.rate,
+            100.0 * r.success.lo95,
+            100.0 * r.success.hi95
+        )
+    };
+    for r in rows {
+        match (&r.drl, &r.ubrl, &r.error) {
+            (Some(d), Some(u), None) => {
+                s += &format!(
+                    "{:<9} {:>7} {:>9}  {}  {}  {}  {:5.1}%\n",
+                    r.stage,
+                    r.frames,
+                    r.updates,
+                    cell(&r.baseline),
+                    cell(d),
+                    cell(u),
+                    100.0 * r.ubrl_rl_share.unwrap_or(0.0)
+                )
+            }
+            _ => {
+                s += &format!(
+                    "{:<9} not evaluated: {}\n",
+                    r.stage,
+                    r.error.as_deref().unwrap_or("unknown")
+                )
+            }
+        }
+    }
+    s
+}

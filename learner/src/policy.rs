@@ -1,0 +1,88 @@
+//! Learned driving policies over an `actor::Episode`: the paper's DRL comparison (argmax of the mean
+//! Q) and UBRL (the vote, bounded by the baseline). Both record every decision for reports.
+
+use crate::counts::TrainCounts;
+use crate::net::Ensemble;
+use crate::ubrl::{decide, drl_action, Decision, UbrlParams};
+use actor::{Episode, Policy};
+
+/// Argmax over actions of the heads' mean Q.
+pub struct Drl<'a> {
+    pub net: &'a Ensemble,
+    obs: Vec<f32>,
+}
+
+impl<'a> Drl<'a> {
+    pub fn new(net: &'a Ensemble) -> Drl<'a> {
+        Drl { net, obs: Vec::new() }
+    }
+}
+
+impl Policy for Drl<'_> {
+    fn act(&mut self, ep: &mut Episode) -> usize {
+        ep.observation(&mut self.obs);
+        let q = self.net.q(&self.obs).expect("network shapes match the scenario");
+        drl_action(&q)
+    }
+}
+
+/// Decision counters shared by the copies of a policy running on several threads.
+#[derive(Debug, Default)]
+pub struct UbrlStats {
+    pub decisions: std::sync::atomic::AtomicU64,
+    pub rl_decisions: std::sync::atomic::AtomicU64,
+}
+
+impl UbrlStats {
+    /// Share of decisions where the RL action was used.
+    pub fn rl_share(&self) -> f64 {
+        use std::sync::atomic::Ordering::Relaxed;
+        self.rl_decisions.load(Relaxed) as f64 / self.decisions.load(Relaxed).max(1) as f64
+    }
+}
+
+/// The uncertainty-bound policy; counts how often the RL branch acted.
+pub struct Ubrl<'a> {
+    pub net: &'a Ensemble,
+    pub counts: &'a TrainCounts,
+    pub params: UbrlParams,
+    pub stats: Option<&'a UbrlStats>,
+    pub decisions: u64,
+    pub rl_decisions: u64,
+    pub last: Option<Decision>,
+    obs: Vec<f32>,
+}
+
+impl<'a> Ubrl<'a> {
+    pub fn new(net: &'a Ensemble, counts: &'a TrainCounts, params: UbrlParams) -> Ubrl<'a> {
+        Ubrl {
+            net,
+            counts,
+            params,
+            stats: None,
+            decisions: 0,
+            rl_decisions: 0,
+            last: None,
+            obs: Vec::new(),
+        }
+    }
+}
+
+impl Policy for Ubrl<'_> {
+    fn act(&mut self, ep: &mut Episode) -> usize {
+        let a_rb = ep.baseline_action();
+        ep.observation(&mut self.obs);
+        let q = self.net.q(&self.obs).expect("network shapes match the scenario");
+        let obs = &self.obs;
+        let d = decide(&q, a_rb, |a| self.counts.count(obs, a), &self.params);
+        self.decisions += 1;
+        self.rl_decisions += d.used_rl() as u64;
+        if let Some(s) = self.stats {
+            use std::sync::atomic::Ordering::Relaxed;
+            s.decisions.fetch_add(1, Relaxed);
+            s.rl_decisions.fetch_add(d.used_rl() as u64, Relaxed);
+        }
+        self.last = Some(d);
+        d.action
+    }
+}
