@@ -50,7 +50,7 @@ pub enum CountError {
 
 /// Discretisation settings.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct CountConfig {
     /// Cells per observation dimension (10 = the paper's 0.1·(max − min)).
     pub bins: u32,

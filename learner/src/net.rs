@@ -48,7 +48,7 @@ pub enum TargetMode {
 
 /// Optimizer and TD settings (paper Table I; Adam ε and clipping from the authors' code).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
     pub lr: f64,
     pub gamma: f32,

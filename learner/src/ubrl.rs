@@ -10,7 +10,7 @@ pub type QTable<'a> = &'a [Vec<f32>];
 
 /// Thresholds of the bound.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct UbrlParams {
     /// P_o must exceed this (the share of heads that prefer a_rl to a_rb). 1 ⇒ never RL.
     pub p_thres: f32,
@@ -142,7 +142,7 @@ pub fn drl_action(q: QTable) -> usize {
 
 /// Exploration settings (paper Alg. 1 and Table I).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct ExploreParams {
     /// Variance threshold on Q(s, a_rb) across heads (the authors threshold the variance: 0.05).
     pub sigma_thres: f32,
