@@ -23,31 +23,7 @@ enum Cmd {
     /// Run the service: iceoryx2 ingest + gRPC (Sample, UpdatePriorities, Stats, Push).
     Serve(ServeArgs),
     /// Synthetic actor: publish N valid transitions over iceoryx2 (tests and load generation).
-    Synth {
-        /// Actor id stamped on every transition.
-        #[arg(long)]
-        actor_id: u32,
-        /// Number of transitions to publish.
-        #[arg(long)]
-        count: u64,
-        /// Transitions per shared-memory sample.
-        #[arg(long, default_value_t = 64)]
-        batch: usize,
-        #[arg(long, default_value = replay::ingest::DEFAULT_SERVICE)]
-        ipc_service: String,
-        /// Observation length of the generated transitions.
-        #[arg(long, default_value_t = 16)]
-        obs_dim: usize,
-        /// Make every G-th transition invalid (NaN reward) to exercise validation; 0 = never.
-        #[arg(long, default_value_t = 0)]
-        garbage_every: u64,
-        /// Pause this many microseconds after each batch (0 = as fast as possible).
-        #[arg(long, default_value_t = 0)]
-        pause_us: u64,
-        /// Give up after this many seconds of the service not taking a batch.
-        #[arg(long, default_value_t = 2.0)]
-        block_timeout: f64,
-    },
+    Synth(SynthArgs),
     /// Print the service's Stats as JSON.
     Stats {
         /// gRPC address of the service.
@@ -72,6 +48,33 @@ enum Cmd {
         #[arg(long, default_value_t = 4)]
         actors: u32,
     },
+}
+
+#[derive(clap::Args)]
+struct SynthArgs {
+    /// Actor id stamped on every transition.
+    #[arg(long)]
+    actor_id: u32,
+    /// Number of transitions to publish.
+    #[arg(long)]
+    count: u64,
+    /// Transitions per shared-memory sample.
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    #[arg(long, default_value = replay::ingest::DEFAULT_SERVICE)]
+    ipc_service: String,
+    /// Observation length of the generated transitions.
+    #[arg(long, default_value_t = 16)]
+    obs_dim: usize,
+    /// Make every G-th transition invalid (NaN reward) to exercise validation; 0 = never.
+    #[arg(long, default_value_t = 0)]
+    garbage_every: u64,
+    /// Pause this many microseconds after each batch (0 = as fast as possible).
+    #[arg(long, default_value_t = 0)]
+    pause_us: u64,
+    /// Give up after this many seconds of the service not taking a batch.
+    #[arg(long, default_value_t = 2.0)]
+    block_timeout: f64,
 }
 
 #[derive(clap::Args)]
@@ -182,17 +185,17 @@ async fn serve(a: ServeArgs) -> Result<()> {
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
-fn synth(
-    actor_id: u32,
-    count: u64,
-    batch: usize,
-    ipc_service: String,
-    obs_dim: usize,
-    garbage_every: u64,
-    pause_us: u64,
-    block_timeout: f64,
-) -> Result<()> {
+fn synth(a: SynthArgs) -> Result<()> {
+    let SynthArgs {
+        actor_id,
+        count,
+        batch,
+        ipc_service,
+        obs_dim,
+        garbage_every,
+        pause_us,
+        block_timeout,
+    } = a;
     let cfg = IngestConfig {
         service: ipc_service,
         max_batch: batch,
@@ -243,25 +246,7 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Serve(a) => tokio::runtime::Runtime::new()?.block_on(serve(a)),
-        Cmd::Synth {
-            actor_id,
-            count,
-            batch,
-            ipc_service,
-            obs_dim,
-            garbage_every,
-            pause_us,
-            block_timeout,
-        } => synth(
-            actor_id,
-            count,
-            batch,
-            ipc_service,
-            obs_dim,
-            garbage_every,
-            pause_us,
-            block_timeout,
-        ),
+        Cmd::Synth(a) => synth(a),
         Cmd::Stats { addr, token } => tokio::runtime::Runtime::new()?.block_on(async {
             let mut c = replay::client::connect(&addr, token.as_deref()).await?;
             let s = c.stats(proto::replay::StatsRequest {}).await?.into_inner();
