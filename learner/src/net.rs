@@ -60,6 +60,10 @@ pub struct TrainConfig {
     /// Copy online → target every this many updates.
     pub target_every: u64,
     pub target_mode: TargetMode,
+    /// TD targets are clipped into this range. Rewards are 0 or 1 and only terminal (paper Table II),
+    /// so every true Q-value lies in [0, 1]; without the clip, bootstrapping at γ = 0.995 drifted to
+    /// Q ≈ 3 within 20k frames in Double-DQN mode.
+    pub q_bounds: [f32; 2],
 }
 
 impl Default for TrainConfig {
@@ -73,6 +77,7 @@ impl Default for TrainConfig {
             grad_clip: 10.0,
             target_every: 50,
             target_mode: TargetMode::Double,
+            q_bounds: [0.0, 1.0],
         }
     }
 }
@@ -368,6 +373,7 @@ impl Ensemble {
         let d = dims(&self.cfg);
         let msum: f32 = batch.masks.iter().map(|m| m.count_ones() as f32).sum::<f32>().max(1.0);
         let (gamma, mode) = (self.train.gamma, self.train.target_mode);
+        let [q_lo, q_hi] = self.train.q_bounds;
         // Phase 1 (parallel over heads): forward, TD errors, backward.
         let per_head: Vec<(Vec<f32>, f32, f64)> = self
             .heads
@@ -390,7 +396,7 @@ impl Ensemble {
                         None => batch.next_baseline_actions[i] as usize,
                     };
                     let not_done = if batch.dones[i] { 0.0 } else { 1.0 };
-                    let y = batch.rewards[i] + gamma * not_done * qt[i * a_n + a_next];
+                    let y = (batch.rewards[i] + gamma * not_done * qt[i * a_n + a_next]).clamp(q_lo, q_hi);
                     let a = batch.actions[i] as usize;
                     let td = q[i * a_n + a] - y;
                     tds.push(td);
@@ -654,6 +660,39 @@ mod tests {
                 "layer {l} head {e} weight {k}: numeric {numeric} analytic {analytic}"
             );
         }
+    }
+
+    #[test]
+    fn td_targets_are_clipped_to_the_return_range() {
+        // A self-loop paying 1 every step is outside this task's returns; its unclipped value is 200.
+        let mut b = batch(64, 9);
+        b.next_states = b.states.clone();
+        for i in 0..64 {
+            b.rewards[i] = 1.0;
+            b.dones[i] = false;
+            b.masks[i] = 0x3ff;
+            b.weights[i] = 1.0;
+            b.next_baseline_actions[i] = b.actions[i];
+        }
+        let run = |q_bounds: [f32; 2]| {
+            let train = TrainConfig {
+                target_mode: TargetMode::Baseline,
+                target_every: 10,
+                lr: 2e-3,
+                q_bounds,
+                ..Default::default()
+            };
+            let mut net = Ensemble::new(cfg(), train, 8).unwrap();
+            for _ in 0..400 {
+                net.step(&b).unwrap();
+            }
+            let q = net.q(&b.states[..16]).unwrap();
+            q.iter().map(|h| h[b.actions[0] as usize]).fold(f32::MIN, f32::max)
+        };
+        let clipped = run([0.0, 1.0]);
+        let free = run([f32::MIN, f32::MAX]);
+        assert!(clipped < 1.1, "clipped Q {clipped}");
+        assert!(free > 1.5, "unclipped Q {free}");
     }
 
     #[test]
