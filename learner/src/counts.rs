@@ -175,7 +175,7 @@ impl TrainCounts {
             b.extend_from_slice(&(c.0[CELL_DIMS - 1] as u16).to_le_bytes());
             b.extend_from_slice(&e.data.to_le_bytes());
         }
-        let crc = crc32(&b);
+        let crc = crc32fast::hash(&b);
         b.extend_from_slice(&crc.to_le_bytes());
         b
     }
@@ -186,7 +186,7 @@ impl TrainCounts {
             return Err(bad("not a count table (bad magic or too short)".into()));
         }
         let (body, tail) = b.split_at(b.len() - 4);
-        if crc32(body) != u32::from_le_bytes(tail.try_into().unwrap()) {
+        if crc32fast::hash(body) != u32::from_le_bytes(tail.try_into().unwrap()) {
             return Err(bad("checksum mismatch".into()));
         }
         let u32_at = |o: usize| u32::from_le_bytes(body[o..o + 4].try_into().unwrap());
@@ -217,22 +217,6 @@ impl TrainCounts {
         t.tree = RTree::bulk_load(entries);
         Ok(t)
     }
-}
-
-/// CRC-32 (IEEE), bitwise: the tables are small and this keeps the crate's dependencies lean.
-fn crc32(data: &[u8]) -> u32 {
-    let mut crc = !0u32;
-    for &b in data {
-        crc ^= b as u32;
-        for _ in 0..8 {
-            crc = if crc & 1 != 0 {
-                (crc >> 1) ^ 0xEDB8_8320
-            } else {
-                crc >> 1
-            };
-        }
-    }
-    !crc
 }
 
 #[cfg(test)]

@@ -145,15 +145,12 @@ pub struct Progress {
     pub rl_share: f64,
 }
 
-/// Write `bytes` atomically (temp file + rename).
+/// Write `bytes` atomically (the replay service's temp file, fsync, rename).
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
-    let io = |source| TrainError::Io {
+    replay::service::write_atomic(path, bytes).map_err(|e| TrainError::Io {
         path: path.display().to_string(),
-        source,
-    };
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
+        source: std::io::Error::other(e.to_string()),
+    })
 }
 
 /// Train and write stage checkpoints under `run_dir/stages/<frames>/`.
