@@ -1,22 +1,477 @@
-//! The T-junction world: simulator, Frenet lattice planner, controllers, observations and the
-//! rule-based driving policies that every learned policy is measured against.
+//! The actor process: runs exploring episodes (paper Alg. 1, acting half) with its local copy of the
+//! ensemble and count table, pushes every transition to the replay service (iceoryx2 shared memory
+//! on the replay's machine, the gRPC `Push` stream elsewhere), and swaps in new weights from the
+//! learner's stream between decisions without stalling (a background thread receives and decodes
+//! them; the acting loop only swaps an `Arc`).
 //!
-//! **Invariant**: nothing in this crate does IO. An episode is a pure function of (config, seed,
-//! actions).
+//! The actor needs no config files: the learner's weight messages carry the run and scenario
+//! configs, so the two cannot disagree. It acts with the configs of the first message it receives.
 
-pub mod config;
-pub mod control;
-pub mod episode;
-pub mod geom;
-pub mod map;
-pub mod obs;
-pub mod path;
-pub mod planner;
-pub mod poly;
-pub mod world;
+use learner::rollout::{Model, Worker};
+use learner::serve::{decode_weights, RunConfigs};
+use learner::ubrl::ExploreBranch;
+use proto::learner::learner_client::LearnerClient;
+use proto::learner::{ActorReport, SubscribeRequest};
+use replay::client::{Bearer, GrpcPusher};
+use replay::ingest::{IngestConfig, Publisher};
+use replay::Transition;
+use sim::{Outcome, Scenario};
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
-pub use config::{Config, ConfigError};
-pub use episode::{
-    episode_seed, run_episode, Baseline, Episode, EpisodeError, EpisodeSummary, Oracle, Outcome, Policy, Scenario,
-    StepInfo,
-};
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    #[error("invalid actor options: {0}")]
+    Config(String),
+    #[error("no weights from the learner at {addr} within {secs:.0} s: {last}")]
+    NoLearner { addr: String, secs: f64, last: String },
+    #[error("the learner's configs are unreadable: {0}")]
+    BadConfigs(String),
+    #[error("cannot deliver transitions to the replay service for {secs:.0} s: {last}")]
+    Replay { secs: f64, last: String },
+    #[error("cannot start the runtime: {0}")]
+    Runtime(std::io::Error),
+    #[error("acting failed: {0}")]
+    Net(#[from] learner::net::NetError),
+}
+
+/// How transitions reach the replay service.
+#[derive(Clone, Debug)]
+pub enum Transport {
+    /// iceoryx2 shared memory (the replay service runs on this machine).
+    Ipc { service: String },
+    /// The gRPC `Push` stream (another machine).
+    Grpc { addr: String, token: Option<String> },
+}
+
+#[derive(Clone, Debug)]
+pub struct ActorOptions {
+    pub id: u32,
+    /// The learner's gRPC address.
+    pub learner: String,
+    pub learner_token: Option<String>,
+    pub transport: Transport,
+    /// Transitions per push (an episode end pushes at once).
+    pub batch: usize,
+    /// Wait this long for the first weights (and configs) from the learner.
+    pub connect_timeout: Duration,
+    /// Keep retrying a push this long before giving up.
+    pub replay_timeout: Duration,
+    /// Episode seed base; default: the run seed mixed with the actor id and the first version seen.
+    pub seed: Option<u64>,
+    /// Stop after this many frames (tests); default: when the learner says the budget is reached.
+    pub max_frames: Option<u64>,
+}
+
+impl ActorOptions {
+    pub fn validate(&self) -> Result<(), ActorError> {
+        if self.batch == 0 || self.batch > 4096 {
+            return Err(ActorError::Config(format!("batch must be in 1..=4096, got {}", self.batch)));
+        }
+        if self.id >= 1 << 16 {
+            return Err(ActorError::Config(format!("actor id {} is too large (max 65535)", self.id)));
+        }
+        Ok(())
+    }
+}
+
+/// What an actor did.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct ActorSummary {
+    pub frames: u64,
+    pub episodes: u64,
+    pub successes: u64,
+    /// Weight versions swapped in.
+    pub swaps: u64,
+    pub last_version: u64,
+    /// Transitions collected after the run's budget that the service no longer took.
+    pub undelivered: u64,
+    /// Why it stopped.
+    pub stopped_by: String,
+}
+
+/// The newest decoded weights, handed from the receiving thread to the acting loop.
+struct Latest {
+    model: Mutex<Option<Arc<Model>>>,
+    /// Bumped on every new model (the acting loop compares it, lock-free, before swapping).
+    seq: AtomicU64,
+    frames: AtomicU64,
+    configs: Mutex<Option<RunConfigs>>,
+    stop: AtomicBool,
+    last_error: Mutex<String>,
+}
+
+/// Progress the acting loop publishes for the reporter.
+#[derive(Default)]
+struct Counters {
+    frames: AtomicU64,
+    episodes: AtomicU64,
+    successes: AtomicU64,
+    recent: Mutex<(u32, u32)>,
+    version: AtomicU64,
+}
+
+enum Sink {
+    Ipc(Publisher),
+    Grpc(GrpcPusher),
+}
+
+impl Sink {
+    fn push(&mut self, ts: &[Transition]) -> Result<(), String> {
+        match self {
+            Sink::Ipc(p) => p.push_batch(ts).map_err(|e| e.to_string()),
+            Sink::Grpc(p) => p.push_batch(ts).map(|_| ()).map_err(|e| e.to_string()),
+        }
+    }
+
+    /// Pushed but not yet taken by the service.
+    fn unacked(&mut self) -> u64 {
+        match self {
+            Sink::Ipc(p) => p.unacked(),
+            Sink::Grpc(_) => 0,
+        }
+    }
+
+    fn flush(&mut self, timeout: Duration) -> Result<(), String> {
+        match self {
+            Sink::Ipc(p) => p.flush(timeout).map_err(|e| e.to_string()),
+            Sink::Grpc(_) => Ok(()),
+        }
+    }
+}
+
+/// Run one actor until the learner reports the budget reached, `max_frames`, or `shutdown`.
+pub fn run(opts: &ActorOptions, shutdown: Arc<AtomicBool>) -> Result<ActorSummary, ActorError> {
+    opts.validate()?;
+    let latest = Arc::new(Latest {
+        model: Mutex::new(None),
+        seq: AtomicU64::new(0),
+        frames: AtomicU64::new(0),
+        configs: Mutex::new(None),
+        stop: AtomicBool::new(false),
+        last_error: Mutex::new("not connected yet".into()),
+    });
+    let counters = Arc::new(Counters::default());
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(ActorError::Runtime)?;
+    let quit = Arc::new(AtomicBool::new(false));
+    let receiver = {
+        let (latest, counters, quit, opts) = (latest.clone(), counters.clone(), quit.clone(), opts.clone());
+        std::thread::Builder::new()
+            .name("weights".into())
+            .spawn(move || rt.block_on(receive(opts, latest, counters, quit)))
+            .expect("spawn the weights thread")
+    };
+    let result = act(opts, &latest, &counters, &shutdown);
+    quit.store(true, Ordering::Relaxed);
+    let _ = receiver.join();
+    result
+}
+
+fn act(
+    opts: &ActorOptions,
+    latest: &Latest,
+    counters: &Counters,
+    shutdown: &AtomicBool,
+) -> Result<ActorSummary, ActorError> {
+    // Wait for the first weights: they bring the configs.
+    let t0 = Instant::now();
+    while latest.seq.load(Ordering::Acquire) == 0 {
+        if shutdown.load(Ordering::Relaxed) {
+            return Ok(ActorSummary {
+                stopped_by: "signal before the first weights".into(),
+                ..Default::default()
+            });
+        }
+        if t0.elapsed() > opts.connect_timeout {
+            return Err(ActorError::NoLearner {
+                addr: opts.learner.clone(),
+                secs: opts.connect_timeout.as_secs_f64(),
+                last: latest.last_error.lock().unwrap().clone(),
+            });
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let configs = latest.configs.lock().unwrap().take().expect("configs arrive with the first weights");
+    let (run, sc) = (configs.run, Scenario::new(configs.scenario));
+    let mut seen = latest.seq.load(Ordering::Acquire);
+    let mut model = latest.model.lock().unwrap().clone().expect("a model arrives with its seq");
+    let seed = opts
+        .seed
+        .unwrap_or_else(|| run.seed ^ model.version.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xac7);
+    let mut worker = Worker::new(&sc, seed, opts.id, run.heads, run.bootstrap_p);
+    let mut sink = connect_sink(opts)?;
+    let mut pending: Vec<Transition> = Vec::with_capacity(opts.batch);
+    let mut recent: VecDeque<bool> = VecDeque::new();
+    let mut summary = ActorSummary::default();
+    let stop_reason = |frames: u64| {
+        if shutdown.load(Ordering::Relaxed) {
+            Some("signal")
+        } else if latest.stop.load(Ordering::Relaxed) {
+            Some("learner reached its budget")
+        } else if opts.max_frames.is_some_and(|m| frames >= m) {
+            Some("max_frames")
+        } else {
+            None
+        }
+    };
+    let window = (4 * opts.batch) as u64;
+    let stopped_by = loop {
+        if let Some(r) = stop_reason(summary.frames) {
+            break r;
+        }
+        // Flow control: while the service holds back (its samples-per-insert limit keeps actors
+        // from outrunning the learner) it stops acknowledging; wait rather than queue stale data.
+        let t_wait = Instant::now();
+        while sink.unacked() > window && stop_reason(summary.frames).is_none() {
+            if t_wait.elapsed() > opts.replay_timeout {
+                return Err(ActorError::Replay {
+                    secs: opts.replay_timeout.as_secs_f64(),
+                    last: format!("{} transitions unacknowledged", sink.unacked()),
+                });
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        // Swap in newer weights between decisions (an Arc clone; decoding happened elsewhere).
+        let s = latest.seq.load(Ordering::Acquire);
+        if s != seen {
+            seen = s;
+            if let Some(m) = latest.model.lock().unwrap().clone() {
+                model = m;
+                summary.swaps += 1;
+            }
+        }
+        let out = worker.step(&sc, Some(model.view()), latest.frames.load(Ordering::Relaxed), &run.explore)?;
+        let _ = out.branch == ExploreBranch::Baseline;
+        pending.push(out.transition);
+        summary.frames += 1;
+        if let Some(o) = out.outcome {
+            summary.episodes += 1;
+            summary.successes += (o == Outcome::Success) as u64;
+            recent.push_back(o == Outcome::Success);
+            if recent.len() > 100 {
+                recent.pop_front();
+            }
+            *counters.recent.lock().unwrap() = (recent.iter().filter(|&&x| x).count() as u32, recent.len() as u32);
+        }
+        if pending.len() >= opts.batch || out.outcome.is_some() {
+            if !deliver(&mut sink, &pending, opts, || stop_reason(0).is_some())? {
+                break stop_reason(0).unwrap_or("stopped");
+            }
+            pending.clear();
+        }
+        counters.frames.store(summary.frames, Ordering::Relaxed);
+        counters.episodes.store(summary.episodes, Ordering::Relaxed);
+        counters.successes.store(summary.successes, Ordering::Relaxed);
+        counters.version.store(model.version, Ordering::Relaxed);
+    };
+    let budget_done = || latest.stop.load(Ordering::Relaxed);
+    let mut undelivered = if deliver(&mut sink, &pending, opts, budget_done)? {
+        0
+    } else {
+        pending.len() as u64
+    };
+    // What still sits in shared memory: once the budget is reached the service's rate limit no
+    // longer takes data, so a short flush reports the remainder rather than hiding it.
+    let flush_wait = if budget_done() { 0.5 } else { 5.0 };
+    if let Err(e) = sink.flush(Duration::from_secs_f64(flush_wait)) {
+        if !budget_done() {
+            return Err(ActorError::Replay { secs: flush_wait, last: e });
+        }
+        undelivered += sink.unacked();
+    }
+    if undelivered > 0 {
+        tracing::info!("{undelivered} transitions collected after the budget were not taken by the service");
+    }
+    summary.undelivered = undelivered;
+    summary.last_version = model.version;
+    summary.stopped_by = stopped_by.into();
+    Ok(summary)
+}
+
+fn connect_sink(opts: &ActorOptions) -> Result<Sink, ActorError> {
+    let t0 = Instant::now();
+    loop {
+        let r = match &opts.transport {
+            Transport::Ipc { service } => Publisher::connect(
+                IngestConfig {
+                    service: service.clone(),
+                    ..Default::default()
+                },
+                opts.id,
+            )
+            .map(Sink::Ipc)
+            .map_err(|e| e.to_string()),
+            Transport::Grpc { addr, token } => GrpcPusher::connect(addr, token.as_deref(), opts.id)
+                .map(Sink::Grpc)
+                .map_err(|e| e.to_string()),
+        };
+        match r {
+            Ok(s) => return Ok(s),
+            Err(last) if t0.elapsed() > opts.replay_timeout => {
+                return Err(ActorError::Replay {
+                    secs: opts.replay_timeout.as_secs_f64(),
+                    last,
+                })
+            }
+            Err(_) => std::thread::sleep(Duration::from_millis(200)),
+        }
+    }
+}
+
+/// Push with retries for up to `replay_timeout` (the publisher itself waits boundedly): a replay
+/// restart costs a pause, not data; only a service gone for good ends the actor, with an error.
+/// Returns `false` when `abandon()` turned true while retrying (the run ended).
+fn deliver(
+    sink: &mut Sink,
+    ts: &[Transition],
+    opts: &ActorOptions,
+    abandon: impl Fn() -> bool,
+) -> Result<bool, ActorError> {
+    if ts.is_empty() {
+        return Ok(true);
+    }
+    let t0 = Instant::now();
+    loop {
+        match sink.push(ts) {
+            Ok(()) => return Ok(true),
+            Err(_) if abandon() => return Ok(false),
+            Err(last) if t0.elapsed() > opts.replay_timeout => {
+                return Err(ActorError::Replay {
+                    secs: opts.replay_timeout.as_secs_f64(),
+                    last,
+                })
+            }
+            Err(e) => {
+                tracing::warn!("push failed ({e}); retrying");
+                std::thread::sleep(Duration::from_millis(200));
+                if matches!(opts.transport, Transport::Grpc { .. }) {
+                    if let Ok(s) = connect_sink(opts) {
+                        *sink = s;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The receiving thread: subscribe, decode each version, hand it over; reconnect when the learner
+/// goes away (the acting loop keeps its last weights meanwhile). Also reports progress each second.
+async fn receive(opts: ActorOptions, latest: Arc<Latest>, counters: Arc<Counters>, quit: Arc<AtomicBool>) {
+    let mut configs: Option<(u64, learner::train::RunConfig, sim::Config)> = None;
+    let mut have: Option<(u64, u64)> = None;
+    let t0 = Instant::now();
+    while !quit.load(Ordering::Relaxed) {
+        let client = match replay::client::channel(&opts.learner).await {
+            Ok(ch) => match Bearer::new(opts.learner_token.as_deref()) {
+                Ok(b) => LearnerClient::with_interceptor(ch, b)
+                    .max_decoding_message_size(replay::service::MAX_MESSAGE)
+                    .max_encoding_message_size(replay::service::MAX_MESSAGE),
+                Err(e) => {
+                    *latest.last_error.lock().unwrap() = e.to_string();
+                    return;
+                }
+            },
+            Err(e) => {
+                *latest.last_error.lock().unwrap() = e.to_string();
+                tokio::time::sleep(Duration::from_millis(300)).await;
+                continue;
+            }
+        };
+        let reporter = tokio::spawn(report_loop(client.clone(), opts.id, counters.clone(), t0));
+        let mut c = client;
+        match c.subscribe(SubscribeRequest { actor_id: opts.id }).await {
+            Ok(resp) => {
+                let mut stream = resp.into_inner();
+                loop {
+                    let msg = tokio::select! {
+                        m = stream.message() => m,
+                        _ = tokio::time::sleep(Duration::from_millis(200)) => {
+                            if quit.load(Ordering::Relaxed) { break } else { continue }
+                        }
+                    };
+                    match msg {
+                        Ok(Some(w)) => {
+                            if have == Some((w.incarnation, w.version)) && !w.stop {
+                                continue;
+                            }
+                            if configs.as_ref().is_none_or(|c| c.0 != w.incarnation) {
+                                match serde_json::from_str::<RunConfigs>(&w.config_json) {
+                                    Ok(rc) => {
+                                        if configs.is_none() {
+                                            *latest.configs.lock().unwrap() = Some(RunConfigs {
+                                                run: rc.run.clone(),
+                                                scenario: rc.scenario.clone(),
+                                            });
+                                        }
+                                        configs = Some((w.incarnation, rc.run, rc.scenario));
+                                    }
+                                    Err(e) => {
+                                        *latest.last_error.lock().unwrap() = ActorError::BadConfigs(e.to_string()).to_string();
+                                        break;
+                                    }
+                                }
+                            }
+                            let (_, run, sc) = configs.as_ref().unwrap();
+                            match decode_weights(&w, run, sc) {
+                                Ok(m) => {
+                                    have = Some((w.incarnation, w.version));
+                                    *latest.model.lock().unwrap() = Some(Arc::new(m));
+                                    latest.frames.store(w.frames, Ordering::Relaxed);
+                                    latest.seq.fetch_add(1, Ordering::Release);
+                                }
+                                Err(e) => {
+                                    tracing::error!("dropping undecodable weights: {e}");
+                                    *latest.last_error.lock().unwrap() = e;
+                                }
+                            }
+                            if w.stop {
+                                latest.stop.store(true, Ordering::Relaxed);
+                            }
+                        }
+                        Ok(None) => break,
+                        Err(e) => {
+                            *latest.last_error.lock().unwrap() = format!("weight stream: {e}");
+                            break;
+                        }
+                    }
+                }
+            }
+            Err(e) => *latest.last_error.lock().unwrap() = format!("subscribe: {}", e.message()),
+        }
+        reporter.abort();
+        if !quit.load(Ordering::Relaxed) {
+            tokio::time::sleep(Duration::from_millis(300)).await;
+        }
+    }
+}
+
+async fn report_loop(
+    mut client: LearnerClient<proto::tonic::service::interceptor::InterceptedService<proto::tonic::transport::Channel, Bearer>>,
+    id: u32,
+    c: Arc<Counters>,
+    t0: Instant,
+) {
+    loop {
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        let frames = c.frames.load(Ordering::Relaxed);
+        let (rs, rn) = *c.recent.lock().unwrap();
+        let r = ActorReport {
+            actor_id: id,
+            frames,
+            episodes: c.episodes.load(Ordering::Relaxed),
+            successes: c.successes.load(Ordering::Relaxed),
+            recent_successes: rs,
+            recent_episodes: rn,
+            version: c.version.load(Ordering::Relaxed),
+            frames_per_s: frames as f64 / t0.elapsed().as_secs_f64(),
+        };
+        if client.report(r).await.is_err() {
+            return;
+        }
+    }
+}

@@ -4,7 +4,7 @@
 pub mod stages;
 pub mod stats;
 
-use actor::{episode_seed, run_episode, EpisodeSummary, Outcome, Policy, Scenario};
+use sim::{episode_seed, run_episode, EpisodeSummary, Outcome, Policy, Scenario};
 use serde::Serialize;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
@@ -150,7 +150,7 @@ pub struct TrajectoryDump {
     pub ego: EgoDump,
     pub npcs: Vec<NpcDump>,
     pub baseline_action: usize,
-    pub candidates: Vec<actor::planner::Candidate>,
+    pub candidates: Vec<sim::planner::Candidate>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -247,7 +247,7 @@ pub fn bench_decisions(sc: &Scenario, seconds: f64) -> Bench {
     let t0 = std::time::Instant::now();
     let (mut decisions, mut episodes) = (0u64, 0u64);
     while t0.elapsed().as_secs_f64() < seconds {
-        let r = run_episode(sc, episode_seed(0xbe9c, episodes), &mut actor::Baseline);
+        let r = run_episode(sc, episode_seed(0xbe9c, episodes), &mut sim::Baseline);
         decisions += r.steps as u64;
         episodes += 1;
     }

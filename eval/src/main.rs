@@ -90,12 +90,12 @@ enum Cmd {
     },
 }
 
-fn load_scenario(path: Option<&Path>) -> Result<actor::Scenario> {
+fn load_scenario(path: Option<&Path>) -> Result<sim::Scenario> {
     let cfg = match path {
-        Some(p) => actor::Config::load(p).with_context(|| format!("loading scenario config {}", p.display()))?,
-        None => actor::Config::default(),
+        Some(p) => sim::Config::load(p).with_context(|| format!("loading scenario config {}", p.display()))?,
+        None => sim::Config::default(),
     };
-    Ok(actor::Scenario::new(cfg))
+    Ok(sim::Scenario::new(cfg))
 }
 
 fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
@@ -143,8 +143,8 @@ fn main() -> Result<()> {
             let pb = progress(episodes, name);
             let t0 = Instant::now();
             let results = match policy {
-                RulePolicy::Baseline => run_parallel(&sc, seed, episodes, threads, || actor::Baseline, || pb.inc(1)),
-                RulePolicy::Oracle => run_parallel(&sc, seed, episodes, threads, || actor::Oracle, || pb.inc(1)),
+                RulePolicy::Baseline => run_parallel(&sc, seed, episodes, threads, || sim::Baseline, || pb.inc(1)),
+                RulePolicy::Oracle => run_parallel(&sc, seed, episodes, threads, || sim::Oracle, || pb.inc(1)),
             };
             pb.finish_and_clear();
             let report = Report::new(name, seed, &results, t0.elapsed().as_secs_f64());

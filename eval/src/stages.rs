@@ -71,13 +71,13 @@ pub fn evaluate(
                 continue;
             }
         };
-        let sc = actor::Scenario::new(stage.meta.scenario.clone());
+        let sc = sim::Scenario::new(stage.meta.scenario.clone());
         let base = match &baseline {
             Some(b) => b.clone(),
             None => {
                 let pb = bar("baseline");
                 let t = std::time::Instant::now();
-                let r = run_parallel(&sc, seed, episodes, threads, || actor::Baseline, || pb.inc(1));
+                let r = run_parallel(&sc, seed, episodes, threads, || sim::Baseline, || pb.inc(1));
                 pb.finish_and_clear();
                 let rep = Report::new("baseline", seed, &r, t.elapsed().as_secs_f64());
                 baseline = Some(rep.clone());

@@ -1,7 +1,7 @@
 //! The training-count estimator N_t(s, a) (paper section III.D, Eq. visit_times_thres): how many times
 //! a state-action pair has been *trained* (sampled into an update batch), over a discretised state.
 //!
-//! Discretisation: every observation number is already normalised into [0, 1] (see `actor::obs`), so
+//! Discretisation: every observation number is already normalised into [0, 1] (see `sim::obs`), so
 //! the paper's step 0.1·(max − min) is `1 / bins` with `bins = 10`; cell index
 //! `min(floor(v · bins), bins − 1)` per dimension, plus the action. Cells live in an R-tree (`rstar`),
 //! one entry per distinct cell with its count, so memory grows with distinct cells, not with samples,

@@ -6,5 +6,7 @@
 pub mod counts;
 pub mod net;
 pub mod policy;
+pub mod rollout;
+pub mod serve;
 pub mod train;
 pub mod ubrl;

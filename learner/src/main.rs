@@ -1,8 +1,12 @@
-//! `learner`: benchmarks of the ensemble (and, with the training issue, `train`). Flag parsing only.
+//! `learner`: single-process training (`train`), the distributed learner (`serve`) and the ensemble
+//! benchmark (`bench`). Flag parsing only; the work is in the library.
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use learner::net::{Ensemble, NetConfig, TargetMode, TrainBatch, TrainConfig};
+use learner::train::RunConfig;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 use rand::{Rng, SeedableRng};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -14,36 +18,120 @@ struct Cli {
     cmd: Cmd,
 }
 
+/// Run identity and configs, shared by `train` and `serve`.
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Run name (output under --runs-dir/NAME).
+    #[arg(long)]
+    run: String,
+    /// Frames to collect (overrides the run config).
+    #[arg(long)]
+    frames: Option<u64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Stage checkpoint interval in frames (overrides the run config).
+    #[arg(long)]
+    stage_every: Option<u64>,
+    /// Updates per collected frame (overrides the run config).
+    #[arg(long)]
+    replay_ratio: Option<f64>,
+    /// Training config (TOML, fields of RunConfig); default: the latest stage's, else built in.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Scenario config (TOML); default: the latest stage's, else built in.
+    #[arg(long)]
+    scenario_config: Option<PathBuf>,
+    #[arg(long, default_value = "runs")]
+    runs_dir: PathBuf,
+}
+
+impl RunArgs {
+    /// The run folder and its configs: files and flags first, then what the latest stage records
+    /// (when `recorded`), then the built-in defaults.
+    fn load(&self, recorded: bool) -> Result<(PathBuf, RunConfig, sim::Config)> {
+        let dir = self.runs_dir.join(&self.run);
+        let meta = if recorded {
+            learner::train::stage_dirs(&dir)
+                .last()
+                .map(|d| learner::train::Stage::load_meta(d))
+                .transpose()
+                .map_err(anyhow::Error::msg)?
+        } else {
+            None
+        };
+        let mut rc = match &self.config {
+            Some(p) => toml::from_str::<RunConfig>(
+                &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+            )
+            .with_context(|| format!("parsing {}", p.display()))?,
+            None => meta.as_ref().map(|m| m.run.clone()).unwrap_or_default(),
+        };
+        if let Some(v) = self.frames {
+            rc.frames = v;
+        }
+        if let Some(v) = self.seed {
+            rc.seed = v;
+        }
+        if let Some(v) = self.stage_every {
+            rc.stage_every = v;
+        }
+        if let Some(v) = self.replay_ratio {
+            rc.replay_ratio = v;
+        }
+        let sc = match &self.scenario_config {
+            Some(p) => sim::Config::load(p).with_context(|| format!("loading {}", p.display()))?,
+            None => meta.as_ref().map(|m| m.scenario.clone()).unwrap_or_default(),
+        };
+        rc.validate().context("run config")?;
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        Ok((dir, rc, sc))
+    }
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// Single-process training: simulated actors, the replay buffer and the learner in one process;
     /// writes a stage checkpoint every `stage_every` frames under runs/<NAME>/stages/.
     Train {
-        /// Run name (output under --runs-dir/NAME).
-        #[arg(long)]
-        run: String,
-        /// Frames to collect (overrides the run config).
-        #[arg(long)]
-        frames: Option<u64>,
+        #[command(flatten)]
+        cfg: RunArgs,
         /// Simulated actors (overrides the run config).
         #[arg(long)]
         actors: Option<usize>,
+        /// Continue the run from its latest stage (with the configs that stage records).
         #[arg(long)]
-        seed: Option<u64>,
-        /// Stage checkpoint interval in frames (overrides the run config).
+        resume: bool,
+        /// Stop after the stage at this many frames (schedules still follow the full budget).
         #[arg(long)]
-        stage_every: Option<u64>,
-        /// Updates per collected frame (overrides the run config).
-        #[arg(long)]
-        replay_ratio: Option<f64>,
-        /// Training config (TOML, fields of RunConfig).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Scenario config (TOML).
-        #[arg(long)]
-        scenario_config: Option<PathBuf>,
-        #[arg(long, default_value = "runs")]
-        runs_dir: PathBuf,
+        stop_at: Option<u64>,
+    },
+    /// The distributed learner: samples from the replay service, trains, streams weights to actors,
+    /// writes stages, resumes from the latest stage, stops at the frame budget.
+    Serve {
+        #[command(flatten)]
+        cfg: RunArgs,
+        /// The replay service's gRPC address.
+        #[arg(long, default_value = "127.0.0.1:50051")]
+        replay: String,
+        /// Weight-stream listen address (non-loopback needs --token).
+        #[arg(long, default_value = "127.0.0.1:50052")]
+        listen: std::net::SocketAddr,
+        /// Bearer token: required from actors, presented to the replay service.
+        #[arg(long, env = "UBRL_TOKEN", hide_env_values = true)]
+        token: Option<String>,
+        /// Publish weights at most this often (milliseconds).
+        #[arg(long, default_value_t = 1000)]
+        publish_every_ms: u64,
+        /// Give up after the replay service has been unreachable this long (seconds).
+        #[arg(long, default_value_t = 60.0)]
+        replay_timeout: f64,
+    },
+    /// Print the replay service config (TOML) a distributed run needs: the run's capacity and α,
+    /// and a samples-per-insert limit equal to replay_ratio × batch_size so actors cannot outrun
+    /// the learner.
+    ReplayConfig {
+        #[command(flatten)]
+        cfg: RunArgs,
     },
     /// Update-step throughput (E=10, 4 FC layers, H=256, B=64, Double DQN + Adam) and batch-1
     /// all-heads inference latency.
@@ -61,47 +149,27 @@ enum Cmd {
     },
 }
 
+fn init_tracing() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+}
+
 fn main() -> Result<()> {
     match Cli::parse().cmd {
         Cmd::Train {
-            run,
-            frames,
+            cfg,
             actors,
-            seed,
-            stage_every,
-            replay_ratio,
-            config,
-            scenario_config,
-            runs_dir,
+            resume,
+            stop_at,
         } => {
-            let mut rc = match &config {
-                Some(p) => toml::from_str::<learner::train::RunConfig>(
-                    &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-                )
-                .with_context(|| format!("parsing {}", p.display()))?,
-                None => Default::default(),
-            };
-            if let Some(v) = frames {
-                rc.frames = v;
-            }
+            let (dir, mut rc, sc) = cfg.load(resume)?;
             if let Some(v) = actors {
                 rc.actors = v;
             }
-            if let Some(v) = seed {
-                rc.seed = v;
-            }
-            if let Some(v) = stage_every {
-                rc.stage_every = v;
-            }
-            if let Some(v) = replay_ratio {
-                rc.replay_ratio = v;
-            }
-            let sc = match &scenario_config {
-                Some(p) => actor::Config::load(p).with_context(|| format!("loading {}", p.display()))?,
-                None => actor::Config::default(),
-            };
-            let dir = runs_dir.join(&run);
-            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
             let pb = indicatif::ProgressBar::new(rc.frames);
             pb.set_style(
                 indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} frames {per_sec} eta {eta} | {msg}")
@@ -109,7 +177,7 @@ fn main() -> Result<()> {
             );
             let t0 = Instant::now();
             let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-            let stages = learner::train::train(&sc, &rc, &dir, |p| {
+            let stages = learner::train::train(&sc, &rc, &dir, learner::train::TrainOptions { resume, stop_at }, |p| {
                 if !tty && p.frames.is_multiple_of(10_000) {
                     eprintln!(
                         "frames {} updates {} episodes {} recent success {:.1}% RL acting {:.1}% ({:.0} s)",
@@ -139,6 +207,79 @@ fn main() -> Result<()> {
                 stages.len(),
                 dir.join("stages").display()
             );
+            Ok(())
+        }
+        Cmd::Serve {
+            cfg,
+            replay,
+            listen,
+            token,
+            publish_every_ms,
+            replay_timeout,
+        } => {
+            init_tracing();
+            let (dir, rc, sc) = cfg.load(true)?;
+            let opts = learner::serve::ServeOptions {
+                replay,
+                replay_token: token.clone(),
+                listen,
+                token,
+                publish_every: Duration::from_millis(publish_every_ms),
+                replay_timeout: Duration::from_secs_f64(replay_timeout),
+                ..Default::default()
+            };
+            let stop = Arc::new(AtomicBool::new(false));
+            for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+                signal_hook::flag::register(sig, stop.clone()).context("installing signal handlers")?;
+            }
+            let t0 = Instant::now();
+            let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+            let mut last_line = Instant::now();
+            let stages = learner::serve::serve(
+                &sc,
+                &rc,
+                &dir,
+                &opts,
+                stop,
+                |p| {
+                    let line = format!(
+                        "frames {}/{} ({:.0}/s) | updates {} ({:.0}/s) | version lag {} | recent success {} | {} actors",
+                        p.frames,
+                        p.frames_budget,
+                        p.frames_per_s,
+                        p.updates,
+                        p.updates_per_s,
+                        p.max_lag().map_or("-".into(), |l| l.to_string()),
+                        p.recent_success().map_or("-".into(), |s| format!("{:.1}%", 100.0 * s)),
+                        p.actors.len()
+                    );
+                    if tty {
+                        eprint!("\r\x1b[2K{line}");
+                    } else if last_line.elapsed() >= Duration::from_secs(2) {
+                        last_line = Instant::now();
+                        eprintln!("{line}");
+                    }
+                },
+                |addr| {
+                    // Scripts wait for this line before starting actors.
+                    println!("learner listening on {addr}");
+                },
+            )
+            .context("learner")?;
+            if tty {
+                eprintln!();
+            }
+            println!(
+                "learner done in {:.1} s: {} stages under {}",
+                t0.elapsed().as_secs_f64(),
+                stages.len(),
+                dir.join("stages").display()
+            );
+            Ok(())
+        }
+        Cmd::ReplayConfig { cfg } => {
+            let (_, rc, sc) = cfg.load(true)?;
+            print!("{}", learner::serve::replay_config_toml(&rc, &sc));
             Ok(())
         }
         Cmd::Bench {

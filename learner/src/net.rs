@@ -26,6 +26,15 @@ pub enum NetError {
     Checkpoint { path: String, reason: String },
 }
 
+/// Which tensors a byte image holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Parts {
+    /// Online, target and both Adam moments (a checkpoint).
+    All,
+    /// The online networks only (a weight broadcast).
+    Online,
+}
+
 /// Shape of the ensemble and of its training.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -371,7 +380,6 @@ impl Ensemble {
         use rayon::prelude::*;
         let (a_n, bsz) = (self.cfg.n_actions, batch.len());
         let d = dims(&self.cfg);
-        let msum: f32 = batch.masks.iter().map(|m| m.count_ones() as f32).sum::<f32>().max(1.0);
         let (gamma, mode) = (self.train.gamma, self.train.target_mode);
         let [q_lo, q_hi] = self.train.q_bounds;
         // Phase 1 (parallel over heads): forward, TD errors, backward.
@@ -387,6 +395,10 @@ impl Ensemble {
                     TargetMode::Double => Some(head_forward(&h.online, &d, &batch.next_states, bsz, &mut scratch)),
                     TargetMode::Baseline => None,
                 };
+                // Each head's loss is the mean over its own bootstrap subset, so its gradient scale
+                // does not shrink with the number of heads (with a sum over all heads' samples the
+                // gradients fell below Adam's ε = 1e-4 and learning stalled).
+                let n_e = (batch.masks.iter().filter(|&&m| m >> e & 1 == 1).count() as f32).max(1.0);
                 let mut g = vec![0f32; bsz * a_n];
                 let mut tds = Vec::with_capacity(bsz);
                 let mut loss = 0f32;
@@ -402,8 +414,8 @@ impl Ensemble {
                     tds.push(td);
                     if batch.masks[i] >> e & 1 == 1 {
                         let w = batch.weights[i];
-                        loss += w * huber(td) / msum;
-                        g[i * a_n + a] = w * huber_grad(td) / msum;
+                        loss += w * huber(td) / n_e;
+                        g[i * a_n + a] = w * huber_grad(td) / n_e;
                     }
                 }
                 let acts = std::mem::take(&mut h.acts);
@@ -529,18 +541,53 @@ impl Ensemble {
         path: &std::path::Path,
     ) -> Result<Ensemble, NetError> {
         let p = path.display().to_string();
-        let bad = |reason: String| NetError::Checkpoint {
+        let bytes = std::fs::read(path).map_err(|e| NetError::Checkpoint {
             path: p.clone(),
+            reason: e.to_string(),
+        })?;
+        Ensemble::from_bytes(cfg, train, updates, &bytes, Parts::All).map_err(|e| match e {
+            NetError::Checkpoint { reason, .. } => NetError::Checkpoint { path: p, reason },
+            e => e,
+        })
+    }
+
+    /// The online networks alone (`online.fc*`) as safetensors bytes: what an actor needs to act.
+    pub fn online_to_bytes(&self) -> Result<Vec<u8>, NetError> {
+        let map: Vec<(String, Tensor)> = self
+            .tensors()?
+            .into_iter()
+            .filter(|(k, _)| k.starts_with("online."))
+            .collect();
+        safetensors::serialize(map, None).map_err(|e| NetError::Checkpoint {
+            path: "<memory>".into(),
+            reason: e.to_string(),
+        })
+    }
+
+    /// Rebuild from safetensors bytes holding `parts`; shapes and dtypes are checked against `cfg`.
+    /// With [`Parts::Online`] the targets copy the online weights and the optimizer starts fresh.
+    pub fn from_bytes(
+        cfg: NetConfig,
+        train: TrainConfig,
+        updates: u64,
+        bytes: &[u8],
+        parts: Parts,
+    ) -> Result<Ensemble, NetError> {
+        let bad = |reason: String| NetError::Checkpoint {
+            path: "<memory>".into(),
             reason,
         };
-        let bytes = std::fs::read(path).map_err(|e| bad(e.to_string()))?;
-        let map = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+        let map = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)
             .map_err(|e| bad(format!("not a readable safetensors file ({e})")))?;
         let d = dims(&cfg);
         let e = cfg.heads;
         let mut net = Ensemble::new(cfg, train, 0)?;
         net.updates = updates;
-        for (prefix, which) in [("online", 0), ("target", 1), ("adam_m", 2), ("adam_v", 3)] {
+        let prefixes: &[(&str, usize)] = match parts {
+            Parts::All => &[("online", 0), ("target", 1), ("adam_m", 2), ("adam_v", 3)],
+            Parts::Online => &[("online", 0)],
+        };
+        for &(prefix, which) in prefixes {
             for (l, &(i, o)) in d.iter().enumerate() {
                 for (kind, shape) in [("weight", vec![e, i, o]), ("bias", vec![e, o])] {
                     let name = format!("{prefix}.fc{}.{kind}", l + 1);
@@ -565,6 +612,12 @@ impl Ensemble {
                         dst.copy_from_slice(chunk);
                     }
                 }
+            }
+        }
+        if parts == Parts::Online {
+            for h in &mut net.heads {
+                // Adam moments stay as `new` made them: zero.
+                h.target = h.online.clone();
             }
         }
         Ok(net)

@@ -1,10 +1,10 @@
-//! Learned driving policies over an `actor::Episode`: the paper's DRL comparison (argmax of the mean
+//! Learned driving policies over an `sim::Episode`: the paper's DRL comparison (argmax of the mean
 //! Q) and UBRL (the vote, bounded by the baseline). Both record every decision for reports.
 
 use crate::counts::TrainCounts;
 use crate::net::Ensemble;
 use crate::ubrl::{decide, drl_action, Decision, UbrlParams};
-use actor::{Episode, Policy};
+use sim::{Episode, Policy};
 
 /// Argmax over actions of the heads' mean Q.
 pub struct Drl<'a> {

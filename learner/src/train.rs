@@ -6,9 +6,11 @@
 
 use crate::counts::{CountConfig, TrainCounts};
 use crate::net::{Ensemble, NetConfig, TrainBatch, TrainConfig};
-use crate::ubrl::{explore, ExploreBranch, ExploreParams};
-use actor::{episode_seed, Config, Outcome, Scenario};
-use rand::{Rng, SeedableRng};
+use crate::rollout::{ModelRef, Worker, WorkerState};
+use crate::ubrl::{ExploreBranch, ExploreParams};
+use rand::SeedableRng;
+use sim::{Config, Outcome, Scenario};
+use std::collections::VecDeque;
 use rand_chacha::ChaCha8Rng;
 use replay::{Batch, BufferConfig, PrioritizedBuffer, Transition};
 use serde::{Deserialize, Serialize};
@@ -25,6 +27,8 @@ pub enum TrainError {
     Counts(#[from] crate::counts::CountError),
     #[error(transparent)]
     Buffer(#[from] replay::BufferError),
+    #[error("cannot resume: {0}")]
+    Resume(String),
     #[error("cannot write {path}: {source}")]
     Io { path: String, source: std::io::Error },
 }
@@ -124,17 +128,6 @@ pub struct StageMeta {
     pub count_memory_bytes: usize,
 }
 
-/// One simulated actor.
-struct Worker {
-    id: usize,
-    ep: actor::Episode,
-    episodes: u64,
-    head: usize,
-    rng: ChaCha8Rng,
-    obs: Vec<f32>,
-    next_obs: Vec<f32>,
-}
-
 /// Progress callback data.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Progress {
@@ -146,11 +139,136 @@ pub struct Progress {
 }
 
 /// Write `bytes` atomically (the replay service's temp file, fsync, rename).
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
     replay::service::write_atomic(path, bytes).map_err(|e| TrainError::Io {
         path: path.display().to_string(),
         source: std::io::Error::other(e.to_string()),
     })
+}
+
+/// The learning half of Alg. 1, shared by the single-process trainer and the `learner` process:
+/// one update from a prioritized batch, counting every sampled pair as trained.
+pub struct Learner {
+    pub net: Ensemble,
+    pub counts: TrainCounts,
+    tb: TrainBatch,
+}
+
+impl Learner {
+    pub fn new(net: Ensemble, counts: TrainCounts) -> Learner {
+        Learner {
+            net,
+            counts,
+            tb: TrainBatch::default(),
+        }
+    }
+
+    /// Train on `items` with importance weights `weights`; returns the new priorities.
+    pub fn update(&mut self, items: &[Transition], weights: &[f32]) -> Result<Vec<f32>, TrainError> {
+        let d = self.net.cfg.obs_dim;
+        let tb = &mut self.tb;
+        tb.states.clear();
+        tb.next_states.clear();
+        tb.actions.clear();
+        tb.rewards.clear();
+        tb.dones.clear();
+        tb.next_baseline_actions.clear();
+        tb.masks.clear();
+        tb.weights.clear();
+        for (t, &w) in items.iter().zip(weights) {
+            if t.obs_dim as usize != d {
+                return Err(TrainError::Config(format!(
+                    "a sampled transition has {} observation numbers, the network expects {d}",
+                    t.obs_dim
+                )));
+            }
+            tb.states.extend_from_slice(&t.state[..d]);
+            tb.next_states.extend_from_slice(&t.next_state[..d]);
+            tb.actions.push(t.action);
+            tb.rewards.push(t.reward);
+            tb.dones.push(t.done != 0);
+            tb.next_baseline_actions.push(t.next_baseline_action);
+            tb.masks.push(t.mask);
+            tb.weights.push(w);
+        }
+        let rep = self.net.step(tb)?;
+        // N_t counts training uses, not storage (counted once the update has succeeded).
+        for t in items {
+            self.counts.record(&t.state[..d], t.action as usize);
+        }
+        Ok(rep.priorities)
+    }
+}
+
+/// β at `frames` of a run: linear from `beta_start` to 1 over the frame budget.
+pub fn beta_at(run: &RunConfig, frames: u64) -> f32 {
+    run.beta_start + (1.0 - run.beta_start) * (frames as f32 / run.frames as f32).min(1.0)
+}
+
+/// Updates due once `frames` have been collected.
+pub fn updates_due(run: &RunConfig, frames: u64) -> u64 {
+    if frames < run.learning_starts {
+        0
+    } else {
+        ((frames - run.learning_starts + 1) as f64 * run.replay_ratio).floor() as u64
+    }
+}
+
+/// Folder of the stage at `frames`.
+pub fn stage_dir(run_dir: &Path, frames: u64) -> PathBuf {
+    run_dir.join("stages").join(format!("{frames:08}"))
+}
+
+/// The stage folders of a run that hold a `meta.json`, in order of frames.
+pub fn stage_dirs(run_dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(run_dir.join("stages"))
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.join("meta.json").is_file())
+        .collect();
+    v.sort();
+    v
+}
+
+/// Write one stage: tensors, counts, then `meta.json` last (its presence marks a complete stage).
+pub fn write_stage(dir: &Path, learner: &Learner, meta: &StageMeta) -> Result<(), TrainError> {
+    std::fs::create_dir_all(dir).map_err(|source| TrainError::Io {
+        path: dir.display().to_string(),
+        source,
+    })?;
+    learner.net.save(&dir.join("ensemble.safetensors"))?;
+    write_atomic(&dir.join("counts.bin"), &learner.counts.to_bytes())?;
+    write_atomic(
+        &dir.join("meta.json"),
+        &serde_json::to_vec_pretty(meta).expect("meta serialises"),
+    )
+}
+
+/// What a single-process run needs beyond the stage to continue bit for bit.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct ResumeState {
+    frames: u64,
+    episodes: u64,
+    updates_done: u64,
+    sampler_word_pos: [u64; 2],
+    workers: Vec<WorkerState>,
+    recent: Vec<bool>,
+    rl_steps: u64,
+    steps: u64,
+}
+
+const RESUME_FILE: &str = "resume.json";
+const BUFFER_FILE: &str = "replay.bin";
+
+/// How a single-process run starts and ends.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct TrainOptions {
+    /// Continue from the run's latest stage (it must have been written by single-process training).
+    pub resume: bool,
+    /// Stop after the stage at this many frames (the budget still sets the schedules).
+    pub stop_at: Option<u64>,
 }
 
 /// Train and write stage checkpoints under `run_dir/stages/<frames>/`.
@@ -158,157 +276,164 @@ pub fn train(
     scenario: &Config,
     run: &RunConfig,
     run_dir: &Path,
+    opts: TrainOptions,
     mut progress: impl FnMut(&Progress),
 ) -> Result<Vec<PathBuf>, TrainError> {
     run.validate()?;
     let t0 = Instant::now();
     let sc = Scenario::new(scenario.clone());
     let net_cfg = run.net_config(scenario);
-    let mut net = Ensemble::new(net_cfg, run.train, run.seed)?;
-    let mut counts = TrainCounts::new(run.counts, net_cfg.obs_dim)?;
-    let mut buffer = PrioritizedBuffer::new(BufferConfig {
-        capacity: run.capacity,
-        alpha: run.alpha,
-        eps: 1e-6,
-    })?;
-    let mut rng = ChaCha8Rng::seed_from_u64(run.seed ^ 0x5eed);
-    let mut workers: Vec<Worker> = (0..run.actors)
-        .map(|id| {
-            let base = run.seed.wrapping_mul(1_000_003).wrapping_add(id as u64);
-            let mut wrng = ChaCha8Rng::seed_from_u64(base ^ 0xac70);
-            Worker {
-                id,
-                ep: sc.episode(episode_seed(base, 0)),
-                episodes: 0,
-                head: wrng.gen_range(0..run.heads),
-                rng: wrng,
-                obs: Vec::new(),
-                next_obs: Vec::new(),
-            }
-        })
-        .collect();
+    let existing = stage_dirs(run_dir);
     let mut frames = 0u64;
     let mut episodes = 0u64;
-    let mut updates_due = 0.0f64;
-    let mut recent: std::collections::VecDeque<bool> = Default::default();
+    let mut updates_done = 0u64;
+    let mut recent: VecDeque<bool> = Default::default();
     let (mut rl_steps, mut steps) = (0u64, 0u64);
+    let mut rng = ChaCha8Rng::seed_from_u64(run.seed ^ 0x5eed);
+    let mut wall_before = 0.0;
+    let (mut learner, mut buffer, mut workers) = match (opts.resume, existing.last()) {
+        (false, Some(last)) => {
+            return Err(TrainError::Config(format!(
+                "{} already holds stages (latest {}); resume it or choose another run name",
+                run_dir.display(),
+                last.display()
+            )))
+        }
+        (true, Some(last)) => {
+            let stage = Stage::load(last).map_err(TrainError::Resume)?;
+            if stage.meta.run != *run || stage.meta.scenario != *scenario {
+                return Err(TrainError::Resume(format!(
+                    "{} was trained with a different config; resume with the config it records",
+                    last.display()
+                )));
+            }
+            let rs: ResumeState = serde_json::from_slice(&read(&last.join(RESUME_FILE))?)
+                .map_err(|e| TrainError::Resume(format!("{}: {e}", last.join(RESUME_FILE).display())))?;
+            let buffer = PrioritizedBuffer::decode(&read(&last.join(BUFFER_FILE))?)?;
+            frames = rs.frames;
+            episodes = rs.episodes;
+            updates_done = rs.updates_done;
+            recent = rs.recent.into_iter().collect();
+            rl_steps = rs.rl_steps;
+            steps = rs.steps;
+            rng.set_word_pos(((rs.sampler_word_pos[0] as u128) << 64) | rs.sampler_word_pos[1] as u128);
+            wall_before = stage.meta.wall_time_s;
+            let workers = rs
+                .workers
+                .iter()
+                .map(|w| Worker::restore(&sc, run.seed, run.heads, run.bootstrap_p, w))
+                .collect();
+            tracing::info!("resuming from {} at {frames} frames", last.display());
+            (Learner::new(stage.net, stage.counts), buffer, workers)
+        }
+        (_, None) => (
+            Learner::new(
+                Ensemble::new(net_cfg, run.train, run.seed)?,
+                TrainCounts::new(run.counts, net_cfg.obs_dim)?,
+            ),
+            PrioritizedBuffer::new(BufferConfig {
+                capacity: run.capacity,
+                alpha: run.alpha,
+                eps: 1e-6,
+            })?,
+            (0..run.actors as u32)
+                .map(|id| Worker::new(&sc, run.seed, id, run.heads, run.bootstrap_p))
+                .collect::<Vec<_>>(),
+        ),
+    };
     let mut batch = Batch::default();
-    let mut tb = TrainBatch::default();
     let mut stages = Vec::new();
-    let d = net_cfg.obs_dim;
+    let mut prev_stage: Option<PathBuf> = existing.last().cloned();
     while frames < run.frames {
-        for w in workers.iter_mut() {
-            // Act.
-            let a_rb = w.ep.baseline_action();
-            w.ep.observation(&mut w.obs);
-            let q = net.q(&w.obs)?;
-            let n_rb = counts.count(&w.obs, a_rb);
-            let (a, branch) = explore(&q, w.head, a_rb, n_rb, frames, &run.explore, &mut w.rng);
-            rl_steps += (branch != ExploreBranch::Baseline) as u64;
-            steps += 1;
-            let info = w.ep.step(a).expect("exploration picks valid actions");
-            let done = info.outcome.is_some();
-            let next_rb = if done { a_rb } else { w.ep.baseline_action() };
-            w.ep.observation(&mut w.next_obs);
-            let mut t = Transition::from_parts(&w.obs, &w.next_obs);
-            t.action = a as u8;
-            t.reward = info.reward;
-            t.done = done as u8;
-            t.next_baseline_action = next_rb as u8;
-            t.mask = (0..run.heads)
-                .filter(|_| w.rng.gen_bool(run.bootstrap_p))
-                .fold(0u16, |m, e| m | 1 << e);
-            t.actor_id = w.id as u32;
-            t.episode_id = w.episodes;
-            t.step = w.ep.steps - 1;
-            t.policy_version = net.updates;
-            t.seq = frames;
-            buffer.insert(&t);
-            frames += 1;
-            if let Some(o) = info.outcome {
-                episodes += 1;
-                recent.push_back(o == Outcome::Success);
-                if recent.len() > 200 {
-                    recent.pop_front();
-                }
-                w.episodes += 1;
-                let base = run.seed.wrapping_mul(1_000_003).wrapping_add(w.id as u64);
-                w.ep = sc.episode(episode_seed(base, w.episodes));
-                w.head = w.rng.gen_range(0..run.heads);
+        // Round-robin: frame f is collected by worker f mod K (so a resumed run continues in turn).
+        let w = &mut workers[(frames % run.actors as u64) as usize];
+        let view = ModelRef {
+            net: &learner.net,
+            counts: &learner.counts,
+            version: learner.net.updates,
+        };
+        let out = w.step(&sc, Some(view), frames, &run.explore)?;
+        rl_steps += (out.branch != ExploreBranch::Baseline) as u64;
+        steps += 1;
+        let mut t = out.transition;
+        t.seq = frames;
+        buffer.insert(&t);
+        frames += 1;
+        if let Some(o) = out.outcome {
+            episodes += 1;
+            recent.push_back(o == Outcome::Success);
+            if recent.len() > 200 {
+                recent.pop_front();
             }
-            // Learn at the configured replay ratio.
-            if frames >= run.learning_starts {
-                updates_due += run.replay_ratio;
-                while updates_due >= 1.0 {
-                    updates_due -= 1.0;
-                    let beta = run.beta_start + (1.0 - run.beta_start) * (frames as f32 / run.frames as f32).min(1.0);
-                    buffer.sample_into(run.batch_size, beta, &mut rng, &mut batch)?;
-                    tb.states.clear();
-                    tb.next_states.clear();
-                    tb.actions.clear();
-                    tb.rewards.clear();
-                    tb.dones.clear();
-                    tb.next_baseline_actions.clear();
-                    tb.masks.clear();
-                    tb.weights.clear();
-                    for (t, &wgt) in batch.items.iter().zip(&batch.weights) {
-                        tb.states.extend_from_slice(&t.state[..d]);
-                        tb.next_states.extend_from_slice(&t.next_state[..d]);
-                        tb.actions.push(t.action);
-                        tb.rewards.push(t.reward);
-                        tb.dones.push(t.done != 0);
-                        tb.next_baseline_actions.push(t.next_baseline_action);
-                        tb.masks.push(t.mask);
-                        tb.weights.push(wgt);
-                        // N_t counts training uses, not storage.
-                        counts.record(&t.state[..d], t.action as usize);
-                    }
-                    let rep = net.step(&tb)?;
-                    buffer.update_priorities(&batch.keys, &rep.priorities)?;
-                }
+        }
+        // Learn at the configured replay ratio.
+        while updates_done < updates_due(run, frames) {
+            buffer.sample_into(run.batch_size, beta_at(run, frames), &mut rng, &mut batch)?;
+            let pr = learner.update(&batch.items, &batch.weights)?;
+            buffer.update_priorities(&batch.keys, &pr)?;
+            updates_done += 1;
+        }
+        let recent_success = recent.iter().filter(|&&s| s).count() as f64 / recent.len().max(1) as f64;
+        if frames.is_multiple_of(1000) {
+            progress(&Progress {
+                frames,
+                updates: learner.net.updates,
+                episodes,
+                recent_success,
+                rl_share: rl_steps as f64 / steps.max(1) as f64,
+            });
+        }
+        if frames.is_multiple_of(run.stage_every) || frames == run.frames {
+            let dir = stage_dir(run_dir, frames);
+            std::fs::create_dir_all(&dir).map_err(|source| TrainError::Io {
+                path: dir.display().to_string(),
+                source,
+            })?;
+            // Resume state first: `meta.json` (written last by write_stage) marks the stage whole.
+            let pos = rng.get_word_pos();
+            let rs = ResumeState {
+                frames,
+                episodes,
+                updates_done,
+                sampler_word_pos: [(pos >> 64) as u64, pos as u64],
+                workers: workers.iter().map(Worker::state).collect(),
+                recent: recent.iter().copied().collect(),
+                rl_steps,
+                steps,
+            };
+            write_atomic(&dir.join(BUFFER_FILE), &buffer.encode())?;
+            write_atomic(
+                &dir.join(RESUME_FILE),
+                &serde_json::to_vec(&rs).expect("resume state serialises"),
+            )?;
+            let meta = StageMeta {
+                frames,
+                updates: learner.net.updates,
+                episodes,
+                wall_time_s: wall_before + t0.elapsed().as_secs_f64(),
+                run: run.clone(),
+                scenario: scenario.clone(),
+                code_version: env!("CARGO_PKG_VERSION").to_string(),
+                recent_success_rate: recent_success,
+                count_cells: learner.counts.cells(),
+                count_memory_bytes: learner.counts.memory_bytes(),
+            };
+            write_stage(&dir, &learner, &meta)?;
+            // Only the latest stage keeps the (large) buffer: resuming needs no older one.
+            if let Some(p) = prev_stage.replace(dir.clone()) {
+                let _ = std::fs::remove_file(p.join(BUFFER_FILE));
             }
-            let recent_success = recent.iter().filter(|&&s| s).count() as f64 / recent.len().max(1) as f64;
-            if frames.is_multiple_of(1000) {
-                progress(&Progress {
-                    frames,
-                    updates: net.updates,
-                    episodes,
-                    recent_success,
-                    rl_share: rl_steps as f64 / steps.max(1) as f64,
-                });
-            }
-            if frames.is_multiple_of(run.stage_every) || frames == run.frames {
-                let dir = run_dir.join("stages").join(format!("{frames:08}"));
-                std::fs::create_dir_all(&dir).map_err(|source| TrainError::Io {
-                    path: dir.display().to_string(),
-                    source,
-                })?;
-                net.save(&dir.join("ensemble.safetensors"))?;
-                write_atomic(&dir.join("counts.bin"), &counts.to_bytes())?;
-                let meta = StageMeta {
-                    frames,
-                    updates: net.updates,
-                    episodes,
-                    wall_time_s: t0.elapsed().as_secs_f64(),
-                    run: run.clone(),
-                    scenario: scenario.clone(),
-                    code_version: env!("CARGO_PKG_VERSION").to_string(),
-                    recent_success_rate: recent_success,
-                    count_cells: counts.cells(),
-                    count_memory_bytes: counts.memory_bytes(),
-                };
-                write_atomic(
-                    &dir.join("meta.json"),
-                    &serde_json::to_vec_pretty(&meta).expect("meta serialises"),
-                )?;
-                stages.push(dir);
-            }
-            if frames >= run.frames {
+            stages.push(dir);
+            if opts.stop_at.is_some_and(|s| frames >= s) {
                 break;
             }
         }
     }
     Ok(stages)
+}
+
+fn read(p: &Path) -> Result<Vec<u8>, TrainError> {
+    std::fs::read(p).map_err(|e| TrainError::Resume(format!("cannot read {}: {e}", p.display())))
 }
 
 /// A stage checkpoint loaded back: the ensemble, the counts and the metadata.
@@ -319,12 +444,17 @@ pub struct Stage {
 }
 
 impl Stage {
-    pub fn load(dir: &Path) -> Result<Stage, String> {
+    /// The stage's `meta.json` alone.
+    pub fn load_meta(dir: &Path) -> Result<StageMeta, String> {
         let meta_path = dir.join("meta.json");
-        let meta: StageMeta = serde_json::from_slice(
+        serde_json::from_slice(
             &std::fs::read(&meta_path).map_err(|e| format!("cannot read {}: {e}", meta_path.display()))?,
         )
-        .map_err(|e| format!("corrupt {}: {e}", meta_path.display()))?;
+        .map_err(|e| format!("corrupt {}: {e}", meta_path.display()))
+    }
+
+    pub fn load(dir: &Path) -> Result<Stage, String> {
+        let meta = Stage::load_meta(dir)?;
         let net_cfg = meta.run.net_config(&meta.scenario);
         let net = Ensemble::load(net_cfg, meta.run.train, meta.updates, &dir.join("ensemble.safetensors"))
             .map_err(|e| e.to_string())?;
@@ -366,8 +496,8 @@ mod tests {
     fn a_seeded_run_is_deterministic_and_its_stages_load() {
         let sc = Config::default();
         let (a, b) = (tmp("a"), tmp("b"));
-        let sa = train(&sc, &tiny(), &a, |_| {}).unwrap();
-        let sb = train(&sc, &tiny(), &b, |_| {}).unwrap();
+        let sa = train(&sc, &tiny(), &a, TrainOptions::default(), |_| {}).unwrap();
+        let sb = train(&sc, &tiny(), &b, TrainOptions::default(), |_| {}).unwrap();
         assert_eq!(sa.len(), 2);
         for (x, y) in sa.iter().zip(&sb) {
             for f in ["ensemble.safetensors", "counts.bin"] {
@@ -386,7 +516,7 @@ mod tests {
         // p_thres = 1 makes UBRL the baseline, decision for decision.
         let scn = Scenario::new(sc.clone());
         for i in 0..4 {
-            let s = episode_seed(77, i);
+            let s = sim::episode_seed(77, i);
             let mut u = Ubrl::new(
                 &stage.net,
                 &stage.counts,
@@ -395,8 +525,8 @@ mod tests {
                     n_thres: 0,
                 },
             );
-            let ru = actor::run_episode(&scn, s, &mut u);
-            let rb = actor::run_episode(&scn, s, &mut actor::Baseline);
+            let ru = sim::run_episode(&scn, s, &mut u);
+            let rb = sim::run_episode(&scn, s, &mut sim::Baseline);
             assert_eq!(ru, rb);
             assert_eq!(u.rl_decisions, 0);
         }
@@ -409,6 +539,46 @@ mod tests {
         assert!(e.contains("not a readable safetensors"), "{e}");
         std::fs::remove_file(sb[0].join("meta.json")).unwrap();
         assert!(Stage::load(&sb[0]).err().unwrap().contains("cannot read"));
+        std::fs::remove_dir_all(a).unwrap();
+        std::fs::remove_dir_all(b).unwrap();
+    }
+
+    #[test]
+    fn an_interrupted_run_resumes_bit_for_bit() {
+        let sc = Config::default();
+        let (a, b) = (tmp("ra"), tmp("rb"));
+        let full = train(&sc, &tiny(), &a, TrainOptions::default(), |_| {}).unwrap();
+        let first = train(
+            &sc,
+            &tiny(),
+            &b,
+            TrainOptions {
+                resume: false,
+                stop_at: Some(300),
+            },
+            |_| {},
+        )
+        .unwrap();
+        assert_eq!(first.len(), 1);
+        assert!(first[0].join(BUFFER_FILE).is_file());
+        // Without --resume an existing run is refused rather than overwritten.
+        let e = train(&sc, &tiny(), &b, TrainOptions::default(), |_| {}).unwrap_err();
+        assert!(e.to_string().contains("already holds stages"), "{e}");
+        // A different config is refused too.
+        let mut other = tiny();
+        other.replay_ratio = 0.25;
+        let e = train(&sc, &other, &b, TrainOptions { resume: true, stop_at: None }, |_| {}).unwrap_err();
+        assert!(e.to_string().contains("different config"), "{e}");
+        let rest = train(&sc, &tiny(), &b, TrainOptions { resume: true, stop_at: None }, |_| {}).unwrap();
+        assert_eq!(rest.len(), 1);
+        for f in ["ensemble.safetensors", "counts.bin", BUFFER_FILE, RESUME_FILE] {
+            assert_eq!(
+                std::fs::read(full[1].join(f)).unwrap(),
+                std::fs::read(rest[0].join(f)).unwrap(),
+                "{f} differs after resuming"
+            );
+        }
+        assert!(!first[0].join(BUFFER_FILE).exists(), "older stages drop the buffer");
         std::fs::remove_dir_all(a).unwrap();
         std::fs::remove_dir_all(b).unwrap();
     }

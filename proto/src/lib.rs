@@ -9,3 +9,7 @@ pub use tonic;
 pub mod replay {
     tonic::include_proto!("ubrl.replay.v1");
 }
+
+pub mod learner {
+    tonic::include_proto!("ubrl.learner.v1");
+}

@@ -13,11 +13,11 @@ use std::time::Duration;
 pub enum ClientError {
     #[error("invalid replay address {addr:?}: {reason}")]
     Address { addr: String, reason: String },
-    #[error("cannot connect to the replay service at {addr}: {reason}")]
+    #[error("cannot connect to {addr}: {reason}")]
     Connect { addr: String, reason: String },
     #[error("token is not valid header text")]
     Token,
-    #[error("replay call failed: {0}")]
+    #[error("gRPC call failed: {0}")]
     Rpc(#[from] tonic::Status),
     #[error("cannot start the client runtime: {0}")]
     Runtime(std::io::Error),
@@ -26,6 +26,16 @@ pub enum ClientError {
 /// Adds `authorization: Bearer <token>` to every request when a token is set.
 #[derive(Clone)]
 pub struct Bearer(Option<MetadataValue<tonic::metadata::Ascii>>);
+
+impl Bearer {
+    /// The interceptor for `token` (none: calls go out without the header).
+    pub fn new(token: Option<&str>) -> Result<Bearer, ClientError> {
+        Ok(Bearer(match token {
+            Some(t) => Some(format!("Bearer {t}").parse().map_err(|_| ClientError::Token)?),
+            None => None,
+        }))
+    }
+}
 
 impl tonic::service::Interceptor for Bearer {
     fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
@@ -40,6 +50,14 @@ pub type Client = ReplayClient<InterceptedService<Channel, Bearer>>;
 
 /// Connect to `addr` (`host:port` or `http://host:port`).
 pub async fn connect(addr: &str, token: Option<&str>) -> Result<Client, ClientError> {
+    Ok(ReplayClient::with_interceptor(channel(addr).await?, Bearer::new(token)?)
+        .max_decoding_message_size(MAX_MESSAGE)
+        .max_encoding_message_size(MAX_MESSAGE))
+}
+
+/// A gRPC channel to `addr` (`host:port` or `http://host:port`) with Nagle off and a 5 s connect
+/// timeout; the learner's clients use it too.
+pub async fn channel(addr: &str) -> Result<Channel, ClientError> {
     let uri = if addr.starts_with("http://") || addr.starts_with("https://") {
         addr.to_string()
     } else {
@@ -49,7 +67,7 @@ pub async fn connect(addr: &str, token: Option<&str>) -> Result<Client, ClientEr
         addr: addr.to_string(),
         reason: e.to_string(),
     })?;
-    let channel = endpoint
+    endpoint
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true)
         .connect()
@@ -60,14 +78,7 @@ pub async fn connect(addr: &str, token: Option<&str>) -> Result<Client, ClientEr
                 "{e} ({})",
                 std::error::Error::source(&e).map(|s| s.to_string()).unwrap_or_default()
             ),
-        })?;
-    let bearer = match token {
-        Some(t) => Some(format!("Bearer {t}").parse().map_err(|_| ClientError::Token)?),
-        None => None,
-    };
-    Ok(ReplayClient::with_interceptor(channel, Bearer(bearer))
-        .max_decoding_message_size(MAX_MESSAGE)
-        .max_encoding_message_size(MAX_MESSAGE))
+        })
 }
 
 /// Blocking pusher over the client-streaming `Push` RPC, for actors on other machines. Like the

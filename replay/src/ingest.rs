@@ -358,6 +358,21 @@ impl Publisher {
         }
     }
 
+    /// Transitions pushed but not yet acknowledged by the service (still queued in shared memory).
+    /// Actors wait while this is large: it is how the service's rate limiter reaches the acting loop.
+    pub fn unacked(&mut self) -> u64 {
+        if let Some(p) = &self.ports {
+            while let Ok(Some(sample)) = p.acks.receive() {
+                for a in sample.iter() {
+                    if a.actor_id == self.actor_id && a.incarnation == self.incarnation {
+                        self.acked = self.acked.max(a.next_seq);
+                    }
+                }
+            }
+        }
+        self.next_seq.saturating_sub(self.acked)
+    }
+
     /// Wait until the service acknowledges every transition pushed so far (it has taken them out of
     /// its queue and accounted for them). Call before exiting: what sits in shared memory lives only as
     /// long as this publisher's port.

@@ -120,7 +120,7 @@ fn serve_config(a: &ServeArgs) -> Result<ServeConfig> {
         None => ServeConfig::default(),
     };
     if let Some(p) = &a.scenario_config {
-        let sc = actor::Config::load(p).with_context(|| format!("loading scenario config {}", p.display()))?;
+        let sc = sim::Config::load(p).with_context(|| format!("loading scenario config {}", p.display()))?;
         cfg.obs_dim = sc.obs_dim();
         cfg.n_actions = sc.n_actions();
     }

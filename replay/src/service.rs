@@ -74,7 +74,7 @@ pub struct ServeConfig {
 
 impl Default for ServeConfig {
     fn default() -> Self {
-        let sc = actor::Config::default();
+        let sc = sim::Config::default();
         ServeConfig {
             grpc_addr: "127.0.0.1:50051".parse().unwrap(),
             token: None,
@@ -555,6 +555,14 @@ impl Replay for ReplayGrpc {
 /// Checks `authorization: Bearer <token>` on every call when a token is configured.
 #[derive(Clone)]
 pub struct Auth(Option<Arc<str>>);
+
+impl Auth {
+    /// Check `authorization: Bearer <token>` on every call when `token` is set (the learner's
+    /// service uses the same check).
+    pub fn new(token: Option<&str>) -> Auth {
+        Auth(token.map(Arc::from))
+    }
+}
 
 impl tonic::service::Interceptor for Auth {
     fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {

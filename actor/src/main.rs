@@ -1,0 +1,86 @@
+//! `actor`: one exploring actor process. Flag parsing only; see the library for the loop.
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+#[derive(Parser)]
+#[command(name = "actor", version, about = "UBRL actor: explores with the learner's latest weights, feeds the replay service")]
+struct Cli {
+    /// Actor id (distinct per actor of a run; names its iceoryx2 node).
+    #[arg(long)]
+    id: u32,
+    /// The learner's gRPC address (weights, configs, progress reports).
+    #[arg(long, default_value = "127.0.0.1:50052")]
+    learner: String,
+    /// Push transitions over gRPC to this replay address instead of shared memory (another machine).
+    #[arg(long)]
+    replay_grpc: Option<String>,
+    /// iceoryx2 service of the replay's transition stream (same machine).
+    #[arg(long, default_value = replay::ingest::DEFAULT_SERVICE)]
+    ipc_service: String,
+    /// Bearer token for the learner and the replay service.
+    #[arg(long, env = "UBRL_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// Transitions per push.
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    /// Seconds to wait for the learner's first weights.
+    #[arg(long, default_value_t = 60.0)]
+    connect_timeout: f64,
+    /// Seconds to keep retrying the replay service before giving up.
+    #[arg(long, default_value_t = 30.0)]
+    replay_timeout: f64,
+    /// Episode seed base (default: derived from the run seed, the id and the first weights version).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Stop after this many frames (default: when the learner reaches its budget).
+    #[arg(long)]
+    max_frames: Option<u64>,
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let opts = actor::ActorOptions {
+        id: cli.id,
+        learner: cli.learner,
+        learner_token: cli.token.clone(),
+        transport: match cli.replay_grpc {
+            Some(addr) => actor::Transport::Grpc { addr, token: cli.token },
+            None => actor::Transport::Ipc {
+                service: cli.ipc_service,
+            },
+        },
+        batch: cli.batch,
+        connect_timeout: Duration::from_secs_f64(cli.connect_timeout),
+        replay_timeout: Duration::from_secs_f64(cli.replay_timeout),
+        seed: cli.seed,
+        max_frames: cli.max_frames,
+    };
+    let shutdown = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, shutdown.clone()).context("installing signal handlers")?;
+    }
+    let s = actor::run(&opts, shutdown.clone()).with_context(|| format!("actor {}", cli.id))?;
+    let _ = shutdown.load(Ordering::Relaxed);
+    tracing::info!(
+        "actor {} done ({}): {} frames, {} episodes, {} successes, {} weight swaps, last version {}",
+        cli.id,
+        s.stopped_by,
+        s.frames,
+        s.episodes,
+        s.successes,
+        s.swaps,
+        s.last_version
+    );
+    println!("{}", serde_json::to_string(&s)?);
+    Ok(())
+}

@@ -1,0 +1,122 @@
+#!/usr/bin/env bash
+# Train and evaluate on one machine: replay service, learner and N actor processes, then `eval`
+# over every stage checkpoint. Ctrl-C stops every child and leaves no shared memory behind.
+#
+#   deploy/run-local.sh [N] [--frames F] [--run NAME] [--episodes E] [--stage-every S]
+#                       [--config FILE] [--scenario-config FILE]
+#
+# Defaults: N = 2 actors, 30,000 frames (a few minutes on 2 cores), run "local", 300 evaluation
+# episodes per policy and stage. The paper's budget is `--frames 300000 --episodes 1000`.
+# Ports: UBRL_REPLAY_PORT (50051), UBRL_LEARNER_PORT (50052); iceoryx2 service: UBRL_IPC_SERVICE.
+set -euo pipefail
+
+cd "$(dirname "$0")/.."
+N=2
+FRAMES=30000
+RUN=local
+EPISODES=300
+STAGE_EVERY=""
+CONFIG=()
+SCENARIO=()
+if [[ $# -gt 0 && $1 =~ ^[0-9]+$ ]]; then N=$1; shift; fi
+while [[ $# -gt 0 ]]; do
+  case $1 in
+    --frames) FRAMES=$2; shift 2 ;;
+    --run) RUN=$2; shift 2 ;;
+    --episodes) EPISODES=$2; shift 2 ;;
+    --stage-every) STAGE_EVERY=$2; shift 2 ;;
+    --config) CONFIG=(--config "$2"); shift 2 ;;
+    --scenario-config) SCENARIO=(--scenario-config "$2"); shift 2 ;;
+    -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
+    *) echo "run-local.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
+  esac
+done
+if [[ -z $STAGE_EVERY ]]; then
+  STAGE_EVERY=$(( FRAMES >= 200000 ? 20000 : (FRAMES / 3 > 0 ? FRAMES / 3 : FRAMES) ))
+fi
+REPLAY_PORT=${UBRL_REPLAY_PORT:-50051}
+LEARNER_PORT=${UBRL_LEARNER_PORT:-50052}
+IPC=${UBRL_IPC_SERVICE:-ubrl/replay/transitions/v1}
+RUN_DIR=runs/$RUN
+LOGS=$RUN_DIR/logs
+
+echo "building (release)..."
+cargo build --release -q -p replay -p learner -p actor -p eval
+BIN=target/release
+mkdir -p "$LOGS"
+
+PIDS=()
+cleanup() {
+  local code=$?
+  trap - INT TERM EXIT
+  for p in "${PIDS[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
+  for _ in $(seq 50); do
+    local alive=0
+    for p in "${PIDS[@]}"; do kill -0 "$p" 2>/dev/null && alive=1; done
+    [[ $alive == 0 ]] && break
+    sleep 0.1
+  done
+  for p in "${PIDS[@]}"; do kill -KILL "$p" 2>/dev/null || true; done
+  exit "$code"
+}
+trap cleanup INT TERM EXIT
+
+wait_for() { # file pattern seconds
+  for _ in $(seq $(( $3 * 10 ))); do
+    grep -q "$2" "$1" 2>/dev/null && return 0
+    sleep 0.1
+  done
+  echo "run-local.sh: timed out waiting for '$2' in $1:" >&2; tail -n 20 "$1" >&2; return 1
+}
+
+T0=$(date +%s)
+# The replay service holds the run's buffer; its capacity, alpha and samples-per-insert limit come
+# from the run config (so actors cannot outrun the learner).
+RCFG=$LOGS/replay.toml
+"$BIN/learner" replay-config --run "$RUN" --frames "$FRAMES" "${CONFIG[@]}" "${SCENARIO[@]}" >"$RCFG"
+"$BIN/replay" serve --config "$RCFG" --grpc-addr "127.0.0.1:$REPLAY_PORT" --ipc-service "$IPC" \
+  >"$LOGS/replay.log" 2>&1 &
+PIDS+=($!)
+wait_for "$LOGS/replay.log" "replay ready" 30
+
+"$BIN/learner" serve --run "$RUN" --frames "$FRAMES" --stage-every "$STAGE_EVERY" \
+  --replay "127.0.0.1:$REPLAY_PORT" --listen "127.0.0.1:$LEARNER_PORT" "${CONFIG[@]}" "${SCENARIO[@]}" \
+  >"$LOGS/learner.log" 2>"$LOGS/learner.err" &
+LEARNER=$!
+PIDS+=($LEARNER)
+wait_for "$LOGS/learner.log" "learner listening" 60
+
+for i in $(seq 0 $(( N - 1 ))); do
+  "$BIN/actor" --id "$i" --learner "127.0.0.1:$LEARNER_PORT" --ipc-service "$IPC" \
+    >"$LOGS/actor-$i.log" 2>&1 &
+  PIDS+=($!)
+done
+echo "training $RUN: $N actors, $FRAMES frames, a stage every $STAGE_EVERY (logs in $LOGS)"
+
+# One progress line: the learner writes it (frames, frames/s, updates/s, version lag, success).
+last=""
+while kill -0 "$LEARNER" 2>/dev/null; do
+  line=$(grep '^frames' "$LOGS/learner.err" | tail -n1 || true)
+  if [[ -n $line && $line != "$last" ]]; then
+    if [[ -t 1 ]]; then printf '\r\033[2K%s' "$line"; else echo "$line"; fi
+    last=$line
+  fi
+  sleep 1
+done
+echo
+if ! wait "$LEARNER"; then
+  echo "run-local.sh: the learner failed:" >&2; tail -n 20 "$LOGS/learner.err" >&2; exit 1
+fi
+# Actors stop on the learner's budget message; then the replay service (its stats go to its log).
+for p in "${PIDS[@]:2}"; do wait "$p" || echo "run-local.sh: an actor exited with an error (see $LOGS)" >&2; done
+kill -TERM "${PIDS[0]}" 2>/dev/null || true
+wait "${PIDS[0]}" || true
+PIDS=()
+T1=$(date +%s)
+grep -h "replay stopped" "$LOGS/replay.log" || true
+echo "training took $(( T1 - T0 )) s"
+
+"$BIN/eval" stages --run "$RUN_DIR" --episodes "$EPISODES"
+T2=$(date +%s)
+echo "evaluation took $(( T2 - T1 )) s; total $(( T2 - T0 )) s"
+echo "report: $RUN_DIR/stages.json (and the table above)"

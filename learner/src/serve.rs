@@ -1,0 +1,579 @@
+//! The distributed learner (the `learner serve` process): samples from the replay service over gRPC
+//! with one batch prefetched, trains the ensemble with the same [`Learner`] as single-process
+//! training, writes priorities back asynchronously, publishes versioned weights and the count table
+//! to actors over a latest-wins gRPC server stream, writes a stage checkpoint at every stage
+//! boundary, resumes from the latest stage after a restart, and stops at the frame budget.
+//!
+//! A stage at `F` frames holds the weights after exactly `updates_due(F)` updates, as in
+//! single-process training; the replay's accepted-transition count is the run's frame count.
+
+use crate::counts::TrainCounts;
+use crate::net::Ensemble;
+use crate::train::{beta_at, stage_dir, stage_dirs, updates_due, write_stage, Learner, RunConfig, Stage, StageMeta};
+use proto::learner::learner_server::{Learner as LearnerRpc, LearnerServer};
+use proto::learner::{ActorReport, ReportReply, StatusReply, StatusRequest, SubscribeRequest, Weights};
+use proto::replay::{SampleReply, SampleRequest, StatsRequest, UpdatePrioritiesRequest};
+use proto::tonic::{self, Request, Response, Status};
+use sim::Config;
+use std::collections::BTreeMap;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::sync::{mpsc, watch};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("invalid learner options: {0}")]
+    Config(String),
+    #[error(transparent)]
+    Train(#[from] crate::train::TrainError),
+    #[error("cannot resume from {path}: {reason}")]
+    Resume { path: String, reason: String },
+    #[error("cannot listen on {addr}: {source}")]
+    Bind { addr: SocketAddr, source: std::io::Error },
+    #[error("replay service: {0}")]
+    Replay(String),
+    #[error("cannot start the runtime: {0}")]
+    Runtime(std::io::Error),
+}
+
+/// Where the learner listens and what it talks to.
+#[derive(Clone, Debug)]
+pub struct ServeOptions {
+    /// The replay service's gRPC address.
+    pub replay: String,
+    /// Token for the replay service.
+    pub replay_token: Option<String>,
+    /// Weight-stream listen address (loopback unless told otherwise; anything else needs `token`).
+    pub listen: SocketAddr,
+    /// Bearer token actors must present.
+    pub token: Option<String>,
+    /// Publish new weights at most this often (and at every stage).
+    pub publish_every: Duration,
+    /// Keep retrying the replay service this long before giving up (at start and after it dies).
+    pub replay_timeout: Duration,
+    /// After the budget, keep the stream open this long so actors receive `stop`.
+    pub linger: Duration,
+}
+
+impl Default for ServeOptions {
+    fn default() -> Self {
+        ServeOptions {
+            replay: "127.0.0.1:50051".into(),
+            replay_token: None,
+            listen: "127.0.0.1:50052".parse().unwrap(),
+            token: None,
+            publish_every: Duration::from_secs(1),
+            replay_timeout: Duration::from_secs(60),
+            linger: Duration::from_secs(2),
+        }
+    }
+}
+
+impl ServeOptions {
+    pub fn validate(&self) -> Result<(), ServeError> {
+        if !self.listen.ip().is_loopback() && self.token.is_none() {
+            return Err(ServeError::Config(format!(
+                "listening on non-loopback address {} requires a token (--token or UBRL_TOKEN)",
+                self.listen
+            )));
+        }
+        if self.publish_every.is_zero() {
+            return Err(ServeError::Config("publish_every must be positive".into()));
+        }
+        Ok(())
+    }
+}
+
+/// What the progress callback sees about once a second.
+#[derive(Clone, Debug, Default)]
+pub struct ServeProgress {
+    pub frames: u64,
+    pub frames_budget: u64,
+    pub updates: u64,
+    pub updates_per_s: f64,
+    pub frames_per_s: f64,
+    pub version: u64,
+    pub actors: Vec<ActorReport>,
+}
+
+impl ServeProgress {
+    /// Largest gap between the published version and what an actor acts with (in updates).
+    pub fn max_lag(&self) -> Option<u64> {
+        self.actors.iter().map(|a| self.version.saturating_sub(a.version)).max()
+    }
+
+    /// Success rate over the actors' recent episodes.
+    pub fn recent_success(&self) -> Option<f64> {
+        let n: u32 = self.actors.iter().map(|a| a.recent_episodes).sum();
+        let s: u32 = self.actors.iter().map(|a| a.recent_successes).sum();
+        (n > 0).then(|| s as f64 / n as f64)
+    }
+}
+
+/// The shared state behind the gRPC service.
+struct Shared {
+    weights: watch::Receiver<Arc<Weights>>,
+    status: Mutex<StatusReply>,
+    actors: Mutex<BTreeMap<u32, ActorReport>>,
+    subscribers: Arc<AtomicU64>,
+}
+
+struct Rpc(Arc<Shared>);
+
+/// Decrements the subscriber count when a stream is dropped.
+struct SubGuard(Arc<AtomicU64>);
+impl Drop for SubGuard {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+type WeightStream = std::pin::Pin<Box<dyn tokio_stream::Stream<Item = Result<Weights, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl LearnerRpc for Rpc {
+    type SubscribeStream = WeightStream;
+
+    async fn subscribe(&self, req: Request<SubscribeRequest>) -> Result<Response<WeightStream>, Status> {
+        use tokio_stream::StreamExt;
+        let _ = req.into_inner();
+        self.0.subscribers.fetch_add(1, Ordering::Relaxed);
+        let guard = SubGuard(self.0.subscribers.clone());
+        // A watch channel keeps only the newest value: a slow subscriber skips versions.
+        let stream = tokio_stream::wrappers::WatchStream::new(self.0.weights.clone()).map(move |w| {
+                let _ = &guard;
+                Ok(Weights::clone(&w))
+            });
+        Ok(Response::new(Box::pin(stream)))
+    }
+
+    async fn status(&self, _: Request<StatusRequest>) -> Result<Response<StatusReply>, Status> {
+        let mut s = self.0.status.lock().unwrap().clone();
+        s.subscribers = self.0.subscribers.load(Ordering::Relaxed);
+        s.actors = self.0.actors.lock().unwrap().values().cloned().collect();
+        Ok(Response::new(s))
+    }
+
+    async fn report(&self, req: Request<ActorReport>) -> Result<Response<ReportReply>, Status> {
+        let r = req.into_inner();
+        self.0.actors.lock().unwrap().insert(r.actor_id, r);
+        Ok(Response::new(ReportReply {}))
+    }
+}
+
+/// The configs actors receive with every weight message.
+#[derive(serde::Serialize, serde::Deserialize)]
+pub struct RunConfigs {
+    pub run: RunConfig,
+    pub scenario: Config,
+}
+
+fn weights_message(
+    learner: &Learner,
+    incarnation: u64,
+    frames: u64,
+    config_json: &str,
+    stop: bool,
+) -> Result<Weights, ServeError> {
+    Ok(Weights {
+        incarnation,
+        version: learner.net.updates,
+        ensemble: learner.net.online_to_bytes().map_err(crate::train::TrainError::from)?.into(),
+        counts: learner.counts.to_bytes().into(),
+        stop,
+        frames,
+        config_json: config_json.to_string(),
+    })
+}
+
+/// The replay service settings a run needs (TOML for `replay serve --config`): capacity, α and
+/// heads from the run, the scenario's shapes, and a samples-per-insert limit of
+/// `replay_ratio × batch_size` with about 64 frames of slack, so actors cannot outrun the learner.
+pub fn replay_config_toml(run: &RunConfig, sc: &Config) -> String {
+    let spi = run.replay_ratio * run.batch_size as f64;
+    let max_batch = (run.batch_size * 4).max(64);
+    let error_buffer = spi.max(1.0) + max_batch as f64 + 64.0 * spi.max(1.0);
+    format!(
+        "capacity = {}\nalpha = {}\nsamples_per_insert = {spi}\nmin_size_to_sample = {}\nerror_buffer = {error_buffer}\nmax_sample_batch = {max_batch}\nobs_dim = {}\nn_actions = {}\nn_heads = {}\nseed = {}\n",
+        run.capacity,
+        run.alpha,
+        run.learning_starts.max(run.batch_size as u64),
+        sc.obs_dim(),
+        sc.n_actions(),
+        run.heads,
+        run.seed
+    )
+}
+
+/// Decode a weight message into a model (the actor side).
+pub fn decode_weights(w: &Weights, run: &RunConfig, sc: &Config) -> Result<crate::rollout::Model, String> {
+    let net = Ensemble::from_bytes(
+        run.net_config(sc),
+        run.train,
+        w.version,
+        &w.ensemble,
+        crate::net::Parts::Online,
+    )
+    .map_err(|e| format!("weights version {}: {e}", w.version))?;
+    let counts = TrainCounts::from_bytes(&w.counts).map_err(|e| format!("counts version {}: {e}", w.version))?;
+    Ok(crate::rollout::Model {
+        net,
+        counts,
+        version: w.version,
+    })
+}
+
+/// A sampled batch decoded and ready to train on.
+struct Sampled {
+    items: Vec<replay::Transition>,
+    keys: Vec<u64>,
+    weights: Vec<f32>,
+}
+
+fn decode_sample(r: SampleReply) -> Result<Sampled, String> {
+    let items = replay::wire::from_columns(&r.batch.unwrap_or_default()).map_err(|e| e.to_string())?;
+    if items.len() != r.keys.len() || items.len() != r.weights.len() {
+        return Err("sample reply columns disagree in length".into());
+    }
+    Ok(Sampled {
+        items,
+        keys: r.keys,
+        weights: r.weights,
+    })
+}
+
+/// Run the learner until the frame budget is trained (or `stop` is raised). Returns the stages written.
+pub fn serve(
+    scenario: &Config,
+    run: &RunConfig,
+    run_dir: &Path,
+    opts: &ServeOptions,
+    stop: Arc<AtomicBool>,
+    mut progress: impl FnMut(&ServeProgress),
+    on_listening: impl FnOnce(SocketAddr),
+) -> Result<Vec<PathBuf>, ServeError> {
+    run.validate()?;
+    opts.validate()?;
+    let t0 = Instant::now();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(ServeError::Runtime)?;
+
+    // Resume from the latest stage, or start fresh.
+    let (mut learner, mut next_stage, wall_before, episodes_before) = match stage_dirs(run_dir).last() {
+        Some(last) => {
+            let stage = Stage::load(last).map_err(|reason| ServeError::Resume {
+                path: last.display().to_string(),
+                reason,
+            })?;
+            if stage.meta.run != *run || stage.meta.scenario != *scenario {
+                return Err(ServeError::Resume {
+                    path: last.display().to_string(),
+                    reason: "the stage was trained with a different config".into(),
+                });
+            }
+            tracing::info!(
+                "resuming from {} ({} frames, {} updates)",
+                last.display(),
+                stage.meta.frames,
+                stage.meta.updates
+            );
+            let next = stage.meta.frames + run.stage_every;
+            (
+                Learner::new(stage.net, stage.counts),
+                next.min(run.frames.max(stage.meta.frames)),
+                stage.meta.wall_time_s,
+                stage.meta.episodes,
+            )
+        }
+        None => (
+            Learner::new(
+                Ensemble::new(run.net_config(scenario), run.train, run.seed).map_err(crate::train::TrainError::from)?,
+                TrainCounts::new(run.counts, scenario.obs_dim()).map_err(crate::train::TrainError::from)?,
+            ),
+            run.stage_every.min(run.frames),
+            0.0,
+            0,
+        ),
+    };
+    if let Some(last) = stage_dirs(run_dir).last() {
+        if Stage::load_meta(last).map(|m| m.frames >= run.frames).unwrap_or(false) {
+            return Err(ServeError::Config(format!(
+                "{} already reached the {}-frame budget",
+                run_dir.display(),
+                run.frames
+            )));
+        }
+    }
+    // Tells a restarted learner's versions (which restart at the stage's update count) from old ones.
+    let incarnation = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(1, |d| d.as_nanos() as u64)
+        ^ std::process::id() as u64;
+    let config_json = serde_json::to_string(&RunConfigs {
+        run: run.clone(),
+        scenario: scenario.clone(),
+    })
+    .expect("configs serialise");
+
+    // The weight stream.
+    let (wtx, wrx) = watch::channel(Arc::new(weights_message(&learner, incarnation, 0, &config_json, false)?));
+    let shared = Arc::new(Shared {
+        weights: wrx,
+        status: Mutex::new(StatusReply {
+            frames_budget: run.frames,
+            ..Default::default()
+        }),
+        actors: Mutex::new(BTreeMap::new()),
+        subscribers: Arc::new(AtomicU64::new(0)),
+    });
+    let listener = rt
+        .block_on(tokio::net::TcpListener::bind(opts.listen))
+        .map_err(|source| ServeError::Bind {
+            addr: opts.listen,
+            source,
+        })?;
+    let addr = listener.local_addr().map_err(|source| ServeError::Bind {
+        addr: opts.listen,
+        source,
+    })?;
+    let (server_stop_tx, server_stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let server = {
+        let svc = LearnerServer::new(Rpc(shared.clone()))
+            .max_encoding_message_size(replay::service::MAX_MESSAGE)
+            .max_decoding_message_size(replay::service::MAX_MESSAGE);
+        let svc = tonic::service::interceptor::InterceptedService::new(
+            svc,
+            replay::service::Auth::new(opts.token.as_deref()),
+        );
+        let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+        rt.spawn(
+            tonic::transport::Server::builder()
+                .add_service(svc)
+                .serve_with_incoming_shutdown(incoming, async {
+                    let _ = server_stop_rx.await;
+                }),
+        )
+    };
+    on_listening(addr);
+
+    // The replay client, with retries while the service is (re)starting.
+    let client = rt.block_on(connect_retry(&opts.replay, opts.replay_token.as_deref(), opts.replay_timeout, &stop))?;
+    let frames = Arc::new(AtomicU64::new(0));
+    let replay_ok = Arc::new(AtomicBool::new(true));
+    // Milliseconds since t0 of the last successful Stats call.
+    let replay_seen = Arc::new(AtomicU64::new(0));
+    let done = Arc::new(AtomicBool::new(false));
+
+    // Frame counter: the replay's accepted transitions, polled.
+    rt.spawn({
+        let (mut c, frames, done, ok) = (client.clone(), frames.clone(), done.clone(), replay_ok.clone());
+        let seen = replay_seen.clone();
+        async move {
+            while !done.load(Ordering::Relaxed) {
+                match c.stats(StatsRequest {}).await {
+                    Ok(s) => {
+                        frames.fetch_max(s.into_inner().inserted, Ordering::Relaxed);
+                        seen.store(t0.elapsed().as_millis() as u64, Ordering::Relaxed);
+                        if !ok.swap(true, Ordering::Relaxed) {
+                            tracing::info!("replay service reachable again");
+                        }
+                    }
+                    Err(e) => {
+                        if ok.swap(false, Ordering::Relaxed) {
+                            tracing::warn!("replay stats failed ({e}); retrying");
+                        }
+                    }
+                }
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+    });
+
+    // Prefetch: keep one decoded batch waiting while the current one trains.
+    let issued = Arc::new(AtomicU64::new(learner.net.updates));
+    let (btx, mut brx) = mpsc::channel::<Sampled>(1);
+    rt.spawn({
+        let (mut c, frames, done, issued, run) = (client.clone(), frames.clone(), done.clone(), issued.clone(), run.clone());
+        async move {
+            let mut warned = false;
+            while !done.load(Ordering::Relaxed) {
+                let f = frames.load(Ordering::Relaxed).min(run.frames);
+                if issued.load(Ordering::Relaxed) >= updates_due(&run, f) {
+                    tokio::time::sleep(Duration::from_millis(2)).await;
+                    continue;
+                }
+                let req = SampleRequest {
+                    batch_size: run.batch_size as u32,
+                    beta: beta_at(&run, f),
+                    wait_ms: 200,
+                };
+                match c.sample(req).await.map_err(|e| e.to_string()).and_then(|r| decode_sample(r.into_inner())) {
+                    Ok(b) => {
+                        warned = false;
+                        issued.fetch_add(1, Ordering::Relaxed);
+                        if btx.send(b).await.is_err() {
+                            break;
+                        }
+                    }
+                    Err(e) => {
+                        if !warned {
+                            tracing::warn!("replay sample failed ({e}); retrying");
+                            warned = true;
+                        }
+                        tokio::time::sleep(Duration::from_millis(100)).await;
+                    }
+                }
+            }
+        }
+    });
+
+    // Priorities go back without blocking training; keys of evicted items are ignored there.
+    let (ptx, mut prx) = mpsc::unbounded_channel::<(Vec<u64>, Vec<f32>)>();
+    let prio_task = rt.spawn({
+        let mut c = client.clone();
+        async move {
+            while let Some((keys, priorities)) = prx.recv().await {
+                if let Err(e) = c.update_priorities(UpdatePrioritiesRequest { keys, priorities }).await {
+                    tracing::debug!("priority update dropped: {e}");
+                }
+            }
+        }
+    });
+
+    let mut stages = Vec::new();
+    let mut last_publish = Instant::now();
+    let mut last_progress = Instant::now();
+    let (mut rate_t, mut rate_updates, mut rate_frames) = (Instant::now(), learner.net.updates, 0u64);
+    let (mut ups, mut fps) = (0.0, 0.0);
+    let result = loop {
+        if stop.load(Ordering::Relaxed) {
+            tracing::info!("stop requested at {} updates", learner.net.updates);
+            break Ok(());
+        }
+        let f = frames.load(Ordering::Relaxed);
+        // A stage is written once its updates are done (weights are then exactly those of F frames).
+        if f >= next_stage && learner.net.updates >= updates_due(run, next_stage) && next_stage > 0 {
+            let dir = stage_dir(run_dir, next_stage);
+            let reports: Vec<ActorReport> = shared.actors.lock().unwrap().values().cloned().collect();
+            let episodes = reports.iter().map(|a| a.episodes).sum::<u64>();
+            let recent_n: u32 = reports.iter().map(|a| a.recent_episodes).sum();
+            let recent_s: u32 = reports.iter().map(|a| a.recent_successes).sum();
+            let meta = StageMeta {
+                frames: next_stage,
+                updates: learner.net.updates,
+                episodes: episodes.max(episodes_before),
+                wall_time_s: wall_before + t0.elapsed().as_secs_f64(),
+                run: run.clone(),
+                scenario: scenario.clone(),
+                code_version: env!("CARGO_PKG_VERSION").to_string(),
+                recent_success_rate: recent_s as f64 / recent_n.max(1) as f64,
+                count_cells: learner.counts.cells(),
+                count_memory_bytes: learner.counts.memory_bytes(),
+            };
+            write_stage(&dir, &learner, &meta)?;
+            tracing::info!("stage {} written ({} updates)", dir.display(), learner.net.updates);
+            stages.push(dir);
+            shared.status.lock().unwrap().stages_written += 1;
+            let finished = next_stage >= run.frames;
+            wtx.send_replace(Arc::new(weights_message(&learner, incarnation, f, &config_json, finished)?));
+            last_publish = Instant::now();
+            if finished {
+                break Ok(());
+            }
+            next_stage = (next_stage + run.stage_every).min(run.frames);
+        }
+        let due = updates_due(run, f.min(run.frames));
+        if learner.net.updates < due {
+            let b = rt.block_on(async { tokio::time::timeout(Duration::from_millis(50), brx.recv()).await });
+            if let Ok(Some(b)) = b {
+                let pr = learner.update(&b.items, &b.weights)?;
+                let _ = ptx.send((b.keys, pr));
+            }
+        } else {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        // Actors stop as soon as the budget is collected; the remaining updates need no new data.
+        let budget_reached = f >= run.frames;
+        if last_publish.elapsed() >= opts.publish_every || (budget_reached && !wtx.borrow().stop) {
+            wtx.send_replace(Arc::new(weights_message(
+                &learner,
+                incarnation,
+                f,
+                &config_json,
+                budget_reached,
+            )?));
+            last_publish = Instant::now();
+        }
+        let since_seen = t0.elapsed().saturating_sub(Duration::from_millis(replay_seen.load(Ordering::Relaxed)));
+        if !replay_ok.load(Ordering::Relaxed) && since_seen > opts.replay_timeout {
+            break Err(ServeError::Replay(format!(
+                "unreachable at {} for {:.0} s",
+                opts.replay,
+                opts.replay_timeout.as_secs_f64()
+            )));
+        }
+        if rate_t.elapsed() >= Duration::from_secs(2) {
+            let dt = rate_t.elapsed().as_secs_f64();
+            ups = (learner.net.updates - rate_updates) as f64 / dt;
+            fps = f.saturating_sub(rate_frames) as f64 / dt;
+            (rate_t, rate_updates, rate_frames) = (Instant::now(), learner.net.updates, f);
+        }
+        {
+            let mut s = shared.status.lock().unwrap();
+            s.version = learner.net.updates;
+            s.updates = learner.net.updates;
+            s.frames = f;
+            s.updates_per_s = ups;
+        }
+        if last_progress.elapsed() >= Duration::from_millis(500) {
+            last_progress = Instant::now();
+            progress(&ServeProgress {
+                frames: f,
+                frames_budget: run.frames,
+                updates: learner.net.updates,
+                updates_per_s: ups,
+                frames_per_s: fps,
+                version: wtx.borrow().version,
+                actors: shared.actors.lock().unwrap().values().cloned().collect(),
+            });
+        }
+    };
+    shared.status.lock().unwrap().done = true;
+    done.store(true, Ordering::Relaxed);
+    drop(ptx);
+    // Let queued priority updates go out, and actors see `stop`.
+    rt.block_on(async {
+        let _ = tokio::time::timeout(Duration::from_secs(2), prio_task).await;
+        tokio::time::sleep(opts.linger).await;
+    });
+    let _ = server_stop_tx.send(());
+    rt.block_on(async {
+        let _ = tokio::time::timeout(Duration::from_secs(2), server).await;
+    });
+    rt.shutdown_timeout(Duration::from_secs(1));
+    result.map(|_| stages)
+}
+
+async fn connect_retry(
+    addr: &str,
+    token: Option<&str>,
+    timeout: Duration,
+    stop: &AtomicBool,
+) -> Result<replay::client::Client, ServeError> {
+    let t0 = Instant::now();
+    loop {
+        match replay::client::connect(addr, token).await {
+            Ok(c) => return Ok(c),
+            Err(e) if t0.elapsed() >= timeout || stop.load(Ordering::Relaxed) => {
+                return Err(ServeError::Replay(e.to_string()))
+            }
+            Err(_) => tokio::time::sleep(Duration::from_millis(200)).await,
+        }
+    }
+}

@@ -1,0 +1,22 @@
+//! The T-junction world: simulator, Frenet lattice planner, controllers, observations and the
+//! rule-based driving policies that every learned policy is measured against.
+//!
+//! **Invariant**: nothing in this crate does IO. An episode is a pure function of (config, seed,
+//! actions).
+
+pub mod config;
+pub mod control;
+pub mod episode;
+pub mod geom;
+pub mod map;
+pub mod obs;
+pub mod path;
+pub mod planner;
+pub mod poly;
+pub mod world;
+
+pub use config::{Config, ConfigError};
+pub use episode::{
+    episode_seed, run_episode, Baseline, Episode, EpisodeError, EpisodeSummary, Oracle, Outcome, Policy, Scenario,
+    StepInfo,
+};
