@@ -5,14 +5,14 @@
 #   deploy/run-local.sh [N] [--frames F] [--run NAME] [--episodes E] [--stage-every S]
 #                       [--config FILE] [--scenario-config FILE]
 #
-# Defaults: N = 2 actors, 30,000 frames (a few minutes on 2 cores), run "local", 300 evaluation
+# Defaults: N = 2 actors, 20,000 frames (a few minutes on 2 cores), run "local", 300 evaluation
 # episodes per policy and stage. The paper's budget is `--frames 300000 --episodes 1000`.
 # Ports: UBRL_REPLAY_PORT (50051), UBRL_LEARNER_PORT (50052); iceoryx2 service: UBRL_IPC_SERVICE.
 set -euo pipefail
 
 cd "$(dirname "$0")/.."
 N=2
-FRAMES=30000
+FRAMES=20000
 RUN=local
 EPISODES=300
 STAGE_EVERY=""

@@ -68,10 +68,16 @@ pub struct ActorOptions {
 impl ActorOptions {
     pub fn validate(&self) -> Result<(), ActorError> {
         if self.batch == 0 || self.batch > 4096 {
-            return Err(ActorError::Config(format!("batch must be in 1..=4096, got {}", self.batch)));
+            return Err(ActorError::Config(format!(
+                "batch must be in 1..=4096, got {}",
+                self.batch
+            )));
         }
         if self.id >= 1 << 16 {
-            return Err(ActorError::Config(format!("actor id {} is too large (max 65535)", self.id)));
+            return Err(ActorError::Config(format!(
+                "actor id {} is too large (max 65535)",
+                self.id
+            )));
         }
         Ok(())
     }
@@ -114,8 +120,8 @@ struct Counters {
 }
 
 enum Sink {
-    Ipc(Publisher),
-    Grpc(GrpcPusher),
+    Ipc(Box<Publisher>),
+    Grpc(Box<GrpcPusher>),
 }
 
 impl Sink {
@@ -123,6 +129,14 @@ impl Sink {
         match self {
             Sink::Ipc(p) => p.push_batch(ts).map_err(|e| e.to_string()),
             Sink::Grpc(p) => p.push_batch(ts).map(|_| ()).map_err(|e| e.to_string()),
+        }
+    }
+
+    /// The service is there (a failed push was backpressure, not absence).
+    fn present(&self) -> bool {
+        match self {
+            Sink::Ipc(p) => p.service_present(),
+            Sink::Grpc(_) => true,
         }
     }
 
@@ -196,10 +210,20 @@ fn act(
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    let configs = latest.configs.lock().unwrap().take().expect("configs arrive with the first weights");
+    let configs = latest
+        .configs
+        .lock()
+        .unwrap()
+        .take()
+        .expect("configs arrive with the first weights");
     let (run, sc) = (configs.run, Scenario::new(configs.scenario));
     let mut seen = latest.seq.load(Ordering::Acquire);
-    let mut model = latest.model.lock().unwrap().clone().expect("a model arrives with its seq");
+    let mut model = latest
+        .model
+        .lock()
+        .unwrap()
+        .clone()
+        .expect("a model arrives with its seq");
     let seed = opts
         .seed
         .unwrap_or_else(|| run.seed ^ model.version.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xac7);
@@ -219,22 +243,16 @@ fn act(
             None
         }
     };
-    let window = (4 * opts.batch) as u64;
     let stopped_by = loop {
         if let Some(r) = stop_reason(summary.frames) {
             break r;
         }
-        // Flow control: while the service holds back (its samples-per-insert limit keeps actors
-        // from outrunning the learner) it stops acknowledging; wait rather than queue stale data.
-        let t_wait = Instant::now();
-        while sink.unacked() > window && stop_reason(summary.frames).is_none() {
-            if t_wait.elapsed() > opts.replay_timeout {
-                return Err(ActorError::Replay {
-                    secs: opts.replay_timeout.as_secs_f64(),
-                    last: format!("{} transitions unacknowledged", sink.unacked()),
-                });
-            }
-            std::thread::sleep(Duration::from_millis(1));
+        // Flow control: at most one batch in flight. The service takes publishers in a fixed order,
+        // so an actor that kept its queue full would starve the others whenever the service's
+        // samples-per-insert limit holds inserts back; waiting for the acknowledgement first gives
+        // every actor its turn.
+        while sink.unacked() > 0 && stop_reason(summary.frames).is_none() && sink.present() {
+            std::thread::sleep(Duration::from_micros(200));
         }
         // Swap in newer weights between decisions (an Arc clone; decoding happened elsewhere).
         let s = latest.seq.load(Ordering::Acquire);
@@ -245,7 +263,12 @@ fn act(
                 summary.swaps += 1;
             }
         }
-        let out = worker.step(&sc, Some(model.view()), latest.frames.load(Ordering::Relaxed), &run.explore)?;
+        let out = worker.step(
+            &sc,
+            Some(model.view()),
+            latest.frames.load(Ordering::Relaxed),
+            &run.explore,
+        )?;
         let _ = out.branch == ExploreBranch::Baseline;
         pending.push(out.transition);
         summary.frames += 1;
@@ -280,7 +303,10 @@ fn act(
     let flush_wait = if budget_done() { 0.5 } else { 5.0 };
     if let Err(e) = sink.flush(Duration::from_secs_f64(flush_wait)) {
         if !budget_done() {
-            return Err(ActorError::Replay { secs: flush_wait, last: e });
+            return Err(ActorError::Replay {
+                secs: flush_wait,
+                last: e,
+            });
         }
         undelivered += sink.unacked();
     }
@@ -304,10 +330,10 @@ fn connect_sink(opts: &ActorOptions) -> Result<Sink, ActorError> {
                 },
                 opts.id,
             )
-            .map(Sink::Ipc)
+            .map(|p| Sink::Ipc(Box::new(p)))
             .map_err(|e| e.to_string()),
             Transport::Grpc { addr, token } => GrpcPusher::connect(addr, token.as_deref(), opts.id)
-                .map(Sink::Grpc)
+                .map(|p| Sink::Grpc(Box::new(p)))
                 .map_err(|e| e.to_string()),
         };
         match r {
@@ -340,6 +366,12 @@ fn deliver(
         match sink.push(ts) {
             Ok(()) => return Ok(true),
             Err(_) if abandon() => return Ok(false),
+            // Held back by a service that is there (the learner is behind or restarting): keep
+            // waiting; only a service that is gone for `replay_timeout` is an error.
+            Err(_) if sink.present() && !matches!(opts.transport, Transport::Grpc { .. }) => {
+                std::thread::sleep(Duration::from_millis(10));
+                continue;
+            }
             Err(last) if t0.elapsed() > opts.replay_timeout => {
                 return Err(ActorError::Replay {
                     secs: opts.replay_timeout.as_secs_f64(),
@@ -411,7 +443,8 @@ async fn receive(opts: ActorOptions, latest: Arc<Latest>, counters: Arc<Counters
                                         configs = Some((w.incarnation, rc.run, rc.scenario));
                                     }
                                     Err(e) => {
-                                        *latest.last_error.lock().unwrap() = ActorError::BadConfigs(e.to_string()).to_string();
+                                        *latest.last_error.lock().unwrap() =
+                                            ActorError::BadConfigs(e.to_string()).to_string();
                                         break;
                                     }
                                 }
@@ -451,7 +484,9 @@ async fn receive(opts: ActorOptions, latest: Arc<Latest>, counters: Arc<Counters
 }
 
 async fn report_loop(
-    mut client: LearnerClient<proto::tonic::service::interceptor::InterceptedService<proto::tonic::transport::Channel, Bearer>>,
+    mut client: LearnerClient<
+        proto::tonic::service::interceptor::InterceptedService<proto::tonic::transport::Channel, Bearer>,
+    >,
     id: u32,
     c: Arc<Counters>,
     t0: Instant,

@@ -7,7 +7,11 @@ use std::sync::Arc;
 use std::time::Duration;
 
 #[derive(Parser)]
-#[command(name = "actor", version, about = "UBRL actor: explores with the learner's latest weights, feeds the replay service")]
+#[command(
+    name = "actor",
+    version,
+    about = "UBRL actor: explores with the learner's latest weights, feeds the replay service"
+)]
 struct Cli {
     /// Actor id (distinct per actor of a run; names its iceoryx2 node).
     #[arg(long)]
@@ -43,9 +47,7 @@ struct Cli {
 
 fn main() -> Result<()> {
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();

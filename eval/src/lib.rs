@@ -4,8 +4,8 @@
 pub mod stages;
 pub mod stats;
 
-use sim::{episode_seed, run_episode, EpisodeSummary, Outcome, Policy, Scenario};
 use serde::Serialize;
+use sim::{episode_seed, run_episode, EpisodeSummary, Outcome, Policy, Scenario};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 

@@ -3,12 +3,17 @@
 //!
 //! Discretisation: every observation number is already normalised into [0, 1] (see `sim::obs`), so
 //! the paper's step 0.1·(max − min) is `1 / bins` with `bins = 10`; cell index
-//! `min(floor(v · bins), bins − 1)` per dimension, plus the action. Cells live in an R-tree (`rstar`),
-//! one entry per distinct cell with its count, so memory grows with distinct cells, not with samples,
-//! and a box of neighbouring cells can be queried (`radius` cells in every dimension).
+//! `min(floor(v · bins), bins − 1)` per dimension, plus the action. One entry per distinct cell with
+//! its count, so memory grows with distinct cells, not with samples. Counting is an ordered-map
+//! update (the learner records 64 pairs per update); the box query of `radius` neighbouring cells
+//! runs on an R-tree (`rstar`) bulk-loaded from the cells when first needed after a change. (Inserting
+//! every new cell into the 33-dimensional R-tree directly made splits dominate: a resumed learner
+//! managed 2 updates/s.)
 
 use rstar::primitives::GeomWithData;
 use rstar::{RTree, AABB};
+use std::collections::BTreeMap;
+use std::sync::OnceLock;
 
 /// Observation dimensions a cell can hold (the record's maximum) plus one for the action.
 pub const CELL_DIMS: usize = replay_obs_max() + 1;
@@ -66,13 +71,34 @@ impl Default for CountConfig {
 
 type Entry = GeomWithData<Cell, u32>;
 
+/// A cell's integer coordinates (the map key).
+type Key = [u16; CELL_DIMS];
+
 /// N_t(s, a) over discretised cells.
 #[derive(Clone, Debug)]
 pub struct TrainCounts {
     cfg: CountConfig,
     obs_dim: usize,
-    tree: RTree<Entry>,
+    cells: BTreeMap<Key, u32>,
+    /// The R-tree over `cells` for box queries, rebuilt after changes.
+    tree: OnceLock<RTree<Entry>>,
     total: u64,
+}
+
+fn key(c: &Cell) -> Key {
+    let mut k = [0u16; CELL_DIMS];
+    for (d, v) in k.iter_mut().zip(c.0) {
+        *d = v as u16;
+    }
+    k
+}
+
+fn cell_of(k: &Key) -> Cell {
+    let mut c = [0f32; CELL_DIMS];
+    for (d, v) in c.iter_mut().zip(k) {
+        *d = *v as f32;
+    }
+    Cell(c)
 }
 
 impl TrainCounts {
@@ -92,7 +118,8 @@ impl TrainCounts {
         Ok(TrainCounts {
             cfg,
             obs_dim,
-            tree: RTree::new(),
+            cells: BTreeMap::new(),
+            tree: OnceLock::new(),
             total: 0,
         })
     }
@@ -114,20 +141,22 @@ impl TrainCounts {
 
     /// Count one training use of `(s, a)`.
     pub fn record(&mut self, s: &[f32], a: usize) {
-        let c = self.cell(s, a);
+        let k = key(&self.cell(s, a));
         self.total += 1;
-        if let Some(e) = self.tree.locate_at_point_mut(&c) {
-            e.data += 1;
-        } else {
-            self.tree.insert(Entry::new(c, 1));
-        }
+        *self.cells.entry(k).or_insert(0) += 1;
+        self.tree.take();
+    }
+
+    fn rtree(&self) -> &RTree<Entry> {
+        self.tree
+            .get_or_init(|| RTree::bulk_load(self.cells.iter().map(|(k, &n)| Entry::new(cell_of(k), n)).collect()))
     }
 
     /// N_t(s, a): the count of the pair's cell, or of the box of ±radius cells around it.
     pub fn count(&self, s: &[f32], a: usize) -> u32 {
         let c = self.cell(s, a);
         if self.cfg.radius == 0 {
-            return self.tree.locate_at_point(&c).map_or(0, |e| e.data);
+            return self.cells.get(&key(&c)).copied().unwrap_or(0);
         }
         let r = self.cfg.radius as f32;
         let mut lo = c;
@@ -136,7 +165,7 @@ impl TrainCounts {
             lo.0[k] -= r;
             hi.0[k] += r;
         }
-        self.tree
+        self.rtree()
             .locate_in_envelope(&AABB::from_corners(lo, hi))
             .map(|e| e.data)
             .fold(0u32, u32::saturating_add)
@@ -144,7 +173,7 @@ impl TrainCounts {
 
     /// Distinct cells stored.
     pub fn cells(&self) -> usize {
-        self.tree.size()
+        self.cells.len()
     }
 
     /// Training uses recorded.
@@ -152,9 +181,14 @@ impl TrainCounts {
         self.total
     }
 
-    /// Approximate resident size: entries plus the R-tree's node overhead (about a third again).
+    /// Approximate resident size: map entries (key, count, node overhead) plus the R-tree when built.
     pub fn memory_bytes(&self) -> usize {
-        self.cells() * std::mem::size_of::<Entry>() * 4 / 3
+        let map = self.cells() * (std::mem::size_of::<Key>() + 4 + 16);
+        let tree = self
+            .tree
+            .get()
+            .map_or(0, |t| t.size() * std::mem::size_of::<Entry>() * 4 / 3);
+        map + tree
     }
 
     /// Compact binary form (checkpoints, the broadcast to actors): magic, version, config, obs_dim,
@@ -167,13 +201,12 @@ impl TrainCounts {
         b.extend_from_slice(&(self.obs_dim as u32).to_le_bytes());
         b.extend_from_slice(&self.total.to_le_bytes());
         b.extend_from_slice(&(self.cells() as u64).to_le_bytes());
-        for e in self.tree.iter() {
-            let c = e.geom();
-            for k in 0..self.obs_dim {
-                b.extend_from_slice(&(c.0[k] as u16).to_le_bytes());
+        for (c, n) in &self.cells {
+            for v in &c[..self.obs_dim] {
+                b.extend_from_slice(&v.to_le_bytes());
             }
-            b.extend_from_slice(&(c.0[CELL_DIMS - 1] as u16).to_le_bytes());
-            b.extend_from_slice(&e.data.to_le_bytes());
+            b.extend_from_slice(&c[CELL_DIMS - 1].to_le_bytes());
+            b.extend_from_slice(&n.to_le_bytes());
         }
         let crc = crc32fast::hash(&b);
         b.extend_from_slice(&crc.to_le_bytes());
@@ -203,18 +236,22 @@ impl TrainCounts {
         if body.len() != 36 + n.saturating_mul(rec) {
             return Err(bad(format!("length {} does not match {n} cells", b.len())));
         }
-        let mut entries = Vec::with_capacity(n);
         for i in 0..n {
             let o = 36 + i * rec;
-            let mut c = [0f32; CELL_DIMS];
+            let mut c = [0u16; CELL_DIMS];
             for (k, v) in c.iter_mut().take(obs_dim).enumerate() {
-                *v = u16::from_le_bytes(body[o + 2 * k..o + 2 * k + 2].try_into().unwrap()) as f32;
+                *v = u16::from_le_bytes(body[o + 2 * k..o + 2 * k + 2].try_into().unwrap());
             }
             let a = o + 2 * obs_dim;
-            c[CELL_DIMS - 1] = u16::from_le_bytes(body[a..a + 2].try_into().unwrap()) as f32;
-            entries.push(Entry::new(Cell(c), u32_at(a + 2)));
+            c[CELL_DIMS - 1] = u16::from_le_bytes(body[a..a + 2].try_into().unwrap());
+            if c.iter().take(obs_dim).any(|&v| v >= cfg.bins as u16) {
+                return Err(bad(format!("cell {i} lies outside the {} bins", cfg.bins)));
+            }
+            t.cells.insert(c, u32_at(a + 2));
         }
-        t.tree = RTree::bulk_load(entries);
+        if t.cells.len() != n {
+            return Err(bad("duplicate cells".into()));
+        }
         Ok(t)
     }
 }

@@ -5,10 +5,10 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use learner::net::{Ensemble, NetConfig, TargetMode, TrainBatch, TrainConfig};
 use learner::train::RunConfig;
-use std::sync::atomic::AtomicBool;
-use std::sync::Arc;
 use rand::{Rng, SeedableRng};
 use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 #[derive(Parser)]
@@ -151,9 +151,7 @@ enum Cmd {
 
 fn init_tracing() {
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
         .init();
 }
@@ -177,28 +175,29 @@ fn main() -> Result<()> {
             );
             let t0 = Instant::now();
             let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-            let stages = learner::train::train(&sc, &rc, &dir, learner::train::TrainOptions { resume, stop_at }, |p| {
-                if !tty && p.frames.is_multiple_of(10_000) {
-                    eprintln!(
-                        "frames {} updates {} episodes {} recent success {:.1}% RL acting {:.1}% ({:.0} s)",
-                        p.frames,
+            let stages =
+                learner::train::train(&sc, &rc, &dir, learner::train::TrainOptions { resume, stop_at }, |p| {
+                    if !tty && p.frames.is_multiple_of(10_000) {
+                        eprintln!(
+                            "frames {} updates {} episodes {} recent success {:.1}% RL acting {:.1}% ({:.0} s)",
+                            p.frames,
+                            p.updates,
+                            p.episodes,
+                            100.0 * p.recent_success,
+                            100.0 * p.rl_share,
+                            t0.elapsed().as_secs_f64()
+                        );
+                    }
+                    pb.set_position(p.frames);
+                    pb.set_message(format!(
+                        "{} updates ({:.0}/s), {} episodes, recent success {:.1}%, RL acting {:.1}%",
                         p.updates,
+                        p.updates as f64 / t0.elapsed().as_secs_f64(),
                         p.episodes,
                         100.0 * p.recent_success,
-                        100.0 * p.rl_share,
-                        t0.elapsed().as_secs_f64()
-                    );
-                }
-                pb.set_position(p.frames);
-                pb.set_message(format!(
-                    "{} updates ({:.0}/s), {} episodes, recent success {:.1}%, RL acting {:.1}%",
-                    p.updates,
-                    p.updates as f64 / t0.elapsed().as_secs_f64(),
-                    p.episodes,
-                    100.0 * p.recent_success,
-                    100.0 * p.rl_share
-                ));
-            })?;
+                        100.0 * p.rl_share
+                    ));
+                })?;
             pb.finish();
             println!(
                 "trained {} frames in {:.1} s; {} stages under {}",

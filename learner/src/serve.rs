@@ -144,9 +144,9 @@ impl LearnerRpc for Rpc {
         let guard = SubGuard(self.0.subscribers.clone());
         // A watch channel keeps only the newest value: a slow subscriber skips versions.
         let stream = tokio_stream::wrappers::WatchStream::new(self.0.weights.clone()).map(move |w| {
-                let _ = &guard;
-                Ok(Weights::clone(&w))
-            });
+            let _ = &guard;
+            Ok(Weights::clone(&w))
+        });
         Ok(Response::new(Box::pin(stream)))
     }
 
@@ -181,7 +181,11 @@ fn weights_message(
     Ok(Weights {
         incarnation,
         version: learner.net.updates,
-        ensemble: learner.net.online_to_bytes().map_err(crate::train::TrainError::from)?.into(),
+        ensemble: learner
+            .net
+            .online_to_bytes()
+            .map_err(crate::train::TrainError::from)?
+            .into(),
         counts: learner.counts.to_bytes().into(),
         stop,
         frames,
@@ -191,13 +195,15 @@ fn weights_message(
 
 /// The replay service settings a run needs (TOML for `replay serve --config`): capacity, α and
 /// heads from the run, the scenario's shapes, and a samples-per-insert limit of
-/// `replay_ratio × batch_size` with about 64 frames of slack, so actors cannot outrun the learner.
+/// `replay_ratio × batch_size` with about 64 frames of slack, so actors cannot outrun the learner,
+/// and a short shared-memory queue (8 samples per actor) so a held-back push blocks the actor instead
+/// of piling up stale transitions.
 pub fn replay_config_toml(run: &RunConfig, sc: &Config) -> String {
     let spi = run.replay_ratio * run.batch_size as f64;
     let max_batch = (run.batch_size * 4).max(64);
     let error_buffer = spi.max(1.0) + max_batch as f64 + 64.0 * spi.max(1.0);
     format!(
-        "capacity = {}\nalpha = {}\nsamples_per_insert = {spi}\nmin_size_to_sample = {}\nerror_buffer = {error_buffer}\nmax_sample_batch = {max_batch}\nobs_dim = {}\nn_actions = {}\nn_heads = {}\nseed = {}\n",
+        "capacity = {}\nalpha = {}\nsamples_per_insert = {spi}\nmin_size_to_sample = {}\nerror_buffer = {error_buffer}\nmax_sample_batch = {max_batch}\nsubscriber_buffer = 8\nobs_dim = {}\nn_actions = {}\nn_heads = {}\nseed = {}\n",
         run.capacity,
         run.alpha,
         run.learning_starts.max(run.batch_size as u64),
@@ -322,7 +328,13 @@ pub fn serve(
     .expect("configs serialise");
 
     // The weight stream.
-    let (wtx, wrx) = watch::channel(Arc::new(weights_message(&learner, incarnation, 0, &config_json, false)?));
+    let (wtx, wrx) = watch::channel(Arc::new(weights_message(
+        &learner,
+        incarnation,
+        0,
+        &config_json,
+        false,
+    )?));
     let shared = Arc::new(Shared {
         weights: wrx,
         status: Mutex::new(StatusReply {
@@ -363,70 +375,77 @@ pub fn serve(
     on_listening(addr);
 
     // The replay client, with retries while the service is (re)starting.
-    let client = rt.block_on(connect_retry(&opts.replay, opts.replay_token.as_deref(), opts.replay_timeout, &stop))?;
+    let client = rt.block_on(connect_retry(
+        &opts.replay,
+        opts.replay_token.as_deref(),
+        opts.replay_timeout,
+        &stop,
+    ))?;
     let frames = Arc::new(AtomicU64::new(0));
     let replay_ok = Arc::new(AtomicBool::new(true));
     // Milliseconds since t0 of the last successful Stats call.
     let replay_seen = Arc::new(AtomicU64::new(0));
     let done = Arc::new(AtomicBool::new(false));
 
-    // Frame counter: the replay's accepted transitions, polled.
-    rt.spawn({
-        let (mut c, frames, done, ok) = (client.clone(), frames.clone(), done.clone(), replay_ok.clone());
-        let seen = replay_seen.clone();
-        async move {
-            while !done.load(Ordering::Relaxed) {
-                match c.stats(StatsRequest {}).await {
-                    Ok(s) => {
-                        frames.fetch_max(s.into_inner().inserted, Ordering::Relaxed);
-                        seen.store(t0.elapsed().as_millis() as u64, Ordering::Relaxed);
-                        if !ok.swap(true, Ordering::Relaxed) {
-                            tracing::info!("replay service reachable again");
-                        }
-                    }
-                    Err(e) => {
-                        if ok.swap(false, Ordering::Relaxed) {
-                            tracing::warn!("replay stats failed ({e}); retrying");
-                        }
-                    }
-                }
-                tokio::time::sleep(Duration::from_millis(100)).await;
-            }
-        }
-    });
-
-    // Prefetch: keep one decoded batch waiting while the current one trains.
-    let issued = Arc::new(AtomicU64::new(learner.net.updates));
+    // Prefetch: keep one decoded batch waiting while the current one trains. The gate uses the
+    // replay's own counters (accepted transitions, sampled items), so it stays consistent when the
+    // service restarts from an older snapshot or this learner restarts from an older stage: the
+    // run's pace is `updates_due(inserted)` sampled batches, and the service's samples-per-insert
+    // limit holds actors to it.
+    let sampled_batches = Arc::new(AtomicU64::new(0));
     let (btx, mut brx) = mpsc::channel::<Sampled>(1);
     rt.spawn({
-        let (mut c, frames, done, issued, run) = (client.clone(), frames.clone(), done.clone(), issued.clone(), run.clone());
+        let (mut c, frames, done, run) = (client.clone(), frames.clone(), done.clone(), run.clone());
+        let (ok, seen, sampled_batches) = (replay_ok.clone(), replay_seen.clone(), sampled_batches.clone());
         async move {
             let mut warned = false;
+            let fail = |e: String, warned: &mut bool| {
+                if ok.swap(false, Ordering::Relaxed) || !*warned {
+                    tracing::warn!("replay service: {e}; retrying");
+                    *warned = true;
+                }
+            };
             while !done.load(Ordering::Relaxed) {
-                let f = frames.load(Ordering::Relaxed).min(run.frames);
-                if issued.load(Ordering::Relaxed) >= updates_due(&run, f) {
+                let st = match c.stats(StatsRequest {}).await {
+                    Ok(s) => s.into_inner(),
+                    Err(e) => {
+                        fail(e.message().to_string(), &mut warned);
+                        tokio::time::sleep(Duration::from_millis(100)).await;
+                        continue;
+                    }
+                };
+                if !ok.swap(true, Ordering::Relaxed) {
+                    tracing::info!("replay service reachable again");
+                }
+                warned = false;
+                seen.store(t0.elapsed().as_millis() as u64, Ordering::Relaxed);
+                frames.store(st.inserted, Ordering::Relaxed);
+                let sb = st.sampled / run.batch_size as u64;
+                sampled_batches.store(sb, Ordering::Relaxed);
+                if sb >= updates_due(&run, st.inserted.min(run.frames)) {
                     tokio::time::sleep(Duration::from_millis(2)).await;
                     continue;
                 }
                 let req = SampleRequest {
                     batch_size: run.batch_size as u32,
-                    beta: beta_at(&run, f),
+                    beta: beta_at(&run, st.inserted),
                     wait_ms: 200,
                 };
-                match c.sample(req).await.map_err(|e| e.to_string()).and_then(|r| decode_sample(r.into_inner())) {
+                match c
+                    .sample(req)
+                    .await
+                    .map_err(|e| e.message().to_string())
+                    .and_then(|r| decode_sample(r.into_inner()))
+                {
                     Ok(b) => {
-                        warned = false;
-                        issued.fetch_add(1, Ordering::Relaxed);
                         if btx.send(b).await.is_err() {
                             break;
                         }
                     }
+                    // The limiter said not yet (or the service is restarting): ask again shortly.
                     Err(e) => {
-                        if !warned {
-                            tracing::warn!("replay sample failed ({e}); retrying");
-                            warned = true;
-                        }
-                        tokio::time::sleep(Duration::from_millis(100)).await;
+                        tracing::debug!("sample: {e}");
+                        tokio::time::sleep(Duration::from_millis(20)).await;
                     }
                 }
             }
@@ -457,8 +476,11 @@ pub fn serve(
             break Ok(());
         }
         let f = frames.load(Ordering::Relaxed);
-        // A stage is written once its updates are done (weights are then exactly those of F frames).
-        if f >= next_stage && learner.net.updates >= updates_due(run, next_stage) && next_stage > 0 {
+        // Stage F is written once F frames are in; the final one also waits for the budget's
+        // updates (sampled by the replay's count, and nothing left in the prefetch queue).
+        let is_final = next_stage >= run.frames;
+        let caught_up = sampled_batches.load(Ordering::Relaxed) >= updates_due(run, run.frames) && brx.is_empty();
+        if f >= next_stage && (!is_final || caught_up) {
             let dir = stage_dir(run_dir, next_stage);
             let reports: Vec<ActorReport> = shared.actors.lock().unwrap().values().cloned().collect();
             let episodes = reports.iter().map(|a| a.episodes).sum::<u64>();
@@ -481,22 +503,23 @@ pub fn serve(
             stages.push(dir);
             shared.status.lock().unwrap().stages_written += 1;
             let finished = next_stage >= run.frames;
-            wtx.send_replace(Arc::new(weights_message(&learner, incarnation, f, &config_json, finished)?));
+            wtx.send_replace(Arc::new(weights_message(
+                &learner,
+                incarnation,
+                f,
+                &config_json,
+                finished,
+            )?));
             last_publish = Instant::now();
             if finished {
                 break Ok(());
             }
             next_stage = (next_stage + run.stage_every).min(run.frames);
         }
-        let due = updates_due(run, f.min(run.frames));
-        if learner.net.updates < due {
-            let b = rt.block_on(async { tokio::time::timeout(Duration::from_millis(50), brx.recv()).await });
-            if let Ok(Some(b)) = b {
-                let pr = learner.update(&b.items, &b.weights)?;
-                let _ = ptx.send((b.keys, pr));
-            }
-        } else {
-            std::thread::sleep(Duration::from_millis(2));
+        let b = rt.block_on(async { tokio::time::timeout(Duration::from_millis(20), brx.recv()).await });
+        if let Ok(Some(b)) = b {
+            let pr = learner.update(&b.items, &b.weights)?;
+            let _ = ptx.send((b.keys, pr));
         }
         // Actors stop as soon as the budget is collected; the remaining updates need no new data.
         let budget_reached = f >= run.frames;
@@ -510,7 +533,9 @@ pub fn serve(
             )?));
             last_publish = Instant::now();
         }
-        let since_seen = t0.elapsed().saturating_sub(Duration::from_millis(replay_seen.load(Ordering::Relaxed)));
+        let since_seen = t0
+            .elapsed()
+            .saturating_sub(Duration::from_millis(replay_seen.load(Ordering::Relaxed)));
         if !replay_ok.load(Ordering::Relaxed) && since_seen > opts.replay_timeout {
             break Err(ServeError::Replay(format!(
                 "unreachable at {} for {:.0} s",

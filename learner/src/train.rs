@@ -9,11 +9,11 @@ use crate::net::{Ensemble, NetConfig, TrainBatch, TrainConfig};
 use crate::rollout::{ModelRef, Worker, WorkerState};
 use crate::ubrl::{ExploreBranch, ExploreParams};
 use rand::SeedableRng;
-use sim::{Config, Outcome, Scenario};
-use std::collections::VecDeque;
 use rand_chacha::ChaCha8Rng;
 use replay::{Batch, BufferConfig, PrioritizedBuffer, Transition};
 use serde::{Deserialize, Serialize};
+use sim::{Config, Outcome, Scenario};
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -567,9 +567,29 @@ mod tests {
         // A different config is refused too.
         let mut other = tiny();
         other.replay_ratio = 0.25;
-        let e = train(&sc, &other, &b, TrainOptions { resume: true, stop_at: None }, |_| {}).unwrap_err();
+        let e = train(
+            &sc,
+            &other,
+            &b,
+            TrainOptions {
+                resume: true,
+                stop_at: None,
+            },
+            |_| {},
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("different config"), "{e}");
-        let rest = train(&sc, &tiny(), &b, TrainOptions { resume: true, stop_at: None }, |_| {}).unwrap();
+        let rest = train(
+            &sc,
+            &tiny(),
+            &b,
+            TrainOptions {
+                resume: true,
+                stop_at: None,
+            },
+            |_| {},
+        )
+        .unwrap();
         assert_eq!(rest.len(), 1);
         for f in ["ensemble.safetensors", "counts.bin", BUFFER_FILE, RESUME_FILE] {
             assert_eq!(

@@ -50,9 +50,11 @@ pub type Client = ReplayClient<InterceptedService<Channel, Bearer>>;
 
 /// Connect to `addr` (`host:port` or `http://host:port`).
 pub async fn connect(addr: &str, token: Option<&str>) -> Result<Client, ClientError> {
-    Ok(ReplayClient::with_interceptor(channel(addr).await?, Bearer::new(token)?)
-        .max_decoding_message_size(MAX_MESSAGE)
-        .max_encoding_message_size(MAX_MESSAGE))
+    Ok(
+        ReplayClient::with_interceptor(channel(addr).await?, Bearer::new(token)?)
+            .max_decoding_message_size(MAX_MESSAGE)
+            .max_encoding_message_size(MAX_MESSAGE),
+    )
 }
 
 /// A gRPC channel to `addr` (`host:port` or `http://host:port`) with Nagle off and a 5 s connect

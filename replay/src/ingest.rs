@@ -281,6 +281,16 @@ impl Publisher {
         loop {
             if self.ports.is_none() {
                 self.ports = self.open_ports()?;
+                if self.ports.is_some() && self.acked < self.next_seq {
+                    // A new service: what the old one held unacknowledged died with it; waiting for
+                    // those acknowledgements would wait forever.
+                    tracing::warn!(
+                        actor = self.actor_id,
+                        "{} transitions were unacknowledged when the replay service went away",
+                        self.next_seq - self.acked
+                    );
+                    self.acked = self.next_seq;
+                }
             }
             if let Some(p) = &self.ports {
                 if p.service.dynamic_config().number_of_subscribers() > 0 {
@@ -356,6 +366,13 @@ impl Publisher {
                 std::thread::sleep(Duration::from_millis(1));
             }
         }
+    }
+
+    /// Whether a service is attached right now (a blocked push then means "held back", not "gone").
+    pub fn service_present(&self) -> bool {
+        self.ports
+            .as_ref()
+            .is_some_and(|p| p.service.dynamic_config().number_of_subscribers() > 0)
     }
 
     /// Transitions pushed but not yet acknowledged by the service (still queued in shared memory).

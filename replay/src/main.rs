@@ -64,7 +64,7 @@ struct SynthArgs {
     #[arg(long, default_value = replay::ingest::DEFAULT_SERVICE)]
     ipc_service: String,
     /// Observation length of the generated transitions.
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = sim::Config::default().obs_dim())]
     obs_dim: usize,
     /// Make every G-th transition invalid (NaN reward) to exercise validation; 0 = never.
     #[arg(long, default_value_t = 0)]

@@ -528,10 +528,15 @@ impl Replay for ReplayGrpc {
                     return Err(Status::invalid_argument(format!("malformed batch: {e}")));
                 }
             };
-            // Respect the rate limiter: wait (without holding the lock) until inserts are allowed.
-            loop {
-                if self.shared.lock().unwrap().limiter.can_insert(ts.len() as u64) {
-                    break;
+            // Respect the rate limiter: wait (without holding the lock) until inserts are allowed, but
+            // not forever (a finished learner samples no more): the client retries, and records that
+            // did arrive are recognised as duplicates by their sequence numbers.
+            let t0 = std::time::Instant::now();
+            while !self.shared.lock().unwrap().limiter.can_insert(ts.len() as u64) {
+                if t0.elapsed() > Duration::from_secs(2) {
+                    return Err(Status::unavailable(
+                        "the samples-per-insert limit holds inserts back (the learner is behind); retry",
+                    ));
                 }
                 tokio::time::sleep(Duration::from_millis(1)).await;
             }

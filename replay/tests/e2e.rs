@@ -219,7 +219,7 @@ fn four_publishers_lose_nothing_and_samples_match() {
             let got = replay::wire::from_columns(r.batch.as_ref().unwrap()).unwrap();
             for t in got {
                 // Exactly what the publisher sent for (actor, seq).
-                let want = replay::synth::transition(t.actor_id, t.seq, 16);
+                let want = replay::synth::transition(t.actor_id, t.seq, obs_dim());
                 assert_eq!(t, want);
             }
         }
@@ -369,7 +369,7 @@ fn garbage_is_rejected_counted_and_survived() {
         assert_eq!(s.lost, 0, "rejected records arrived; they are not lost");
 
         // A ragged batch over gRPC is refused as malformed; the service keeps serving.
-        let mut cols = replay::wire::to_columns(&[replay::synth::transition(9, 0, 16)]);
+        let mut cols = replay::wire::to_columns(&[replay::synth::transition(9, 0, obs_dim())]);
         cols.rewards.clear();
         let e = c
             .push(tokio_stream::iter(vec![PushRequest { batch: Some(cols) }]))
@@ -377,11 +377,11 @@ fn garbage_is_rejected_counted_and_survived() {
             .unwrap_err();
         assert_eq!(e.code(), tonic::Code::InvalidArgument);
         // Out-of-range content is counted per reason.
-        let mut t = replay::synth::transition(9, 0, 16);
+        let mut t = replay::synth::transition(9, 0, obs_dim());
         t.action = 99;
-        let mut u = replay::synth::transition(9, 1, 16);
+        let mut u = replay::synth::transition(9, 1, obs_dim());
         u.mask = 0xffff;
-        let ok = replay::synth::transition(9, 2, 16);
+        let ok = replay::synth::transition(9, 2, obs_dim());
         let r = c
             .push(tokio_stream::iter(vec![PushRequest {
                 batch: Some(replay::wire::to_columns(&[t, u, ok])),
@@ -399,7 +399,7 @@ fn garbage_is_rejected_counted_and_survived() {
     });
     // An actor on another machine pushes over gRPC with the blocking pusher.
     let mut pusher = client::GrpcPusher::connect(&addr, Some("s3cret"), 11).unwrap();
-    let batch: Vec<replay::Transition> = (0..500).map(|i| replay::synth::transition(11, i, 16)).collect();
+    let batch: Vec<replay::Transition> = (0..500).map(|i| replay::synth::transition(11, i, obs_dim())).collect();
     assert_eq!(pusher.push_batch(&batch).unwrap(), (500, 0));
     assert_eq!(pusher.push_batch(&batch[..100]).unwrap(), (100, 0));
     let s = stats_with(&addr, Some("s3cret"));
@@ -499,4 +499,9 @@ fn exposing_the_service_requires_a_token() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("set a token"));
+}
+
+/// The observation size valid transitions have (the default scenario's).
+fn obs_dim() -> usize {
+    sim::Config::default().obs_dim()
 }

@@ -287,7 +287,7 @@ impl Config {
 
     /// Length of the observation vector.
     pub fn obs_dim(&self) -> usize {
-        4 * (1 + self.obs.left_slots + self.obs.right_slots)
+        crate::obs::EGO_DIMS + 4 * (self.obs.left_slots + self.obs.right_slots)
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {
@@ -428,8 +428,14 @@ impl Config {
                 )));
             }
         }
-        if o.left_slots + o.right_slots > 16 {
-            return Err(ConfigError::Invalid("obs slots must total at most 16".into()));
+        // A transition record holds at most 32 observation numbers.
+        if crate::obs::EGO_DIMS + 4 * (o.left_slots + o.right_slots) > 32 {
+            return Err(ConfigError::Invalid(format!(
+                "obs slots ({} left + {} right) make {} numbers; at most 32 fit a transition (6 slots)",
+                o.left_slots,
+                o.right_slots,
+                crate::obs::EGO_DIMS + 4 * (o.left_slots + o.right_slots)
+            )));
         }
         Ok(())
     }
@@ -445,7 +451,7 @@ mod tests {
         c.validate().unwrap();
         assert_eq!(c.planner.n, 7);
         assert_eq!(c.n_actions(), 8);
-        assert_eq!(c.obs_dim(), 16);
+        assert_eq!(c.obs_dim(), 19);
         assert_eq!(c.planner.max_width, 2.0);
         assert_eq!(c.planner.t_end, 6.0);
     }

@@ -182,7 +182,7 @@ impl Episode {
 
     /// The observation at the current state (see [`crate::obs`] for the layout).
     pub fn observation(&self, out: &mut Vec<f32>) {
-        observe(&self.world, out);
+        observe(&self.world, self.stopped_time, out);
     }
 
     /// Execute action `action` for one decision interval.
@@ -434,23 +434,25 @@ mod tests {
         let mut ep = sc.episode(11);
         let mut obs = Vec::new();
         ep.observation(&mut obs);
-        assert_eq!(obs.len(), 16);
+        assert_eq!(obs.len(), 19);
         assert!(obs.iter().all(|v| (0.0..=1.0).contains(v)));
-        // Ego slot: x = +w/2 normalised by [-90, 90]; heading north so vx = 0 -> 0.5.
+        // Ego slot: x = +w/2 normalised by [-90, 90]; heading north so vx = 0 -> 0.5, cos ψ = 0 ->
+        // 0.5, sin ψ = 1 -> 1; not stopped yet.
         assert!((obs[0] - (1.75 + 90.0) / 180.0).abs() < 1e-3);
         assert!((obs[2] - 0.5).abs() < 1e-3 && obs[3] > 0.5);
+        assert!((obs[4] - 0.5).abs() < 1e-3 && (obs[5] - 1.0).abs() < 1e-3 && obs[6] == 0.0);
         // Without traffic every slot is the documented phantom.
         ep.world.npcs.clear();
         ep.observation(&mut obs);
-        assert_eq!(&obs[4..8], &[0.0, (60.0 - 1.75) / 90.0, 0.5, 0.5]);
-        assert_eq!(&obs[8..12], &[1.0, (60.0 + 1.75) / 90.0, 0.5, 0.5]);
-        assert_eq!(&obs[8..12], &obs[12..16]);
+        assert_eq!(&obs[7..11], &[0.0, (60.0 - 1.75) / 90.0, 0.5, 0.5]);
+        assert_eq!(&obs[11..15], &[1.0, (60.0 + 1.75) / 90.0, 0.5, 0.5]);
+        assert_eq!(&obs[11..15], &obs[15..19]);
         // Slot counts are configurable.
         let mut cfg = Config::default();
         cfg.obs.right_slots = 4;
         let sc2 = Scenario::new(cfg);
         sc2.episode(11).observation(&mut obs);
-        assert_eq!(obs.len(), 24);
+        assert_eq!(obs.len(), 27);
     }
 
     #[test]

@@ -1,8 +1,12 @@
 //! The observation vector the learner sees (paper section IV.B.1).
 //!
-//! Layout (default 16 numbers): `[ego, left_1..left_L, right_1..right_R]`, each slot `x, y, vx, vy`
-//! in world coordinates, every number mapped into [0, 1] by the fixed bounds of `ObsConfig`
-//! (`(value - lo) / (hi - lo)`, clipped). Left slots hold eastbound vehicles (arriving from the ego's
+//! Layout (default 19 numbers): `[ego, left_1..left_L, right_1..right_R]`. Every vehicle slot is
+//! `x, y, vx, vy` in world coordinates; the ego slot adds its heading as `cos ψ, sin ψ` (the paper's
+//! state has headings; a stopped ego's velocity carries none, and a single angle would wrap at the
+//! westward heading the turn ends on) and the share of `stuck_time` it has been stopped (the stuck
+//! rule ends episodes on it, so without it the state is not Markov: a learner cannot tell a car that
+//! just stopped from one about to time out). Every number is mapped into [0, 1] by the fixed bounds of
+//! `ObsConfig` (`(value - lo) / (hi - lo)`, clipped; cos and sin by `(v + 1) / 2`). Left slots hold eastbound vehicles (arriving from the ego's
 //! left) that have not yet passed the ego's crossing, nearest to the ego first; right slots hold
 //! westbound vehicles that have not yet passed the ego (or the junction, whichever is further west),
 //! nearest first. **Empty slots** hold a parked phantom at the far end of that approach: left slots
@@ -25,14 +29,21 @@ fn push_slot(out: &mut Vec<f32>, cfg: &Config, x: f64, y: f64, vx: f64, vy: f64)
     out.push(norm(vy, o.v_range));
 }
 
-/// Write the observation of `world` into `out` (cleared first).
-pub fn observe(world: &World, out: &mut Vec<f32>) {
+/// Numbers in the ego slot.
+pub const EGO_DIMS: usize = 7;
+
+/// Write the observation of `world` into `out` (cleared first); `stopped_time` is how long (s) the
+/// ego has been below the stuck speed.
+pub fn observe(world: &World, stopped_time: f64, out: &mut Vec<f32>) {
     let cfg = &world.cfg;
     let map: &Map = &world.map;
     let w = map.lane_width;
     let e = &world.ego;
     out.clear();
     push_slot(out, cfg, e.x, e.y, e.v * e.yaw.cos(), e.v * e.yaw.sin());
+    out.push(((e.yaw.cos() + 1.0) / 2.0) as f32);
+    out.push(((e.yaw.sin() + 1.0) / 2.0) as f32);
+    out.push((stopped_time / cfg.sim.stuck_time).clamp(0.0, 1.0) as f32);
 
     let dist2 = |x: f64, y: f64| (x - e.x).powi(2) + (y - e.y).powi(2);
     let mut left: Vec<(f64, usize)> = Vec::new();

@@ -1,1 +1,166 @@
-//! End-to-end tests live in `tests/tests/`; this library is empty on purpose.
+//! Helpers for the multi-process tests in `tests/`: locate the workspace binaries, run them as
+//! children that are always reaped, read their announced addresses, and check that no iceoryx2
+//! artefact is left behind.
+
+use std::collections::BTreeSet;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::mpsc::{channel, Receiver};
+use std::time::{Duration, Instant};
+
+/// A workspace binary (`replay`, `learner`, `actor`) next to the test executable's target folder.
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let dir = exe.parent().and_then(Path::parent).expect("target/<profile>/deps");
+    let p = dir.join(name);
+    assert!(
+        p.is_file(),
+        "{} is missing: build the workspace binaries first (cargo test --workspace builds them)",
+        p.display()
+    );
+    p
+}
+
+/// A child process that is SIGKILLed and reaped on drop unless it already exited.
+pub struct Proc {
+    child: Option<Child>,
+    lines: Receiver<String>,
+    pub log: std::sync::Arc<std::sync::Mutex<Vec<String>>>,
+}
+
+impl Proc {
+    /// Spawn `cmd` with stdout and stderr captured line by line.
+    pub fn spawn(cmd: &mut Command) -> Proc {
+        let mut c = cmd
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .env("RUST_BACKTRACE", "0")
+            .spawn()
+            .unwrap_or_else(|e| panic!("spawning {cmd:?}: {e}"));
+        let (tx, rx) = channel();
+        let log = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        for r in [
+            Box::new(c.stdout.take().unwrap()) as Box<dyn std::io::Read + Send>,
+            Box::new(c.stderr.take().unwrap()),
+        ] {
+            let (tx, log) = (tx.clone(), log.clone());
+            std::thread::spawn(move || {
+                for line in BufReader::new(r).lines().map_while(Result::ok) {
+                    log.lock().unwrap().push(line.clone());
+                    let _ = tx.send(line);
+                }
+            });
+        }
+        Proc {
+            child: Some(c),
+            lines: rx,
+            log,
+        }
+    }
+
+    pub fn pid(&self) -> i32 {
+        self.child.as_ref().unwrap().id() as i32
+    }
+
+    pub fn signal(&self, sig: i32) {
+        // SAFETY: plain kill(2) on our own child.
+        unsafe { libc::kill(self.pid(), sig) };
+    }
+
+    /// Wait for a line containing `pat`; returns it. Panics with the log on timeout.
+    pub fn wait_line(&self, pat: &str, limit: Duration) -> String {
+        let t0 = Instant::now();
+        loop {
+            let left = limit.saturating_sub(t0.elapsed());
+            match self.lines.recv_timeout(left.min(Duration::from_millis(200))) {
+                Ok(l) if l.contains(pat) => return l,
+                Ok(_) => {}
+                Err(_) if t0.elapsed() >= limit => {
+                    panic!("no line with {pat:?} within {limit:?}; log:\n{}", self.tail(40))
+                }
+                Err(_) => {}
+            }
+        }
+    }
+
+    pub fn tail(&self, n: usize) -> String {
+        let l = self.log.lock().unwrap();
+        l[l.len().saturating_sub(n)..].join("\n")
+    }
+
+    pub fn alive(&mut self) -> bool {
+        self.child.as_mut().unwrap().try_wait().unwrap().is_none()
+    }
+
+    /// Wait for exit; panics (after killing it) past `limit`.
+    pub fn wait(mut self, limit: Duration) -> (std::process::ExitStatus, String) {
+        let mut c = self.child.take().unwrap();
+        let t0 = Instant::now();
+        loop {
+            if let Some(st) = c.try_wait().unwrap() {
+                std::thread::sleep(Duration::from_millis(50));
+                return (st, self.tail(60));
+            }
+            if t0.elapsed() > limit {
+                let _ = c.kill();
+                let _ = c.wait();
+                panic!("process did not exit within {limit:?}; log:\n{}", self.tail(40));
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// A fresh temporary folder for one test.
+pub fn tmp(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("ubrl-e2e-{}-{tag}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// iceoryx2 artefacts on this machine (except the one global management segment iceoryx2 keeps).
+pub fn iceoryx2_artefacts() -> BTreeSet<String> {
+    let mut out = BTreeSet::new();
+    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+        for e in rd.flatten() {
+            let n = e.file_name().to_string_lossy().to_string();
+            if n.starts_with("iox2_") && !n.ends_with("global_mgmt") {
+                out.insert(format!("/dev/shm/{n}"));
+            }
+        }
+    }
+    for dir in ["/tmp/iceoryx2/nodes", "/tmp/iceoryx2/services"] {
+        if let Ok(rd) = std::fs::read_dir(dir) {
+            for e in rd.flatten() {
+                out.insert(format!("{dir}/{}", e.file_name().to_string_lossy()));
+            }
+        }
+    }
+    out
+}
+
+/// Assert nothing new is left (cleaning after SIGKILLed nodes first, as the services do).
+pub fn assert_no_leftovers(before: &BTreeSet<String>) {
+    let t0 = Instant::now();
+    loop {
+        replay::ingest::clean_dead_nodes();
+        let now = iceoryx2_artefacts();
+        let new: Vec<_> = now.difference(before).collect();
+        if new.is_empty() {
+            return;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(5), "left behind: {new:?}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}

@@ -1,0 +1,471 @@
+//! The distributed runtime as real processes: `replay serve`, `learner serve` and `actor`s over
+//! iceoryx2 and loopback gRPC. Normal runs, SIGKILLed actors, learner and replay service, wrong
+//! tokens and garbage. Tests run one at a time (they share the machine's iceoryx2 namespace) and
+//! each checks that it left no process or iceoryx2 artefact behind.
+
+use proto::replay::StatsRequest;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+use ubrl_tests::{assert_no_leftovers, bin, iceoryx2_artefacts, tmp, Proc};
+
+static SERIAL: Mutex<()> = Mutex::new(());
+
+/// A small, fast run: narrow network, short budget.
+fn write_run_config(dir: &Path, frames: u64) -> PathBuf {
+    let p = dir.join("run.toml");
+    std::fs::write(
+        &p,
+        format!(
+            "frames = {frames}\nstage_every = 1000\nlearning_starts = 300\ncapacity = 50000\nbatch_size = 32\nhidden = 32\n"
+        ),
+    )
+    .unwrap();
+    p
+}
+
+struct Cluster {
+    dir: PathBuf,
+    service: String,
+    run_cfg: PathBuf,
+    replay_cfg: PathBuf,
+    replay_addr: String,
+    learner_addr: String,
+}
+
+impl Cluster {
+    fn new(tag: &str, frames: u64) -> Cluster {
+        let dir = tmp(tag);
+        let run_cfg = write_run_config(&dir, frames);
+        let out = Command::new(bin("learner"))
+            .args(["replay-config", "--run", "r", "--runs-dir"])
+            .arg(dir.join("runs"))
+            .arg("--config")
+            .arg(&run_cfg)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let replay_cfg = dir.join("replay.toml");
+        std::fs::write(&replay_cfg, &out.stdout).unwrap();
+        Cluster {
+            service: format!("ubrl/test/{}/{tag}", std::process::id()),
+            dir,
+            run_cfg,
+            replay_cfg,
+            replay_addr: String::new(),
+            learner_addr: String::new(),
+        }
+    }
+
+    fn replay(&mut self, extra: &[&str]) -> Proc {
+        let addr = if self.replay_addr.is_empty() {
+            "127.0.0.1:0".to_string()
+        } else {
+            self.replay_addr.clone()
+        };
+        let p = Proc::spawn(
+            Command::new(bin("replay"))
+                .args([
+                    "serve",
+                    "--grpc-addr",
+                    &addr,
+                    "--ipc-service",
+                    &self.service,
+                    "--config",
+                ])
+                .arg(&self.replay_cfg)
+                .args(extra),
+        );
+        let line = p.wait_line("replay ready: grpc ", Duration::from_secs(30));
+        self.replay_addr = line
+            .split("grpc ")
+            .nth(1)
+            .and_then(|r| r.split_whitespace().next())
+            .unwrap()
+            .to_string();
+        p
+    }
+
+    fn learner(&mut self, extra: &[&str]) -> Proc {
+        let listen = if self.learner_addr.is_empty() {
+            "127.0.0.1:0".to_string()
+        } else {
+            self.learner_addr.clone()
+        };
+        let p = Proc::spawn(
+            Command::new(bin("learner"))
+                .args(["serve", "--run", "r", "--runs-dir"])
+                .arg(self.dir.join("runs"))
+                .arg("--config")
+                .arg(&self.run_cfg)
+                .args([
+                    "--replay",
+                    &self.replay_addr,
+                    "--listen",
+                    &listen,
+                    "--publish-every-ms",
+                    "200",
+                ])
+                .args(extra),
+        );
+        let line = p.wait_line("learner listening on ", Duration::from_secs(30));
+        self.learner_addr = line.rsplit(' ').next().unwrap().to_string();
+        p
+    }
+
+    fn actor(&self, id: u32, extra: &[&str]) -> Proc {
+        Proc::spawn(
+            Command::new(bin("actor"))
+                .args([
+                    "--id",
+                    &id.to_string(),
+                    "--learner",
+                    &self.learner_addr,
+                    "--ipc-service",
+                    &self.service,
+                ])
+                .args(extra),
+        )
+    }
+
+    fn stages(&self) -> Vec<PathBuf> {
+        learner::train::stage_dirs(&self.dir.join("runs/r"))
+    }
+
+    fn stats(&self) -> proto::replay::StatsReply {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async {
+            let mut c = replay::client::connect(&self.replay_addr, None).await.unwrap();
+            c.stats(StatsRequest {}).await.unwrap().into_inner()
+        })
+    }
+
+    fn wait_frames(&self, n: u64, limit: Duration) -> u64 {
+        let t0 = Instant::now();
+        loop {
+            let s = self.stats().inserted;
+            if s >= n {
+                return s;
+            }
+            assert!(t0.elapsed() < limit, "only {s} of {n} frames within {limit:?}");
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+fn stop_replay(p: Proc) -> String {
+    p.signal(libc::SIGTERM);
+    let (st, log) = p.wait(Duration::from_secs(20));
+    assert!(st.success(), "replay exit {st:?}: {log}");
+    log
+}
+
+fn lost_in(log: &str) -> u64 {
+    // "replay stopped: S stored, I inserted, X sampled, L lost, ..."
+    let l = log
+        .lines()
+        .find(|l| l.contains("replay stopped"))
+        .expect("replay's final line");
+    l.split(", ")
+        .find(|p| p.ends_with(" lost"))
+        .and_then(|p| p.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap()
+}
+
+#[test]
+fn a_small_run_trains_end_to_end_and_cleans_up() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
+    let mut c = Cluster::new("e2e", 3000);
+    let replay = c.replay(&[]);
+    let learner = c.learner(&[]);
+    let actors: Vec<Proc> = (0..2).map(|i| c.actor(i, &[])).collect();
+    let (st, log) = learner.wait(Duration::from_secs(300));
+    assert!(st.success(), "learner: {log}");
+    for a in actors {
+        let (st, log) = a.wait(Duration::from_secs(30));
+        assert!(st.success(), "actor: {log}");
+        assert!(log.contains("learner reached its budget"), "{log}");
+    }
+    let s = c.stats();
+    assert!(s.inserted >= 3000, "{s:?}");
+    assert!(s.rejected.values().all(|&v| v == 0), "{s:?}");
+    let stages = c.stages();
+    assert_eq!(stages.len(), 3, "{stages:?}");
+    let last = learner::train::Stage::load(stages.last().unwrap()).unwrap();
+    assert_eq!(last.meta.frames, 3000);
+    // The updates match the replay ratio (0.5 per frame after learning_starts).
+    let due = learner::train::updates_due(&last.meta.run, 3000);
+    assert!(
+        last.meta.updates >= due && last.meta.updates <= due + 2,
+        "{} vs {due}",
+        last.meta.updates
+    );
+    assert!(last.counts.total() > 0);
+    let log = stop_replay(replay);
+    assert_eq!(lost_in(&log), 0, "{log}");
+    assert_no_leftovers(&before);
+    std::fs::remove_dir_all(&c.dir).unwrap();
+}
+
+#[test]
+fn killed_actor_and_learner_recover() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
+    let mut c = Cluster::new("kill", 5000);
+    let replay = c.replay(&[]);
+    let learner = c.learner(&[]);
+    let a0 = c.actor(0, &[]);
+    let a1 = c.actor(1, &[]);
+    c.wait_frames(1200, Duration::from_secs(120));
+
+    // SIGKILL actor 1: the run goes on; a restarted actor 1 rejoins (its stale node is cleaned).
+    a1.signal(libc::SIGKILL);
+    let (_, _) = a1.wait(Duration::from_secs(10));
+    let f = c.stats().inserted;
+    c.wait_frames(f + 300, Duration::from_secs(60));
+    let a1 = c.actor(1, &[]);
+    let f = c.stats().inserted;
+    c.wait_frames(f + 200, Duration::from_secs(60));
+
+    // SIGKILL the learner after its first stage: actors keep their weights and wait boundedly; a
+    // restarted learner resumes from the stage and the actors pick up its stream.
+    let t0 = Instant::now();
+    while c.stages().is_empty() {
+        assert!(t0.elapsed() < Duration::from_secs(120), "no stage written");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    learner.signal(libc::SIGKILL);
+    let _ = learner.wait(Duration::from_secs(10));
+    std::thread::sleep(Duration::from_secs(2));
+    let (mut a0, mut a1) = (a0, a1);
+    assert!(a0.alive() && a1.alive(), "actors must survive a dead learner");
+    let learner = c.learner(&[]);
+    assert!(learner.tail(20).contains("resuming from"), "{}", learner.tail(20));
+    let (st, log) = learner.wait(Duration::from_secs(300));
+    assert!(st.success(), "restarted learner: {log}");
+    for a in [a0, a1] {
+        let (st, log) = a.wait(Duration::from_secs(30));
+        assert!(st.success(), "actor: {log}");
+        assert!(log.contains("learner reached its budget"), "{log}");
+    }
+    let s = c.stats();
+    assert!(s.dead_nodes_cleaned >= 1 || s.actors_seen >= 3, "{s:?}");
+    assert_eq!(c.stages().last().unwrap().file_name().unwrap(), "00005000");
+    let log = stop_replay(replay);
+    assert_eq!(lost_in(&log), 0, "{log}");
+    assert_no_leftovers(&before);
+    std::fs::remove_dir_all(&c.dir).unwrap();
+}
+
+#[test]
+fn a_killed_replay_service_restarts_from_its_snapshot() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
+    let mut c = Cluster::new("replaykill", 4000);
+    let snap = c.dir.join("replay.snap");
+    let snap_s = snap.to_str().unwrap().to_string();
+    let replay = c.replay(&["--snapshot", &snap_s, "--snapshot-every", "500"]);
+    let learner = c.learner(&["--replay-timeout", "60"]);
+    let actors: Vec<Proc> = (0..2).map(|i| c.actor(i, &["--replay-timeout", "60"])).collect();
+    c.wait_frames(1500, Duration::from_secs(120));
+    let t0 = Instant::now();
+    while !snap.is_file() {
+        assert!(t0.elapsed() < Duration::from_secs(30), "no snapshot written");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    replay.signal(libc::SIGKILL);
+    let _ = replay.wait(Duration::from_secs(10));
+    std::thread::sleep(Duration::from_secs(1));
+    // Same address, restored buffer.
+    let replay = c.replay(&["--snapshot", &snap_s, "--snapshot-every", "500", "--restore"]);
+    let restored = c.stats();
+    assert!(restored.size >= 500, "{restored:?}");
+    let (st, log) = learner.wait(Duration::from_secs(300));
+    assert!(st.success(), "learner: {log}");
+    for a in actors {
+        let (st, log) = a.wait(Duration::from_secs(60));
+        assert!(st.success(), "actor: {log}");
+    }
+    assert_eq!(c.stages().last().unwrap().file_name().unwrap(), "00004000");
+    stop_replay(replay);
+    assert_no_leftovers(&before);
+    std::fs::remove_dir_all(&c.dir).unwrap();
+}
+
+#[test]
+fn wrong_tokens_and_garbage_are_refused_and_services_keep_running() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
+    let mut c = Cluster::new("auth", 2000);
+    let replay = c.replay(&[]);
+    let learner = c.learner(&["--token", "sesame"]);
+    // An actor with the wrong token gets no weights and says why.
+    let bad = c.actor(9, &["--token", "wrong", "--connect-timeout", "3"]);
+    let (st, log) = bad.wait(Duration::from_secs(30));
+    assert!(!st.success());
+    assert!(log.contains("wrong bearer token"), "{log}");
+    // Raw garbage on the learner's port.
+    {
+        use std::io::{Read, Write};
+        let mut s = std::net::TcpStream::connect(&c.learner_addr).unwrap();
+        s.write_all(b"GET / HTTP/1.1\r\nHost: x\r\n\r\n\x00\x01garbage")
+            .unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+        let mut buf = [0u8; 64];
+        let _ = s.read(&mut buf);
+    }
+    // The right token trains to the end.
+    let good = c.actor(0, &["--token", "sesame"]);
+    let (st, log) = learner.wait(Duration::from_secs(300));
+    assert!(st.success(), "learner: {log}");
+    let (st, log) = good.wait(Duration::from_secs(30));
+    assert!(st.success(), "actor: {log}");
+    stop_replay(replay);
+    assert_no_leftovers(&before);
+    std::fs::remove_dir_all(&c.dir).unwrap();
+}
+
+/// Runs `ip` with `args`; `Err` with its stderr on failure.
+fn ip(args: &[&str]) -> Result<(), String> {
+    let out = Command::new("ip").args(args).output().map_err(|e| e.to_string())?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(String::from_utf8_lossy(&out.stderr).trim().to_string())
+    }
+}
+
+/// Two network namespaces joined by a veth pair; removed on drop.
+struct Netns {
+    a: String,
+    b: String,
+}
+
+impl Netns {
+    fn create() -> Result<Netns, String> {
+        let id = std::process::id() % 10_000;
+        let n = Netns {
+            a: format!("ubrl-a-{id}"),
+            b: format!("ubrl-b-{id}"),
+        };
+        ip(&["netns", "add", &n.a])?;
+        ip(&["netns", "add", &n.b])?;
+        let (va, vb) = (format!("ubrla{id}"), format!("ubrlb{id}"));
+        ip(&[
+            "link", "add", &va, "netns", &n.a, "type", "veth", "peer", "name", &vb, "netns", &n.b,
+        ])?;
+        for (ns, dev, addr) in [(&n.a, &va, "10.77.0.1/24"), (&n.b, &vb, "10.77.0.2/24")] {
+            ip(&["-n", ns, "addr", "add", addr, "dev", dev])?;
+            ip(&["-n", ns, "link", "set", dev, "up"])?;
+            ip(&["-n", ns, "link", "set", "lo", "up"])?;
+        }
+        Ok(n)
+    }
+
+    fn exec(&self, ns: &str, program: &Path) -> Command {
+        let mut c = Command::new("ip");
+        c.args(["netns", "exec", ns]).arg(program);
+        c
+    }
+}
+
+impl Drop for Netns {
+    fn drop(&mut self) {
+        let _ = ip(&["netns", "del", &self.a]);
+        let _ = ip(&["netns", "del", &self.b]);
+    }
+}
+
+/// Replay and learner in one network namespace, an actor in another: everything crosses the veth
+/// pair over gRPC with a bearer token (the actor pushes with `--replay-grpc`). Skipped, saying so,
+/// where creating namespaces is not permitted.
+#[test]
+fn actors_in_another_network_namespace_train_over_grpc() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let ns = match Netns::create() {
+        Ok(n) => n,
+        Err(e) => {
+            eprintln!("skipped: cannot create network namespaces here ({e}); needs CAP_SYS_ADMIN and iproute2");
+            return;
+        }
+    };
+    let before = iceoryx2_artefacts();
+    let c = Cluster::new("netns", 2000);
+    let token = "netns-secret";
+    let replay = Proc::spawn(
+        ns.exec(&ns.a, &bin("replay"))
+            .args([
+                "serve",
+                "--grpc-addr",
+                "10.77.0.1:50061",
+                "--token",
+                token,
+                "--ipc-service",
+                &c.service,
+            ])
+            .arg("--config")
+            .arg(&c.replay_cfg),
+    );
+    replay.wait_line("replay ready", Duration::from_secs(30));
+    let learner = Proc::spawn(
+        ns.exec(&ns.a, &bin("learner"))
+            .args(["serve", "--run", "r", "--runs-dir"])
+            .arg(c.dir.join("runs"))
+            .arg("--config")
+            .arg(&c.run_cfg)
+            .args([
+                "--replay",
+                "10.77.0.1:50061",
+                "--listen",
+                "10.77.0.1:50062",
+                "--token",
+                token,
+            ]),
+    );
+    learner.wait_line("learner listening on 10.77.0.1:50062", Duration::from_secs(30));
+    // Without the token the actor is refused.
+    let refused = Proc::spawn(
+        ns.exec(&ns.b, &bin("actor"))
+            .args([
+                "--id",
+                "5",
+                "--learner",
+                "10.77.0.1:50062",
+                "--replay-grpc",
+                "10.77.0.1:50061",
+            ])
+            .args(["--connect-timeout", "3"]),
+    );
+    let (st, log) = refused.wait(Duration::from_secs(30));
+    assert!(!st.success() && log.contains("bearer token"), "{log}");
+    let actor = Proc::spawn(
+        ns.exec(&ns.b, &bin("actor"))
+            .args([
+                "--id",
+                "0",
+                "--learner",
+                "10.77.0.1:50062",
+                "--replay-grpc",
+                "10.77.0.1:50061",
+            ])
+            .args(["--token", token]),
+    );
+    let (st, log) = learner.wait(Duration::from_secs(300));
+    assert!(st.success(), "learner: {log}");
+    let (st, log) = actor.wait(Duration::from_secs(30));
+    assert!(st.success(), "actor: {log}");
+    assert_eq!(c.stages().len(), 2);
+    replay.signal(libc::SIGTERM);
+    let (st, log) = replay.wait(Duration::from_secs(20));
+    assert!(st.success(), "{log}");
+    assert!(log.contains("received_grpc") || log.contains("replay stopped"), "{log}");
+    drop(ns);
+    assert_no_leftovers(&before);
+    std::fs::remove_dir_all(&c.dir).unwrap();
+}
