@@ -137,6 +137,43 @@ pub fn nodes() -> Vec<NodeInfo> {
     out
 }
 
+/// iceoryx2 artefacts on this machine: shared-memory segments (except the one global management
+/// segment iceoryx2 keeps per machine) and node/service entries. Tests compare these before and
+/// after to prove nothing was left behind.
+pub fn artefacts() -> std::collections::BTreeSet<String> {
+    let mut out = std::collections::BTreeSet::new();
+    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
+        for e in rd.flatten() {
+            let n = e.file_name().to_string_lossy().to_string();
+            if n.starts_with("iox2_") && !n.ends_with("global_mgmt") {
+                out.insert(format!("/dev/shm/{n}"));
+            }
+        }
+    }
+    for dir in ["/tmp/iceoryx2/nodes", "/tmp/iceoryx2/services"] {
+        if let Ok(rd) = std::fs::read_dir(dir) {
+            for e in rd.flatten() {
+                out.insert(format!("{dir}/{}", e.file_name().to_string_lossy()));
+            }
+        }
+    }
+    out
+}
+
+/// Artefacts present now that were not in `before`, after cleaning up dead nodes and giving exiting
+/// processes up to `wait` (empty means nothing was left behind).
+pub fn leftovers(before: &std::collections::BTreeSet<String>, wait: Duration) -> Vec<String> {
+    let t0 = Instant::now();
+    loop {
+        clean_dead_nodes();
+        let new: Vec<String> = artefacts().difference(before).cloned().collect();
+        if new.is_empty() || t0.elapsed() >= wait {
+            return new;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 /// The iceoryx2 node name of actor `id` (so tools and tests can find it).
 pub fn actor_node_name(id: u32) -> String {
     format!("ubrl-actor-{id}")

@@ -140,38 +140,12 @@ fn wait_for(addr: &str, what: &str, limit: Duration, ok: impl Fn(&StatsReply) ->
 /// iceoryx2 artefacts on this machine: shared-memory segments (except the global management
 /// segment iceoryx2 keeps for the whole machine) and node/service entries.
 fn iceoryx2_artefacts() -> BTreeSet<String> {
-    let mut out = BTreeSet::new();
-    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
-        for e in rd.flatten() {
-            let n = e.file_name().to_string_lossy().to_string();
-            if n.starts_with("iox2_") && !n.ends_with("global_mgmt") {
-                out.insert(format!("/dev/shm/{n}"));
-            }
-        }
-    }
-    for dir in ["/tmp/iceoryx2/nodes", "/tmp/iceoryx2/services"] {
-        if let Ok(rd) = std::fs::read_dir(dir) {
-            for e in rd.flatten() {
-                out.insert(format!("{dir}/{}", e.file_name().to_string_lossy()));
-            }
-        }
-    }
-    out
+    replay::ingest::artefacts()
 }
 
 fn assert_no_leftovers(before: &BTreeSet<String>) {
-    // Give exiting processes a moment, then clean after any that were SIGKILLed (as the service does).
-    let t0 = Instant::now();
-    loop {
-        replay::ingest::clean_dead_nodes();
-        let now = iceoryx2_artefacts();
-        let new: Vec<_> = now.difference(before).collect();
-        if new.is_empty() {
-            return;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(5), "left behind: {new:?}");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    let left = replay::ingest::leftovers(before, Duration::from_secs(5));
+    assert!(left.is_empty(), "left behind: {left:?}");
 }
 
 fn sigterm_and_wait(p: Proc) -> std::process::Output {

@@ -232,6 +232,11 @@ fn killed_actor_and_learner_recover() {
     let a1 = c.actor(1, &[]);
     let f = c.stats().inserted;
     c.wait_frames(f + 200, Duration::from_secs(60));
+    // The restarted actor delivers, and the killed one's node is gone (cleaned by the publisher or
+    // the service, whichever looked first).
+    let name = replay::ingest::actor_node_name(1);
+    let mine: Vec<_> = replay::ingest::nodes().into_iter().filter(|n| n.name == name).collect();
+    assert!(mine.len() == 1 && mine[0].alive, "nodes named {name}: {mine:?}");
 
     // SIGKILL the learner after its first stage: actors keep their weights and wait boundedly; a
     // restarted learner resumes from the stage and the actors pick up its stream.
@@ -254,8 +259,6 @@ fn killed_actor_and_learner_recover() {
         assert!(st.success(), "actor: {log}");
         assert!(log.contains("learner reached its budget"), "{log}");
     }
-    let s = c.stats();
-    assert!(s.dead_nodes_cleaned >= 1 || s.actors_seen >= 3, "{s:?}");
     assert_eq!(c.stages().last().unwrap().file_name().unwrap(), "00005000");
     let log = stop_replay(replay);
     assert_eq!(lost_in(&log), 0, "{log}");
