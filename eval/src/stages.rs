@@ -19,6 +19,13 @@ pub struct StageRow {
     pub ubrl: Option<Report>,
     /// Share of UBRL's decisions taken by the RL branch.
     pub ubrl_rl_share: Option<f64>,
+    /// Share of UBRL's decisions where N_t(s, π_rb(s)) >= n_thres.
+    pub rb_counted_share: Option<f64>,
+    /// The count table: distinct cells, approximate bytes, and N_t queries per second (one thread,
+    /// over observations of baseline episodes).
+    pub count_cells: Option<usize>,
+    pub count_memory_bytes: Option<usize>,
+    pub count_queries_per_s: Option<f64>,
     /// Why this stage could not be evaluated, if it could not.
     pub error: Option<String>,
 }
@@ -66,6 +73,10 @@ pub fn evaluate(
                     drl: None,
                     ubrl: None,
                     ubrl_rl_share: None,
+                    rb_counted_share: None,
+                    count_cells: None,
+                    count_memory_bytes: None,
+                    count_queries_per_s: None,
                     error: Some(e),
                 });
                 continue;
@@ -114,15 +125,47 @@ pub fn evaluate(
             drl: Some(drl),
             ubrl: Some(ubrl),
             ubrl_rl_share: Some(stats.rl_share()),
+            rb_counted_share: Some(stats.rb_counted_share()),
+            count_cells: Some(stage.counts.cells()),
+            count_memory_bytes: Some(stage.counts.memory_bytes()),
+            count_queries_per_s: Some(count_queries_per_s(&sc, &stage.counts)),
             error: None,
         });
     }
     Ok(rows)
 }
 
+/// N_t lookups per second on one thread, over the observations of a few baseline episodes.
+fn count_queries_per_s(sc: &sim::Scenario, counts: &learner::counts::TrainCounts) -> f64 {
+    let mut states = Vec::new();
+    for i in 0..5 {
+        let mut ep = sc.episode(sim::episode_seed(0xc0, i));
+        loop {
+            let mut o = Vec::new();
+            ep.observation(&mut o);
+            let a = ep.baseline_action();
+            states.push((o, a));
+            if ep.step(a).expect("baseline actions are valid").outcome.is_some() {
+                break;
+            }
+        }
+    }
+    let t = std::time::Instant::now();
+    let mut n = 0u64;
+    let mut sink = 0u64;
+    while t.elapsed() < std::time::Duration::from_millis(200) {
+        for (o, a) in &states {
+            sink = sink.wrapping_add(counts.count(o, *a) as u64);
+            n += 1;
+        }
+    }
+    std::hint::black_box(sink);
+    n as f64 / t.elapsed().as_secs_f64()
+}
+
 pub fn render(rows: &[StageRow]) -> String {
     let mut s = String::from(
-        "stage      frames   updates  baseline           drl                ubrl               ubrl RL share\n",
+        "stage      frames   updates  baseline           drl                ubrl               RL share  N_t(s,a_rb)>=n  cells  queries/s\n",
     );
     let cell = |r: &Report| {
         format!(
@@ -136,14 +179,17 @@ pub fn render(rows: &[StageRow]) -> String {
         match (&r.drl, &r.ubrl, &r.error) {
             (Some(d), Some(u), None) => {
                 s += &format!(
-                    "{:<9} {:>7} {:>9}  {}  {}  {}  {:5.1}%\n",
+                    "{:<9} {:>7} {:>9}  {}  {}  {}  {:6.1}%  {:13.1}%  {:>6}  {:>9.0}\n",
                     r.stage,
                     r.frames,
                     r.updates,
                     cell(&r.baseline),
                     cell(d),
                     cell(u),
-                    100.0 * r.ubrl_rl_share.unwrap_or(0.0)
+                    100.0 * r.ubrl_rl_share.unwrap_or(0.0),
+                    100.0 * r.rb_counted_share.unwrap_or(0.0),
+                    r.count_cells.unwrap_or(0),
+                    r.count_queries_per_s.unwrap_or(0.0)
                 )
             }
             _ => {

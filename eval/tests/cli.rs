@@ -183,3 +183,58 @@ fn bad_input_gives_clear_errors() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("before decision 100000"));
     std::fs::remove_dir_all(d).unwrap();
 }
+
+#[test]
+fn stages_reports_every_stage_with_the_count_table_and_survives_a_corrupt_one() {
+    let d = tmpdir("stages");
+    let _ = std::fs::remove_dir_all(d.join("run"));
+    let run = learner::train::RunConfig {
+        frames: 600,
+        stage_every: 300,
+        learning_starts: 100,
+        capacity: 10_000,
+        hidden: 16,
+        ..Default::default()
+    };
+    let stages = learner::train::train(
+        &sim::Config::default(),
+        &run,
+        &d.join("run"),
+        learner::train::TrainOptions::default(),
+        |_| {},
+    )
+    .unwrap();
+    assert_eq!(stages.len(), 2);
+    // Truncate the first stage's tensors: it is reported, the second still evaluates.
+    let f = stages[0].join("ensemble.safetensors");
+    let bytes = std::fs::read(&f).unwrap();
+    std::fs::write(&f, &bytes[..64]).unwrap();
+    let out = eval(&[
+        "stages",
+        "--run",
+        d.join("run").to_str().unwrap(),
+        "--episodes",
+        "12",
+        "--threads",
+        "2",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let rows = read_json(&d.join("run/stages.json"));
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    assert!(
+        rows[0]["error"].as_str().unwrap().contains("safetensors"),
+        "{}",
+        rows[0]
+    );
+    let r = &rows[1];
+    assert!(r["error"].is_null());
+    for k in ["baseline", "drl", "ubrl"] {
+        assert_eq!(r[k]["episodes"].as_u64(), Some(12), "{k}: {r}");
+    }
+    let share = r["rb_counted_share"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&share));
+    assert!(r["count_cells"].as_u64().unwrap() > 0);
+    assert!(r["count_queries_per_s"].as_f64().unwrap() > 0.0);
+    std::fs::remove_dir_all(d).unwrap();
+}

@@ -31,6 +31,9 @@ impl Policy for Drl<'_> {
 pub struct UbrlStats {
     pub decisions: std::sync::atomic::AtomicU64,
     pub rl_decisions: std::sync::atomic::AtomicU64,
+    /// Decisions where N_t(s, π_rb(s)) reached n_thres (if this share is tiny the bound never lets
+    /// RL act, whatever the ensemble says).
+    pub rb_counted: std::sync::atomic::AtomicU64,
 }
 
 impl UbrlStats {
@@ -38,6 +41,12 @@ impl UbrlStats {
     pub fn rl_share(&self) -> f64 {
         use std::sync::atomic::Ordering::Relaxed;
         self.rl_decisions.load(Relaxed) as f64 / self.decisions.load(Relaxed).max(1) as f64
+    }
+
+    /// Share of decisions whose baseline pair had been trained at least n_thres times.
+    pub fn rb_counted_share(&self) -> f64 {
+        use std::sync::atomic::Ordering::Relaxed;
+        self.rb_counted.load(Relaxed) as f64 / self.decisions.load(Relaxed).max(1) as f64
     }
 }
 
@@ -81,6 +90,7 @@ impl Policy for Ubrl<'_> {
             use std::sync::atomic::Ordering::Relaxed;
             s.decisions.fetch_add(1, Relaxed);
             s.rl_decisions.fetch_add(d.used_rl() as u64, Relaxed);
+            s.rb_counted.fetch_add((d.n_rb >= self.params.n_thres) as u64, Relaxed);
         }
         self.last = Some(d);
         d.action
