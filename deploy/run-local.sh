@@ -32,7 +32,7 @@ while [[ $# -gt 0 ]]; do
   esac
 done
 if [[ -z $STAGE_EVERY ]]; then
-  STAGE_EVERY=$(( FRAMES >= 200000 ? 20000 : (FRAMES / 3 > 0 ? FRAMES / 3 : FRAMES) ))
+  STAGE_EVERY=$(( FRAMES >= 200000 ? 20000 : (FRAMES / 4 > 0 ? FRAMES / 4 : FRAMES) ))
 fi
 REPLAY_PORT=${UBRL_REPLAY_PORT:-50051}
 LEARNER_PORT=${UBRL_LEARNER_PORT:-50052}
