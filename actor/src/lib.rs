@@ -9,7 +9,6 @@
 
 use learner::rollout::{Model, Worker};
 use learner::serve::{decode_weights, RunConfigs};
-use learner::ubrl::ExploreBranch;
 use proto::learner::learner_client::LearnerClient;
 use proto::learner::{ActorReport, SubscribeRequest};
 use replay::client::{Bearer, GrpcPusher};
@@ -269,7 +268,6 @@ fn act(
             latest.frames.load(Ordering::Relaxed),
             &run.explore,
         )?;
-        let _ = out.branch == ExploreBranch::Baseline;
         pending.push(out.transition);
         summary.frames += 1;
         if let Some(o) = out.outcome {

@@ -2,7 +2,7 @@
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -71,8 +71,7 @@ fn main() -> Result<()> {
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, shutdown.clone()).context("installing signal handlers")?;
     }
-    let s = actor::run(&opts, shutdown.clone()).with_context(|| format!("actor {}", cli.id))?;
-    let _ = shutdown.load(Ordering::Relaxed);
+    let s = actor::run(&opts, shutdown).with_context(|| format!("actor {}", cli.id))?;
     tracing::info!(
         "actor {} done ({}): {} frames, {} episodes, {} successes, {} weight swaps, last version {}",
         cli.id,

@@ -139,7 +139,8 @@ impl LearnerRpc for Rpc {
 
     async fn subscribe(&self, req: Request<SubscribeRequest>) -> Result<Response<WeightStream>, Status> {
         use tokio_stream::StreamExt;
-        let _ = req.into_inner();
+        // The request names the actor; every subscriber gets the same stream.
+        drop(req);
         self.0.subscribers.fetch_add(1, Ordering::Relaxed);
         let guard = SubGuard(self.0.subscribers.clone());
         // A watch channel keeps only the newest value: a slow subscriber skips versions.
@@ -283,16 +284,22 @@ pub fn serve(
                     reason: "the stage was trained with a different config".into(),
                 });
             }
+            if stage.meta.frames >= run.frames {
+                return Err(ServeError::Config(format!(
+                    "{} already reached the {}-frame budget",
+                    run_dir.display(),
+                    run.frames
+                )));
+            }
             tracing::info!(
                 "resuming from {} ({} frames, {} updates)",
                 last.display(),
                 stage.meta.frames,
                 stage.meta.updates
             );
-            let next = stage.meta.frames + run.stage_every;
             (
                 Learner::new(stage.net, stage.counts),
-                next.min(run.frames.max(stage.meta.frames)),
+                (stage.meta.frames + run.stage_every).min(run.frames),
                 stage.meta.wall_time_s,
                 stage.meta.episodes,
             )
@@ -307,15 +314,6 @@ pub fn serve(
             0,
         ),
     };
-    if let Some(last) = stage_dirs(run_dir).last() {
-        if Stage::load_meta(last).map(|m| m.frames >= run.frames).unwrap_or(false) {
-            return Err(ServeError::Config(format!(
-                "{} already reached the {}-frame budget",
-                run_dir.display(),
-                run.frames
-            )));
-        }
-    }
     // Tells a restarted learner's versions (which restart at the stage's update count) from old ones.
     let incarnation = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -486,18 +484,15 @@ pub fn serve(
             let episodes = reports.iter().map(|a| a.episodes).sum::<u64>();
             let recent_n: u32 = reports.iter().map(|a| a.recent_episodes).sum();
             let recent_s: u32 = reports.iter().map(|a| a.recent_successes).sum();
-            let meta = StageMeta {
-                frames: next_stage,
-                updates: learner.net.updates,
-                episodes: episodes.max(episodes_before),
-                wall_time_s: wall_before + t0.elapsed().as_secs_f64(),
-                run: run.clone(),
-                scenario: scenario.clone(),
-                code_version: env!("CARGO_PKG_VERSION").to_string(),
-                recent_success_rate: recent_s as f64 / recent_n.max(1) as f64,
-                count_cells: learner.counts.cells(),
-                count_memory_bytes: learner.counts.memory_bytes(),
-            };
+            let meta = StageMeta::new(
+                next_stage,
+                episodes.max(episodes_before),
+                wall_before + t0.elapsed().as_secs_f64(),
+                recent_s as f64 / recent_n.max(1) as f64,
+                run,
+                scenario,
+                &learner,
+            );
             write_stage(&dir, &learner, &meta)?;
             tracing::info!("stage {} written ({} updates)", dir.display(), learner.net.updates);
             stages.push(dir);

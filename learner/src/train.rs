@@ -128,6 +128,32 @@ pub struct StageMeta {
     pub count_memory_bytes: usize,
 }
 
+impl StageMeta {
+    /// The metadata of a stage at `frames` holding `learner`'s weights and counts.
+    pub fn new(
+        frames: u64,
+        episodes: u64,
+        wall_time_s: f64,
+        recent_success_rate: f64,
+        run: &RunConfig,
+        scenario: &Config,
+        learner: &Learner,
+    ) -> StageMeta {
+        StageMeta {
+            frames,
+            updates: learner.net.updates,
+            episodes,
+            wall_time_s,
+            run: run.clone(),
+            scenario: scenario.clone(),
+            code_version: env!("CARGO_PKG_VERSION").to_string(),
+            recent_success_rate,
+            count_cells: learner.counts.cells(),
+            count_memory_bytes: learner.counts.memory_bytes(),
+        }
+    }
+}
+
 /// Progress callback data.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Progress {
@@ -406,18 +432,15 @@ pub fn train(
                 &dir.join(RESUME_FILE),
                 &serde_json::to_vec(&rs).expect("resume state serialises"),
             )?;
-            let meta = StageMeta {
+            let meta = StageMeta::new(
                 frames,
-                updates: learner.net.updates,
                 episodes,
-                wall_time_s: wall_before + t0.elapsed().as_secs_f64(),
-                run: run.clone(),
-                scenario: scenario.clone(),
-                code_version: env!("CARGO_PKG_VERSION").to_string(),
-                recent_success_rate: recent_success,
-                count_cells: learner.counts.cells(),
-                count_memory_bytes: learner.counts.memory_bytes(),
-            };
+                wall_before + t0.elapsed().as_secs_f64(),
+                recent_success,
+                run,
+                scenario,
+                &learner,
+            );
             write_stage(&dir, &learner, &meta)?;
             // Only the latest stage keeps the (large) buffer: resuming needs no older one.
             if let Some(p) = prev_stage.replace(dir.clone()) {
