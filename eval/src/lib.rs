@@ -1,10 +1,15 @@
 //! Evaluation library: run seeded episodes in parallel, summarise outcomes with confidence intervals,
 //! and benchmark the simulator. The `eval` binary is a thin wrapper over this.
 
+pub mod cases;
+pub mod plot;
+pub mod render;
+pub mod report;
 pub mod stages;
 pub mod stats;
+pub mod sweep;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use sim::{episode_seed, run_episode, EpisodeSummary, Outcome, Policy, Scenario};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
@@ -46,7 +51,7 @@ pub fn run_parallel<P: Policy>(
 }
 
 /// A rate with its 95% Wilson interval.
-#[derive(Clone, Copy, Debug, Serialize, PartialEq)]
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Rate {
     pub count: usize,
     pub rate: f64,
@@ -66,8 +71,32 @@ impl Rate {
     }
 }
 
+/// Write `bytes` to `path` through a temporary file and a rename, so readers never see half a file.
+pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {
+    use anyhow::Context;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = std::path::PathBuf::from(tmp);
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
+    Ok(())
+}
+
+/// The letter `Report::outcomes` uses for an outcome.
+pub fn outcome_letter(o: Outcome) -> char {
+    match o {
+        Outcome::Success => 'S',
+        Outcome::Collision => 'C',
+        Outcome::Stuck => 'K',
+        Outcome::Timeout => 'T',
+    }
+}
+
 /// Outcome breakdown of one policy over a set of episodes.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Report {
     pub policy: String,
     pub episodes: usize,
@@ -83,6 +112,9 @@ pub struct Report {
     pub mean_steps: f64,
     pub mean_success_time_s: f64,
     pub wall_time_s: f64,
+    /// One letter per episode in seed order (`S` success, `C` collision, `K` stuck, `T` time limit),
+    /// so paired comparisons can be recomputed from the JSON alone.
+    pub outcomes: String,
 }
 
 impl Report {
@@ -111,7 +143,13 @@ impl Report {
             mean_steps: results.iter().map(|r| r.steps as f64).sum::<f64>() / n.max(1) as f64,
             mean_success_time_s: succ_times.iter().sum::<f64>() / succ_times.len().max(1) as f64,
             wall_time_s,
+            outcomes: results.iter().map(|r| outcome_letter(r.outcome)).collect(),
         }
+    }
+
+    /// Per-episode successes in seed order.
+    pub fn successes(&self) -> Vec<bool> {
+        self.outcomes.chars().map(|c| c == 'S').collect()
     }
 
     /// A human-readable table.

@@ -81,6 +81,67 @@ enum Cmd {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// UBRL success and DRL activation over a range of p_thres or n_thres values, at one or more stages.
+    Sweep {
+        #[arg(long)]
+        run: PathBuf,
+        /// Stage folder name, frame count or `last`; repeat or comma-separate for several.
+        #[arg(long, value_delimiter = ',', default_value = "last")]
+        stage: Vec<String>,
+        #[arg(long, value_enum)]
+        param: eval::sweep::Param,
+        /// Values to try (comma-separated); default 0,0.1,...,1 for p_thres and 0,10,...,100 for n_thres.
+        #[arg(long, value_delimiter = ',')]
+        values: Vec<f64>,
+        #[arg(long, default_value_t = 1000)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// The other threshold, held fixed.
+        #[arg(long, default_value_t = 0.5)]
+        p_thres: f32,
+        #[arg(long, default_value_t = 40)]
+        n_thres: u32,
+        #[arg(long)]
+        threads: Option<usize>,
+    },
+    /// Terminal state–action pairs with high, low and zero training counts, followed over the stages.
+    Cases {
+        #[arg(long)]
+        run: PathBuf,
+        /// Baseline episodes whose last states supply the terminal pairs.
+        #[arg(long, default_value_t = 300)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Count threshold separating "low" from "high".
+        #[arg(long, default_value_t = 40)]
+        n_thres: u32,
+    },
+    /// Draw one episode as an SVG strip (snapshots, candidates, branch and variance per decision).
+    Render {
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long, default_value = "last")]
+        stage: String,
+        /// Episode seed (used as is, not derived).
+        #[arg(long)]
+        seed: u64,
+        #[arg(long, value_enum, default_value = "ubrl")]
+        policy: eval::render::RenderPolicy,
+        #[arg(long, default_value_t = 0.5)]
+        p_thres: f32,
+        #[arg(long, default_value_t = 40)]
+        n_thres: u32,
+        /// Output SVG (a JSON with every recorded decision is written next to it).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Write REPORT.md in the run folder: tables, plots and the paper's claims checked.
+    Report {
+        #[arg(long)]
+        run: PathBuf,
+    },
     /// Single-thread baseline decisions per second, planning and physics included.
     Bench {
         #[arg(long, default_value_t = 5.0)]
@@ -106,6 +167,12 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
     std::fs::write(&tmp, serde_json::to_vec_pretty(value)?).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
     Ok(())
+}
+
+fn plot_or_warn(path: &Path, chart: &eval::plot::Chart) {
+    if let Some(why) = eval::plot::try_line_chart(path, chart) {
+        eprintln!("warning: plot {} not drawn: {why}", path.display());
+    }
 }
 
 fn progress(n: usize, what: &str) -> ProgressBar {
@@ -181,7 +248,116 @@ fn main() -> Result<()> {
             print!("{}", eval::stages::render(&rows));
             let out = json.unwrap_or_else(|| run.join("stages.json"));
             write_json(&out, &rows)?;
-            println!("wrote {}", out.display());
+            let csv = out.with_extension("csv");
+            eval::write_atomic(&csv, eval::stages::csv(&rows).as_bytes())?;
+            let png = out.with_extension("png");
+            plot_or_warn(&png, &eval::stages::chart(&rows));
+            let secs: Vec<f64> = rows.iter().filter_map(|r| r.eval_seconds).collect();
+            if !secs.is_empty() {
+                println!(
+                    "DRL + UBRL per stage: {:.1} s on average over {} episodes each ({threads} threads); baseline once: {:.1} s",
+                    secs.iter().sum::<f64>() / secs.len() as f64,
+                    episodes,
+                    rows[0].baseline.wall_time_s
+                );
+            }
+            println!("wrote {}, {}, {}", out.display(), csv.display(), png.display());
+        }
+        Cmd::Sweep {
+            run,
+            stage,
+            param,
+            values,
+            episodes,
+            seed,
+            p_thres,
+            n_thres,
+            threads,
+        } => {
+            let threads = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let values = if values.is_empty() {
+                match param {
+                    eval::sweep::Param::PThres => (0..=10).map(|i| i as f64 / 10.0).collect(),
+                    eval::sweep::Param::NThres => (0..=10).map(|i| 10.0 * i as f64).collect(),
+                }
+            } else {
+                values
+            };
+            let fixed = learner::ubrl::UbrlParams { p_thres, n_thres };
+            let sw = eval::sweep::sweep(&run, &stage, param, &values, episodes, seed, threads, fixed, |w| {
+                progress(episodes, w)
+            })?;
+            print!("{}", sw.render());
+            let base = run.join(format!("sweep_{}", param.name()));
+            write_json(&base.with_extension("json"), &sw)?;
+            eval::write_atomic(&base.with_extension("csv"), sw.csv().as_bytes())?;
+            let (a, b) = sw.charts();
+            plot_or_warn(&base.with_extension("png"), &a);
+            let act = run.join(format!("sweep_{}_activation.png", param.name()));
+            plot_or_warn(&act, &b);
+            println!("wrote {}.{{json,csv,png}} and {}", base.display(), act.display());
+        }
+        Cmd::Cases {
+            run,
+            episodes,
+            seed,
+            n_thres,
+        } => {
+            let c = eval::cases::cases(&run, episodes, seed, n_thres)?;
+            print!("{}", c.render());
+            write_json(&run.join("cases.json"), &c)?;
+            eval::write_atomic(&run.join("cases.csv"), c.csv().as_bytes())?;
+            for k in &c.cases {
+                plot_or_warn(
+                    &run.join(format!("cases_q_{}.png", k.name)),
+                    &eval::cases::Cases::q_chart(k),
+                );
+            }
+            let (v, n) = c.uncertainty_charts();
+            plot_or_warn(&run.join("cases_variance.png"), &v);
+            plot_or_warn(&run.join("cases_counts.png"), &n);
+            println!("wrote {}/cases.{{json,csv}} and cases_*.png", run.display());
+        }
+        Cmd::Render {
+            run,
+            stage,
+            seed,
+            policy,
+            p_thres,
+            n_thres,
+            out,
+        } => {
+            let dir = eval::sweep::resolve_stages(&run, &[stage])?.remove(0);
+            let name = dir.file_name().unwrap().to_string_lossy().to_string();
+            let st = learner::train::Stage::load(&dir)
+                .map_err(anyhow::Error::msg)
+                .with_context(|| format!("loading stage {}", dir.display()))?;
+            let params = learner::ubrl::UbrlParams { p_thres, n_thres };
+            let rec = eval::render::record(&st, &name, seed, policy, params)?;
+            let sc = sim::Scenario::new(st.meta.scenario.clone());
+            eval::write_atomic(&out, eval::render::svg(&rec, &sc.map).as_bytes())?;
+            let json = out.with_extension("json");
+            write_json(&json, &rec)?;
+            let rl = rec.frames.iter().filter(|f| f.rl).count();
+            println!(
+                "seed {seed}: {} after {} decisions ({rl} by the RL branch); wrote {} and {}",
+                rec.outcome,
+                rec.frames.len(),
+                out.display(),
+                json.display()
+            );
+        }
+        Cmd::Report { run } => {
+            let p = eval::report::write(&run)?;
+            print!(
+                "{}",
+                std::fs::read_to_string(&p)?
+                    .lines()
+                    .take(14)
+                    .collect::<Vec<_>>()
+                    .join("\n")
+            );
+            println!("\nwrote {}", p.display());
         }
         Cmd::Bench { seconds, json } => {
             if !(seconds.is_finite() && seconds > 0.0) {

@@ -1,15 +1,16 @@
 //! `eval stages`: baseline, DRL and UBRL on the same seeds at every stage checkpoint of a run.
 
+use crate::stats::{paired, PairedDiff};
 use crate::{run_parallel, Report};
 use anyhow::{bail, Context, Result};
 use indicatif::ProgressBar;
 use learner::policy::{Drl, Ubrl, UbrlStats};
 use learner::train::Stage;
 use learner::ubrl::UbrlParams;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct StageRow {
     pub stage: String,
     pub frames: u64,
@@ -26,6 +27,11 @@ pub struct StageRow {
     pub count_cells: Option<usize>,
     pub count_memory_bytes: Option<usize>,
     pub count_queries_per_s: Option<f64>,
+    /// Paired (same seeds) differences against the baseline, with exact McNemar p-values.
+    pub ubrl_vs_baseline: Option<PairedDiff>,
+    pub drl_vs_baseline: Option<PairedDiff>,
+    /// Wall time (s) of this stage's DRL and UBRL evaluations together.
+    pub eval_seconds: Option<f64>,
     /// Why this stage could not be evaluated, if it could not.
     pub error: Option<String>,
 }
@@ -33,6 +39,9 @@ pub struct StageRow {
 /// Stage folders of a run, in order of frames.
 pub fn stage_dirs(run: &Path) -> Result<Vec<PathBuf>> {
     let dir = run.join("stages");
+    if !dir.is_dir() {
+        bail!("no stage checkpoints under {} (no such folder)", dir.display());
+    }
     let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
         .with_context(|| format!("reading {}", dir.display()))?
         .flatten()
@@ -77,6 +86,9 @@ pub fn evaluate(
                     count_cells: None,
                     count_memory_bytes: None,
                     count_queries_per_s: None,
+                    ubrl_vs_baseline: None,
+                    drl_vs_baseline: None,
+                    eval_seconds: None,
                     error: Some(e),
                 });
                 continue;
@@ -95,6 +107,7 @@ pub fn evaluate(
                 rep
             }
         };
+        let t_stage = std::time::Instant::now();
         let pb = bar(&format!("{name} drl"));
         let t = std::time::Instant::now();
         let r = run_parallel(&sc, seed, episodes, threads, || Drl::new(&stage.net), || pb.inc(1));
@@ -117,7 +130,12 @@ pub fn evaluate(
         );
         pb.finish_and_clear();
         let ubrl = Report::new("ubrl", seed, &r, t.elapsed().as_secs_f64());
+        let eval_seconds = t_stage.elapsed().as_secs_f64();
+        let base_succ = base.successes();
         rows.push(StageRow {
+            ubrl_vs_baseline: Some(paired(&ubrl.successes(), &base_succ)),
+            drl_vs_baseline: Some(paired(&drl.successes(), &base_succ)),
+            eval_seconds: Some(eval_seconds),
             stage: name,
             frames: stage.meta.frames,
             updates: stage.meta.updates,
@@ -165,7 +183,7 @@ fn count_queries_per_s(sc: &sim::Scenario, counts: &learner::counts::TrainCounts
 
 pub fn render(rows: &[StageRow]) -> String {
     let mut s = String::from(
-        "stage      frames   updates  baseline           drl                ubrl               RL share  N_t(s,a_rb)>=n  cells  queries/s\n",
+        "stage      frames   updates  baseline           drl                ubrl               UBRL-base (lo95, p_worse)  RL share  N_t(s,a_rb)>=n  cells  queries/s\n",
     );
     let cell = |r: &Report| {
         format!(
@@ -179,13 +197,21 @@ pub fn render(rows: &[StageRow]) -> String {
         match (&r.drl, &r.ubrl, &r.error) {
             (Some(d), Some(u), None) => {
                 s += &format!(
-                    "{:<9} {:>7} {:>9}  {}  {}  {}  {:6.1}%  {:13.1}%  {:>6}  {:>9.0}\n",
+                    "{:<9} {:>7} {:>9}  {}  {}  {}  {}  {:6.1}%  {:13.1}%  {:>6}  {:>9.0}\n",
                     r.stage,
                     r.frames,
                     r.updates,
                     cell(&r.baseline),
                     cell(d),
                     cell(u),
+                    r.ubrl_vs_baseline
+                        .map(|p| format!(
+                            "{:+5.1}pp ({:+5.1}, {:.3})    ",
+                            100.0 * p.diff,
+                            100.0 * p.lo95_one_sided,
+                            p.p_worse
+                        ))
+                        .unwrap_or_else(|| format!("{:26}", "")),
                     100.0 * r.ubrl_rl_share.unwrap_or(0.0),
                     100.0 * r.rb_counted_share.unwrap_or(0.0),
                     r.count_cells.unwrap_or(0),
@@ -202,4 +228,74 @@ pub fn render(rows: &[StageRow]) -> String {
         }
     }
     s
+}
+
+/// The table as CSV (one row per evaluated stage).
+pub fn csv(rows: &[StageRow]) -> String {
+    let mut s = String::from(
+        "stage,frames,updates,baseline_success,baseline_lo95,baseline_hi95,drl_success,drl_lo95,drl_hi95,drl_collision,drl_stuck,ubrl_success,ubrl_lo95,ubrl_hi95,ubrl_collision,ubrl_stuck,ubrl_minus_baseline,ubrl_minus_baseline_lo95,p_ubrl_worse,p_ubrl_better,drl_minus_baseline,ubrl_drl_activation,rb_counted_share,count_cells,count_memory_bytes\n",
+    );
+    for r in rows {
+        let (Some(d), Some(u), Some(pu), Some(pd)) = (&r.drl, &r.ubrl, r.ubrl_vs_baseline, r.drl_vs_baseline) else {
+            continue;
+        };
+        let b = &r.baseline;
+        s += &format!(
+            "{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.5},{:.5},{:.4},{:.4},{:.4},{},{}\n",
+            r.stage,
+            r.frames,
+            r.updates,
+            b.success.rate,
+            b.success.lo95,
+            b.success.hi95,
+            d.success.rate,
+            d.success.lo95,
+            d.success.hi95,
+            d.collision.rate,
+            d.stuck.rate,
+            u.success.rate,
+            u.success.lo95,
+            u.success.hi95,
+            u.collision.rate,
+            u.stuck.rate,
+            pu.diff,
+            pu.lo95_one_sided,
+            pu.p_worse,
+            pu.p_better,
+            pd.diff,
+            r.ubrl_rl_share.unwrap_or(0.0),
+            r.rb_counted_share.unwrap_or(0.0),
+            r.count_cells.unwrap_or(0),
+            r.count_memory_bytes.unwrap_or(0),
+        );
+    }
+    s
+}
+
+/// The paper's "planning success rate at different training stages" figure.
+pub fn chart(rows: &[StageRow]) -> crate::plot::Chart {
+    use crate::plot::{Chart, Series};
+    let ok: Vec<&StageRow> = rows.iter().filter(|r| r.error.is_none()).collect();
+    let pick = |f: &dyn Fn(&StageRow) -> &Report| -> Series {
+        Series::new(
+            &f(ok[0]).policy,
+            ok.iter().map(|r| (r.frames as f64, f(r).success.rate)).collect(),
+        )
+        .with_intervals(ok.iter().map(|r| (f(r).success.lo95, f(r).success.hi95)).collect())
+    };
+    let mut series = Vec::new();
+    if !ok.is_empty() {
+        let mut b = pick(&|r| &r.baseline).dashed();
+        b.intervals = None;
+        series.push(b);
+        series.push(pick(&|r| r.drl.as_ref().unwrap()));
+        series.push(pick(&|r| r.ubrl.as_ref().unwrap()));
+    }
+    Chart {
+        title: "Success rate at each training stage (95% Wilson intervals)".into(),
+        x_label: "collected frames".into(),
+        y_label: "success rate".into(),
+        y_range: Some((0.0, 1.0)),
+        series,
+    }
 }

@@ -238,3 +238,159 @@ fn stages_reports_every_stage_with_the_count_table_and_survives_a_corrupt_one() 
     assert!(r["count_queries_per_s"].as_f64().unwrap() > 0.0);
     std::fs::remove_dir_all(d).unwrap();
 }
+
+/// The whole reproduction pipeline on a tiny run: stages, both sweeps, cases, render and report.
+#[test]
+fn reproduction_pipeline_writes_tables_plots_and_checked_claims() {
+    let d = tmpdir("pipeline");
+    let run_dir = d.join("run");
+    let _ = std::fs::remove_dir_all(&run_dir);
+    let run = learner::train::RunConfig {
+        frames: 900,
+        stage_every: 300,
+        learning_starts: 100,
+        capacity: 10_000,
+        hidden: 16,
+        ..Default::default()
+    };
+    learner::train::train(
+        &sim::Config::default(),
+        &run,
+        &run_dir,
+        learner::train::TrainOptions::default(),
+        |_| {},
+    )
+    .unwrap();
+    let r = run_dir.to_str().unwrap();
+    let ok = |args: &[&str]| {
+        let out = eval(args);
+        assert!(
+            out.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).to_string()
+    };
+    ok(&["stages", "--run", r, "--episodes", "16", "--threads", "2"]);
+    let rows = read_json(&run_dir.join("stages.json"));
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 3);
+    // The paired design: the baseline is evaluated once, so every stage compares with the same
+    // per-seed outcomes, and the paired difference is consistent with the two rates.
+    for row in rows {
+        assert_eq!(row["baseline"]["outcomes"], rows[0]["baseline"]["outcomes"]);
+        let diff = row["ubrl_vs_baseline"]["diff"].as_f64().unwrap();
+        let rates = row["ubrl"]["success_rate"].as_f64().unwrap() - row["baseline"]["success_rate"].as_f64().unwrap();
+        assert!((diff - rates).abs() < 1e-12, "{diff} vs {rates}");
+        assert!(row["ubrl_vs_baseline"]["lo95_one_sided"].as_f64().unwrap() <= diff + 1e-12);
+    }
+    let csv = std::fs::read_to_string(run_dir.join("stages.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 4, "{csv}");
+    ok(&[
+        "sweep",
+        "--run",
+        r,
+        "--param",
+        "p_thres",
+        "--values",
+        "0,0.5,1",
+        "--episodes",
+        "16",
+        "--stage",
+        "300,last",
+    ]);
+    let sw = read_json(&run_dir.join("sweep_p_thres.json"));
+    let srows = sw["rows"].as_array().unwrap();
+    assert_eq!(srows.len(), 6);
+    for row in srows {
+        let v = row["value"].as_f64().unwrap();
+        if v == 1.0 {
+            // p_thres = 1: exactly the baseline's episodes, and no RL decision at all.
+            assert_eq!(row["identical_to_baseline"], true, "{row}");
+            assert_eq!(row["rl_share"].as_f64(), Some(0.0));
+            assert_eq!(row["ubrl"]["outcomes"], sw["baseline"]["outcomes"]);
+        }
+    }
+    ok(&[
+        "sweep",
+        "--run",
+        r,
+        "--param",
+        "n_thres",
+        "--values",
+        "0,40,100000000",
+        "--episodes",
+        "16",
+    ]);
+    let sw = read_json(&run_dir.join("sweep_n_thres.json"));
+    let last = sw["rows"].as_array().unwrap().last().unwrap().clone();
+    assert_eq!(last["identical_to_baseline"], true, "{last}");
+    let text = ok(&["cases", "--run", r, "--episodes", "40"]);
+    assert!(text.contains("count group"), "{text}");
+    let cases = read_json(&run_dir.join("cases.json"));
+    for c in cases["cases"].as_array().unwrap() {
+        assert_eq!(c["stages"].as_array().unwrap().len(), 3, "{c}");
+        let tv = c["pair"]["true_value"].as_f64().unwrap();
+        assert!(tv == 0.0 || tv == 1.0);
+    }
+    let svg = d.join("ep.svg");
+    let seed = sim::episode_seed(0, 1).to_string();
+    let text = ok(&[
+        "render",
+        "--run",
+        r,
+        "--seed",
+        &seed,
+        "--policy",
+        "ubrl",
+        "--out",
+        svg.to_str().unwrap(),
+    ]);
+    assert!(text.contains("decisions"), "{text}");
+    let body = std::fs::read_to_string(&svg).unwrap();
+    assert!(body.starts_with("<svg") && body.trim_end().ends_with("</svg>"));
+    let rec = read_json(&svg.with_extension("json"));
+    assert!(!rec["frames"].as_array().unwrap().is_empty());
+    ok(&["report", "--run", r]);
+    let report = std::fs::read_to_string(run_dir.join("REPORT.md")).unwrap();
+    for n in 1..=6 {
+        assert!(report.contains(&format!("\n| {n} | ")), "claim {n} missing:\n{report}");
+    }
+    let claims = read_json(&run_dir.join("claims.json"));
+    let claims = claims.as_array().unwrap();
+    assert_eq!(claims.len(), 6);
+    // Every input exists, so every claim gets a verdict; claim 4 is about p_thres = 1 ≡ baseline and
+    // the monotone activation, which the sweep above checks directly.
+    for c in claims {
+        assert_ne!(c["verdict"], "not_checked", "{c}");
+    }
+    std::fs::remove_dir_all(d).unwrap();
+}
+
+#[test]
+fn sweep_and_render_refuse_bad_input() {
+    let d = tmpdir("badsweep");
+    let out = eval(&[
+        "sweep",
+        "--run",
+        d.to_str().unwrap(),
+        "--param",
+        "p_thres",
+        "--values",
+        "0.5",
+    ]);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("no stage"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = eval(&["sweep", "--run", d.to_str().unwrap(), "--param", "bogus"]);
+    assert!(!out.status.success());
+    let out = eval(&["report", "--run", d.to_str().unwrap()]);
+    // A report over an empty folder is written, with every claim marked not checked.
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let claims = read_json(&d.join("claims.json"));
+    assert!(claims.as_array().unwrap().iter().all(|c| c["verdict"] == "not_checked"));
+    std::fs::remove_dir_all(d).unwrap();
+}

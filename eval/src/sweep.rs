@@ -1,0 +1,307 @@
+//! `eval sweep`: UBRL's success and DRL activation as one threshold (p_thres or n_thres) varies, at one
+//! or several stages, on the same seeds as the baseline (the paper's p_thres and n_thres figures).
+
+use crate::plot::{Chart, Series};
+use crate::stages::stage_dirs;
+use crate::stats::{paired, PairedDiff};
+use crate::{run_parallel, Report};
+use anyhow::{bail, Context, Result};
+use indicatif::ProgressBar;
+use learner::policy::{Ubrl, UbrlStats};
+use learner::train::Stage;
+use learner::ubrl::UbrlParams;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Param {
+    /// The vote share P_o must exceed this.
+    #[value(name = "p_thres")]
+    PThres,
+    /// N_t(s, a_rl) and N_t(s, a_rb) must reach this.
+    #[value(name = "n_thres")]
+    NThres,
+}
+
+impl Param {
+    pub fn name(self) -> &'static str {
+        match self {
+            Param::PThres => "p_thres",
+            Param::NThres => "n_thres",
+        }
+    }
+
+    /// `base` with this parameter set to `v`; rejects values the rule cannot take.
+    pub fn apply(self, base: UbrlParams, v: f64) -> Result<UbrlParams> {
+        let mut p = base;
+        match self {
+            Param::PThres => {
+                if !(0.0..=1.0).contains(&v) {
+                    bail!("p_thres must be in [0, 1], got {v}");
+                }
+                p.p_thres = v as f32;
+            }
+            Param::NThres => {
+                if !(v >= 0.0 && v.fract() == 0.0 && v <= u32::MAX as f64) {
+                    bail!("n_thres must be a non-negative integer, got {v}");
+                }
+                p.n_thres = v as u32;
+            }
+        }
+        Ok(p)
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SweepRow {
+    pub stage: String,
+    pub frames: u64,
+    pub value: f64,
+    pub ubrl: Report,
+    /// DRL activation proportion: share of decisions taken by the RL branch.
+    pub rl_share: f64,
+    pub vs_baseline: PairedDiff,
+    /// Every episode followed exactly the baseline's trajectory (same simulator state hash).
+    pub identical_to_baseline: bool,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Sweep {
+    pub param: Param,
+    pub episodes: usize,
+    pub base_seed: u64,
+    /// The fixed value of the other threshold.
+    pub fixed: UbrlParams,
+    pub baseline: Report,
+    pub rows: Vec<SweepRow>,
+}
+
+/// Resolve `--stage` values: a stage folder name (`00020000`), a frame count (`20000`), or `last`.
+pub fn resolve_stages(run: &Path, wanted: &[String]) -> Result<Vec<PathBuf>> {
+    let dirs = stage_dirs(run)?;
+    let mut out = Vec::new();
+    for w in wanted {
+        let found = if w == "last" {
+            dirs.last().cloned()
+        } else {
+            let frames: Option<u64> = w.parse().ok();
+            dirs.iter()
+                .find(|d| {
+                    let n = d.file_name().unwrap().to_string_lossy().to_string();
+                    n == *w || (frames.is_some() && n.parse::<u64>().ok() == frames)
+                })
+                .cloned()
+        };
+        match found {
+            Some(d) => out.push(d),
+            None => bail!(
+                "no stage {w:?} under {} (have: {})",
+                run.join("stages").display(),
+                dirs.iter()
+                    .map(|d| d.file_name().unwrap().to_string_lossy().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        }
+    }
+    Ok(out)
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn sweep(
+    run: &Path,
+    stages: &[String],
+    param: Param,
+    values: &[f64],
+    episodes: usize,
+    seed: u64,
+    threads: usize,
+    fixed: UbrlParams,
+    bar: impl Fn(&str) -> ProgressBar,
+) -> Result<Sweep> {
+    if values.is_empty() {
+        bail!("--values needs at least one value");
+    }
+    if episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let params: Vec<UbrlParams> = values.iter().map(|&v| param.apply(fixed, v)).collect::<Result<_>>()?;
+    let dirs = resolve_stages(run, stages)?;
+    let mut baseline: Option<(Report, Vec<u64>)> = None;
+    let mut rows = Vec::new();
+    for dir in dirs {
+        let name = dir.file_name().unwrap().to_string_lossy().to_string();
+        let stage = Stage::load(&dir)
+            .map_err(anyhow::Error::msg)
+            .with_context(|| format!("loading stage {name}"))?;
+        let sc = sim::Scenario::new(stage.meta.scenario.clone());
+        if baseline.is_none() {
+            let pb = bar("baseline");
+            let t = std::time::Instant::now();
+            let r = run_parallel(&sc, seed, episodes, threads, || sim::Baseline, || pb.inc(1));
+            pb.finish_and_clear();
+            let hashes = r.iter().map(|e| e.hash).collect();
+            baseline = Some((Report::new("baseline", seed, &r, t.elapsed().as_secs_f64()), hashes));
+        }
+        let (base, base_hashes) = baseline.as_ref().unwrap();
+        let base_succ = base.successes();
+        for (&v, &p) in values.iter().zip(&params) {
+            let stats = UbrlStats::default();
+            let pb = bar(&format!("{name} {}={v}", param.name()));
+            let t = std::time::Instant::now();
+            let r = run_parallel(
+                &sc,
+                seed,
+                episodes,
+                threads,
+                || {
+                    let mut u = Ubrl::new(&stage.net, &stage.counts, p);
+                    u.stats = Some(&stats);
+                    u
+                },
+                || pb.inc(1),
+            );
+            pb.finish_and_clear();
+            let identical = r.iter().zip(base_hashes).all(|(e, &h)| e.hash == h);
+            let ubrl = Report::new("ubrl", seed, &r, t.elapsed().as_secs_f64());
+            rows.push(SweepRow {
+                stage: name.clone(),
+                frames: stage.meta.frames,
+                value: v,
+                vs_baseline: paired(&ubrl.successes(), &base_succ),
+                ubrl,
+                rl_share: stats.rl_share(),
+                identical_to_baseline: identical,
+            });
+        }
+    }
+    Ok(Sweep {
+        param,
+        episodes,
+        base_seed: seed,
+        fixed,
+        baseline: baseline.unwrap().0,
+        rows,
+    })
+}
+
+impl Sweep {
+    pub fn render(&self) -> String {
+        let mut s = format!(
+            "{} sweep over {} episodes (baseline {:.1}% [{:.1}, {:.1}])\nstage      {:>8}  ubrl success          UBRL-base (lo95)   DRL activation  = baseline\n",
+            self.param.name(),
+            self.episodes,
+            100.0 * self.baseline.success.rate,
+            100.0 * self.baseline.success.lo95,
+            100.0 * self.baseline.success.hi95,
+            self.param.name()
+        );
+        for r in &self.rows {
+            s += &format!(
+                "{:<9}  {:>8}  {:5.1}% [{:4.1},{:5.1}]  {:+5.1}pp ({:+5.1})  {:13.1}%  {}\n",
+                r.stage,
+                r.value,
+                100.0 * r.ubrl.success.rate,
+                100.0 * r.ubrl.success.lo95,
+                100.0 * r.ubrl.success.hi95,
+                100.0 * r.vs_baseline.diff,
+                100.0 * r.vs_baseline.lo95_one_sided,
+                100.0 * r.rl_share,
+                if r.identical_to_baseline { "yes" } else { "no" }
+            );
+        }
+        s
+    }
+
+    pub fn csv(&self) -> String {
+        let mut s = format!(
+            "stage,frames,{},ubrl_success,ubrl_lo95,ubrl_hi95,ubrl_collision,ubrl_stuck,drl_activation,ubrl_minus_baseline,ubrl_minus_baseline_lo95,identical_to_baseline\n",
+            self.param.name()
+        );
+        for r in &self.rows {
+            s += &format!(
+                "{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{}\n",
+                r.stage,
+                r.frames,
+                r.value,
+                r.ubrl.success.rate,
+                r.ubrl.success.lo95,
+                r.ubrl.success.hi95,
+                r.ubrl.collision.rate,
+                r.ubrl.stuck.rate,
+                r.rl_share,
+                r.vs_baseline.diff,
+                r.vs_baseline.lo95_one_sided,
+                r.identical_to_baseline
+            );
+        }
+        s
+    }
+
+    fn stages(&self) -> Vec<String> {
+        let mut v: Vec<String> = self.rows.iter().map(|r| r.stage.clone()).collect();
+        v.dedup();
+        v
+    }
+
+    /// Success vs the parameter (one line per stage, the baseline dashed) and DRL activation vs the
+    /// parameter.
+    pub fn charts(&self) -> (Chart, Chart) {
+        let mut succ = Vec::new();
+        let mut act = Vec::new();
+        for st in self.stages() {
+            let rows: Vec<&SweepRow> = self.rows.iter().filter(|r| r.stage == st).collect();
+            let label = format!("UBRL at {} frames", rows[0].frames);
+            succ.push(
+                Series::new(&label, rows.iter().map(|r| (r.value, r.ubrl.success.rate)).collect()).with_intervals(
+                    rows.iter()
+                        .map(|r| (r.ubrl.success.lo95, r.ubrl.success.hi95))
+                        .collect(),
+                ),
+            );
+            act.push(Series::new(
+                &label,
+                rows.iter().map(|r| (r.value, r.rl_share)).collect(),
+            ));
+        }
+        let (lo, hi) = self.rows.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), r| {
+            (a.min(r.value), b.max(r.value))
+        });
+        succ.push(
+            Series::new(
+                "baseline",
+                vec![(lo, self.baseline.success.rate), (hi, self.baseline.success.rate)],
+            )
+            .dashed(),
+        );
+        let (t1, t2, x) = match self.param {
+            Param::PThres => (
+                "UBRL success rate vs p_thres",
+                "DRL activation proportion vs p_thres",
+                "p_thres",
+            ),
+            Param::NThres => (
+                "UBRL success rate vs n_thres",
+                "DRL activation proportion vs n_thres",
+                "n_thres",
+            ),
+        };
+        (
+            Chart {
+                title: t1.into(),
+                x_label: x.into(),
+                y_label: "success rate".into(),
+                y_range: Some((0.0, 1.0)),
+                series: succ,
+            },
+            Chart {
+                title: t2.into(),
+                x_label: x.into(),
+                y_label: "share of decisions by the RL branch".into(),
+                y_range: None,
+                series: act,
+            },
+        )
+    }
+}
