@@ -116,7 +116,14 @@ T1=$(date +%s)
 grep -h "replay stopped" "$LOGS/replay.log" || true
 echo "training took $(( T1 - T0 )) s"
 
+# The paper's evaluation: every stage on the same seeds, both threshold sweeps at the last stage,
+# the uncertainty of example cases, one rendered episode, and REPORT.md with the claims checked.
 "$BIN/eval" stages --run "$RUN_DIR" --episodes "$EPISODES"
+"$BIN/eval" sweep --run "$RUN_DIR" --param p_thres --values 0,0.25,0.5,0.75,0.9,1 --episodes "$EPISODES"
+"$BIN/eval" sweep --run "$RUN_DIR" --param n_thres --values 0,10,40,100,1000 --episodes "$EPISODES"
+"$BIN/eval" cases --run "$RUN_DIR" --episodes "$EPISODES"
+"$BIN/eval" render --run "$RUN_DIR" --seed 1 --policy ubrl --out "$RUN_DIR/episode-seed1-ubrl.svg"
+"$BIN/eval" report --run "$RUN_DIR" > /dev/null
 T2=$(date +%s)
 echo "evaluation took $(( T2 - T1 )) s; total $(( T2 - T0 )) s"
-echo "report: $RUN_DIR/stages.json (and the table above)"
+echo "report: $RUN_DIR/REPORT.md (tables and plots beside it in $RUN_DIR)"

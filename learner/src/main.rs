@@ -292,6 +292,9 @@ fn main() -> Result<()> {
                 hidden,
                 obs_dim: 16,
                 n_actions: 8,
+                input_affine: learner::net::identity_input(),
+                prior_scale: 0.0,
+                prior_hidden: 32,
             };
             let train = TrainConfig {
                 target_mode: TargetMode::Double,

@@ -43,6 +43,30 @@ pub struct NetConfig {
     pub hidden: usize,
     pub obs_dim: usize,
     pub n_actions: usize,
+    /// Fixed map `a·x + b` applied to observation number `k` before the first layer (only the first
+    /// `obs_dim` entries are used). Part of the network's definition, not learned.
+    #[serde(default = "identity_input")]
+    pub input_affine: [[f32; 2]; OBS_MAX],
+    /// Randomised prior functions (Osband et al. 2018): each head's Q is its trained network plus
+    /// `prior_scale` times a fixed, randomly initialised network of width `prior_hidden` that is
+    /// never trained. Training can only correct the prior where there is data, so heads keep
+    /// disagreeing where there is none; 0 switches the prior off.
+    #[serde(default)]
+    pub prior_scale: f32,
+    #[serde(default = "default_prior_hidden")]
+    pub prior_hidden: usize,
+}
+
+fn default_prior_hidden() -> usize {
+    32
+}
+
+/// Observation numbers the network accepts at most (the scenario config caps obs_dim at 32).
+pub const OBS_MAX: usize = 32;
+
+/// The identity input map.
+pub fn identity_input() -> [[f32; 2]; OBS_MAX] {
+    [[1.0, 0.0]; OBS_MAX]
 }
 
 /// How the TD target picks the next action.
@@ -110,8 +134,29 @@ impl HeadParams {
 }
 
 fn dims(cfg: &NetConfig) -> [(usize, usize); LAYERS] {
-    let h = cfg.hidden;
+    dims_h(cfg, cfg.hidden)
+}
+
+fn dims_h(cfg: &NetConfig, h: usize) -> [(usize, usize); LAYERS] {
     [(cfg.obs_dim, h), (h, h), (h, h), (h, cfg.n_actions)]
+}
+
+/// `q += scale * prior(x)` (a no-op without a prior).
+fn add_prior(
+    q: &mut [f32],
+    prior: Option<&HeadParams>,
+    cfg: &NetConfig,
+    x: &[f32],
+    n: usize,
+    scratch: &mut [Vec<f32>; LAYERS],
+) {
+    if let Some(p) = prior {
+        let pd = dims_h(cfg, cfg.prior_hidden);
+        let out = head_forward(p, &pd, &cfg.input_affine, x, n, scratch);
+        for (qv, pv) in q.iter_mut().zip(out) {
+            *qv += cfg.prior_scale * pv;
+        }
+    }
 }
 
 /// `c[m×n] = a[m×k]·b[k×n] (+ c if accumulate)`, with explicit strides so transposes cost nothing.
@@ -156,12 +201,17 @@ fn gemm(
 fn head_forward(
     p: &HeadParams,
     d: &[(usize, usize); LAYERS],
+    affine: &[[f32; 2]; OBS_MAX],
     x: &[f32],
     n: usize,
     acts: &mut [Vec<f32>; LAYERS],
 ) -> Vec<f32> {
+    let d0 = d[0].0;
     acts[0].clear();
-    acts[0].extend_from_slice(&x[..n * d[0].0]);
+    acts[0].extend(x[..n * d0].iter().enumerate().map(|(k, &v)| {
+        let [a, b] = affine[k % d0];
+        a * v + b
+    }));
     let mut out = Vec::new();
     for l in 0..LAYERS {
         let (i, o) = d[l];
@@ -236,6 +286,8 @@ fn head_backward(
 /// Everything one head owns: online and target weights, Adam moments, scratch.
 #[derive(Clone, Debug)]
 struct Head {
+    /// The fixed prior network, if `prior_scale > 0`.
+    prior: Option<HeadParams>,
     online: HeadParams,
     target: HeadParams,
     m: HeadParams,
@@ -306,15 +358,48 @@ fn argmax(v: &[f32]) -> usize {
 
 impl Ensemble {
     pub fn new(cfg: NetConfig, train: TrainConfig, seed: u64) -> Result<Ensemble, NetError> {
-        if cfg.heads == 0 || cfg.heads > 16 || cfg.hidden == 0 || cfg.obs_dim == 0 || cfg.n_actions < 2 {
+        if cfg.heads == 0
+            || cfg.heads > 16
+            || cfg.hidden == 0
+            || cfg.obs_dim == 0
+            || cfg.obs_dim > OBS_MAX
+            || cfg.n_actions < 2
+        {
             return Err(NetError::Config(format!(
                 "{cfg:?}: need 1..=16 heads, a hidden width, inputs and >= 2 actions"
             )));
         }
+        if !(cfg.prior_scale.is_finite() && cfg.prior_scale >= 0.0) || (cfg.prior_scale > 0.0 && cfg.prior_hidden == 0)
+        {
+            return Err(NetError::Config(format!(
+                "prior_scale must be finite and >= 0 (with prior_hidden > 0), got {} and {}",
+                cfg.prior_scale, cfg.prior_hidden
+            )));
+        }
         let d = dims(&cfg);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let init = |d: &[(usize, usize); LAYERS], rng: &mut ChaCha8Rng| {
+            let mut p = HeadParams::zeros(d);
+            for (l, &(i, _)) in d.iter().enumerate() {
+                let last = l == LAYERS - 1;
+                let wl = if last {
+                    1.0 / (i as f32).sqrt()
+                } else {
+                    (6.0 / i as f32).sqrt()
+                };
+                p.w[l].iter_mut().for_each(|v| *v = rng.gen_range(-wl..wl));
+                let bl = 1.0 / (i as f32).sqrt();
+                p.b[l].iter_mut().for_each(|v| *v = rng.gen_range(-bl..bl));
+            }
+            p
+        };
+        // Priors come from their own stream, so switching them on leaves the trained networks'
+        // initialisation unchanged.
+        let mut prior_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9e37_79b9_7f4a_7c15);
+        let pd = dims_h(&cfg, cfg.prior_hidden);
         let heads = (0..cfg.heads)
             .map(|_| {
+                let prior = (cfg.prior_scale > 0.0).then(|| init(&pd, &mut prior_rng));
                 let mut p = HeadParams::zeros(&d);
                 for (l, &(i, _)) in d.iter().enumerate() {
                     let last = l == LAYERS - 1;
@@ -334,6 +419,7 @@ impl Ensemble {
                     });
                 }
                 Head {
+                    prior,
                     target: p.clone(),
                     m: HeadParams::zeros(&d),
                     v: HeadParams::zeros(&d),
@@ -360,7 +446,8 @@ impl Ensemble {
             .iter()
             .map(|h| {
                 let mut acts: [Vec<f32>; LAYERS] = Default::default();
-                let q = head_forward(&h.online, &d, obs, n, &mut acts);
+                let mut q = head_forward(&h.online, &d, &self.cfg.input_affine, obs, n, &mut acts);
+                add_prior(&mut q, h.prior.as_ref(), &self.cfg, obs, n, &mut acts);
                 q.chunks_exact(self.cfg.n_actions).map(|r| r.to_vec()).collect()
             })
             .collect())
@@ -381,6 +468,8 @@ impl Ensemble {
         let (a_n, bsz) = (self.cfg.n_actions, batch.len());
         let d = dims(&self.cfg);
         let (gamma, mode) = (self.train.gamma, self.train.target_mode);
+        let affine = self.cfg.input_affine;
+        let cfg = self.cfg;
         let [q_lo, q_hi] = self.train.q_bounds;
         // Phase 1 (parallel over heads): forward, TD errors, backward.
         let per_head: Vec<(Vec<f32>, f32, f64)> = self
@@ -388,13 +477,33 @@ impl Ensemble {
             .par_iter_mut()
             .enumerate()
             .map(|(e, h)| {
-                let q = head_forward(&h.online, &d, &batch.states, bsz, &mut h.acts);
+                let mut q = head_forward(&h.online, &d, &affine, &batch.states, bsz, &mut h.acts);
                 let mut scratch: [Vec<f32>; LAYERS] = Default::default();
-                let qt = head_forward(&h.target, &d, &batch.next_states, bsz, &mut scratch);
-                let qo = match mode {
-                    TargetMode::Double => Some(head_forward(&h.online, &d, &batch.next_states, bsz, &mut scratch)),
+                let mut qt = head_forward(&h.target, &d, &affine, &batch.next_states, bsz, &mut scratch);
+                let mut qo = match mode {
+                    TargetMode::Double => Some(head_forward(
+                        &h.online,
+                        &d,
+                        &affine,
+                        &batch.next_states,
+                        bsz,
+                        &mut scratch,
+                    )),
                     TargetMode::Baseline => None,
                 };
+                // The prior is part of every Q the head reports (online and target alike); the
+                // gradient below flows only into the trained network.
+                if let Some(p) = h.prior.as_ref() {
+                    let pd = dims_h(&cfg, cfg.prior_hidden);
+                    let ps = head_forward(p, &pd, &affine, &batch.states, bsz, &mut scratch);
+                    let pn = head_forward(p, &pd, &affine, &batch.next_states, bsz, &mut scratch);
+                    let k = cfg.prior_scale;
+                    q.iter_mut().zip(&ps).for_each(|(v, p)| *v += k * p);
+                    qt.iter_mut().zip(&pn).for_each(|(v, p)| *v += k * p);
+                    if let Some(qo) = qo.as_mut() {
+                        qo.iter_mut().zip(&pn).for_each(|(v, p)| *v += k * p);
+                    }
+                }
                 // Each head's loss is the mean over its own bootstrap subset, so its gradient scale
                 // does not shrink with the number of heads (with a sum over all heads' samples the
                 // gradients fell below Adam's ε = 1e-4 and learning stalled).
@@ -492,7 +601,7 @@ impl Ensemble {
     }
 
     /// All tensors by checkpoint name: `{online,target,adam_m,adam_v}.fc{1..4}.{weight,bias}`, weights
-    /// `[E, in, out]`, biases `[E, out]`.
+    /// `[E, in, out]`, biases `[E, out]`; with a prior also `prior.fc{1..4}.*` (width `prior_hidden`).
     pub fn tensors(&self) -> Result<HashMap<String, Tensor>, NetError> {
         let d = dims(&self.cfg);
         let e = self.cfg.heads;
@@ -504,7 +613,11 @@ impl Ensemble {
             ("adam_m", |h| &h.m),
             ("adam_v", |h| &h.v),
         ];
-        for (prefix, get) in parts {
+        let pd = dims_h(&self.cfg, self.cfg.prior_hidden);
+        let prior: Option<(&str, Part)> =
+            (self.cfg.prior_scale > 0.0).then_some(("prior", |h: &Head| h.prior.as_ref().unwrap()));
+        for (prefix, get) in parts.into_iter().chain(prior) {
+            let d = if prefix == "prior" { &pd } else { &d };
             for (l, &(i, o)) in d.iter().enumerate() {
                 let w: Vec<f32> = self.heads.iter().flat_map(|h| get(h).w[l].iter().copied()).collect();
                 let b: Vec<f32> = self.heads.iter().flat_map(|h| get(h).b[l].iter().copied()).collect();
@@ -556,7 +669,7 @@ impl Ensemble {
         let map: Vec<(String, Tensor)> = self
             .tensors()?
             .into_iter()
-            .filter(|(k, _)| k.starts_with("online."))
+            .filter(|(k, _)| k.starts_with("online.") || k.starts_with("prior."))
             .collect();
         safetensors::serialize(map, None).map_err(|e| NetError::Checkpoint {
             path: "<memory>".into(),
@@ -587,7 +700,10 @@ impl Ensemble {
             Parts::All => &[("online", 0), ("target", 1), ("adam_m", 2), ("adam_v", 3)],
             Parts::Online => &[("online", 0)],
         };
-        for &(prefix, which) in prefixes {
+        let pd = dims_h(&cfg, cfg.prior_hidden);
+        let with_prior: &[(&str, usize)] = if cfg.prior_scale > 0.0 { &[("prior", 4)] } else { &[] };
+        for &(prefix, which) in prefixes.iter().chain(with_prior) {
+            let d = if which == 4 { &pd } else { &d };
             for (l, &(i, o)) in d.iter().enumerate() {
                 for (kind, shape) in [("weight", vec![e, i, o]), ("bias", vec![e, o])] {
                     let name = format!("{prefix}.fc{}.{kind}", l + 1);
@@ -606,7 +722,8 @@ impl Ensemble {
                             0 => &mut h.online,
                             1 => &mut h.target,
                             2 => &mut h.m,
-                            _ => &mut h.v,
+                            3 => &mut h.v,
+                            _ => h.prior.as_mut().expect("new() builds priors when prior_scale > 0"),
                         };
                         let dst = if kind == "weight" { &mut hp.w[l] } else { &mut hp.b[l] };
                         dst.copy_from_slice(chunk);
@@ -645,6 +762,9 @@ mod tests {
             hidden: 64,
             obs_dim: 16,
             n_actions: 8,
+            input_affine: identity_input(),
+            prior_scale: 0.0,
+            prior_hidden: 32,
         }
     }
 
@@ -682,11 +802,17 @@ mod tests {
     /// The hand-written backward pass against central finite differences of the loss.
     #[test]
     fn gradients_match_finite_differences() {
+        // With a prior and a non-trivial input map, so both enter the check.
+        let mut input_affine = identity_input();
+        input_affine[3] = [4.0, -2.0];
         let c = NetConfig {
             heads: 3,
             hidden: 8,
             obs_dim: 16,
             n_actions: 8,
+            input_affine,
+            prior_scale: 0.5,
+            prior_hidden: 4,
         };
         let train = TrainConfig {
             lr: 0.0,
@@ -746,6 +872,40 @@ mod tests {
         let free = run([f32::MIN, f32::MAX]);
         assert!(clipped < 1.1, "clipped Q {clipped}");
         assert!(free > 1.5, "unclipped Q {free}");
+    }
+
+    #[test]
+    fn priors_travel_with_checkpoints_and_actor_weights() {
+        let c = NetConfig {
+            prior_scale: 0.5,
+            ..cfg()
+        };
+        let mut net = Ensemble::new(c, TrainConfig::default(), 9).unwrap();
+        let b = batch(64, 3);
+        for _ in 0..5 {
+            net.step(&b).unwrap();
+        }
+        let obs = &b.states[..16];
+        let dir = std::env::temp_dir().join(format!("ubrl-prior-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("e.safetensors");
+        net.save(&p).unwrap();
+        assert!(net.tensors().unwrap().contains_key("prior.fc1.weight"));
+        let back = Ensemble::load(c, TrainConfig::default(), net.updates, &p).unwrap();
+        assert_eq!(back.q(obs).unwrap(), net.q(obs).unwrap());
+        let online = Ensemble::from_bytes(
+            c,
+            TrainConfig::default(),
+            0,
+            &net.online_to_bytes().unwrap(),
+            Parts::Online,
+        )
+        .unwrap();
+        assert_eq!(online.q(obs).unwrap(), net.q(obs).unwrap());
+        // The prior is part of Q: the same trained weights without it give other values.
+        let bare = Ensemble::load(cfg(), TrainConfig::default(), net.updates, &p).unwrap();
+        assert_ne!(bare.q(obs).unwrap(), net.q(obs).unwrap());
+        std::fs::remove_dir_all(dir).unwrap();
     }
 
     #[test]

@@ -33,6 +33,25 @@ pub enum TrainError {
     Io { path: String, source: std::io::Error },
 }
 
+/// A prior scale that keeps heads apart away from the data (`prior_tests`). Off by default: at 40k
+/// frames (dt 0.5, 300 paired seeds) UBRL reached 26% with it and physical inputs, against 23%
+/// with physical inputs alone and 48–60% with neither (README, "Learning status").
+pub const PRIOR_SCALE: f32 = 0.3;
+
+/// How observations are scaled before the network's first layer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NetInput {
+    Box,
+    Physical,
+}
+
+impl NetInput {
+    fn legacy() -> NetInput {
+        NetInput::Box
+    }
+}
+
 /// Everything a training run needs besides the scenario config.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -57,6 +76,15 @@ pub struct RunConfig {
     pub bootstrap_p: f64,
     pub heads: usize,
     pub hidden: usize,
+    /// What the network sees: `box` (the [0, 1] observation as is, the default) or `physical`
+    /// (positions in tens of metres, speeds in 5 m/s, see `sim::obs::input_affine`; measured worse,
+    /// see README "Learning status"). An absent field means `box`, what older checkpoints used.
+    #[serde(default = "NetInput::legacy")]
+    pub net_input: NetInput,
+    /// Scale of each head's fixed random prior network (`net::NetConfig::prior_scale`); absent in
+    /// checkpoints written before priors existed, which had none.
+    #[serde(default)]
+    pub prior_scale: f32,
     pub train: TrainConfig,
     pub explore: ExploreParams,
     pub counts: CountConfig,
@@ -78,6 +106,8 @@ impl Default for RunConfig {
             bootstrap_p: 0.8,
             heads: 10,
             hidden: 256,
+            net_input: NetInput::Box,
+            prior_scale: 0.0,
             train: TrainConfig::default(),
             explore: ExploreParams::default(),
             counts: CountConfig::default(),
@@ -104,11 +134,20 @@ impl RunConfig {
     }
 
     pub fn net_config(&self, sc: &Config) -> NetConfig {
+        let mut input_affine = crate::net::identity_input();
+        if self.net_input == NetInput::Physical {
+            for (slot, m) in input_affine.iter_mut().zip(sim::obs::input_affine(sc)) {
+                *slot = m;
+            }
+        }
         NetConfig {
             heads: self.heads,
             hidden: self.hidden,
             obs_dim: sc.obs_dim(),
             n_actions: sc.n_actions(),
+            input_affine,
+            prior_scale: self.prior_scale,
+            prior_hidden: 32,
         }
     }
 }
@@ -638,5 +677,87 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("wobble"));
+    }
+}
+
+#[cfg(test)]
+mod prior_tests {
+    use super::*;
+
+    /// Observations of a few baseline episodes.
+    fn states(sc: &Scenario) -> Vec<Vec<f32>> {
+        let mut out = Vec::new();
+        for i in 0..4 {
+            let mut ep = sc.episode(sim::episode_seed(11, i));
+            loop {
+                let mut o = Vec::new();
+                ep.observation(&mut o);
+                out.push(o);
+                let a = ep.baseline_action();
+                if ep.step(a).unwrap().outcome.is_some() {
+                    break;
+                }
+            }
+        }
+        out
+    }
+
+    fn mean_variance(net: &Ensemble, states: &[Vec<f32>]) -> f64 {
+        let mut sum = 0.0;
+        let mut n = 0;
+        for s in states {
+            let q = net.q(s).unwrap();
+            for a in 0..q[0].len() {
+                sum += crate::ubrl::mean_var(&q, a).1 as f64;
+                n += 1;
+            }
+        }
+        sum / n as f64
+    }
+
+    /// Fit every head to Q = 0.5 on the observations of a few baseline episodes; return the mean
+    /// variance across heads there and at observations drawn uniformly from the box.
+    fn fit_and_measure(prior_scale: f32) -> (f64, f64) {
+        use rand::Rng;
+        let cfg = sim::Config::default();
+        let sc = Scenario::new(cfg.clone());
+        let st = states(&sc);
+        let run = RunConfig {
+            prior_scale,
+            net_input: NetInput::Physical,
+            ..RunConfig::default()
+        };
+        let mut net = Ensemble::new(run.net_config(&cfg), run.train, 1).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let d = cfg.obs_dim();
+        for _ in 0..400 {
+            let mut b = TrainBatch::default();
+            for _ in 0..64 {
+                let s = &st[rng.gen_range(0..st.len())];
+                b.states.extend_from_slice(s);
+                b.next_states.extend_from_slice(s);
+                b.actions.push(rng.gen_range(0..cfg.n_actions() as u8));
+                b.next_baseline_actions.push(0);
+                b.rewards.push(0.5);
+                b.dones.push(true);
+                b.weights.push(1.0);
+                b.masks.push(u16::MAX);
+            }
+            net.step(&b).unwrap();
+        }
+        let far: Vec<Vec<f32>> = (0..200).map(|_| (0..d).map(|_| rng.gen()).collect()).collect();
+        (mean_variance(&net, &st), mean_variance(&net, &far))
+    }
+
+    #[test]
+    fn the_prior_keeps_heads_apart_away_from_the_data() {
+        let (near_p, far_p) = fit_and_measure(PRIOR_SCALE);
+        let (near_0, far_0) = fit_and_measure(0.0);
+        eprintln!("variance with prior: data {near_p:.5}, away {far_p:.5}; without: data {near_0:.5}, away {far_0:.5}");
+        // Where there is data the heads agree, with or without the prior...
+        assert!(near_p < 0.05 && near_0 < 0.05);
+        // ...away from it the prior keeps them apart, by more than the rule's σ_thres.
+        assert!(far_p > 0.05, "{far_p}");
+        assert!(far_p > far_0, "{far_p} vs {far_0}");
     }
 }

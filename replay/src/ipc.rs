@@ -30,6 +30,10 @@ pub struct IpcStats {
     pub dead_nodes_cleaned: u64,
 }
 
+/// At most this many received batches are held (copied out of shared memory) while the rate limiter
+/// holds inserts back; beyond it the service stops receiving and publishers block as before.
+const HOLD_SAMPLES: usize = 1024;
+
 /// Run the receive loop until `stop` is set. `ready` is called once the subscriber exists (publishers
 /// can connect from then on). `sink` gets every received batch; `can_take` is asked before each
 /// receive; `acks(all)` returns the acknowledgements to publish after each drain (all of them on the
@@ -114,6 +118,7 @@ pub fn serve(
     let _wake_guard = waitset.attach_notification(&listener).map_err(ipc)?;
     let _tick_guard = waitset.attach_interval(Duration::from_millis(2)).map_err(ipc)?;
     ready();
+    let mut held: std::collections::VecDeque<Vec<Transition>> = Default::default();
     let mut last_tick = Instant::now();
     let mut last_clean = Instant::now();
     while !stop.load(Ordering::Relaxed) {
@@ -122,16 +127,38 @@ pub fn serve(
             .map_err(ipc)?;
         listener.try_wait(|_| {}).map_err(ipc)?;
         'drain: loop {
-            if let Flow::Pause = can_take() {
+            // Held batches go in first, oldest first, as far as the rate limiter allows.
+            while let Some(front) = held.front() {
+                if let Flow::Pause = can_take() {
+                    break;
+                }
+                sink(front);
+                held.pop_front();
+            }
+            if held.len() >= HOLD_SAMPLES {
                 std::thread::sleep(Duration::from_millis(1));
                 break 'drain;
             }
             match subscriber.receive().map_err(ipc)? {
                 Some(sample) => {
                     stats.samples += 1;
-                    sink(&sample);
+                    if held.is_empty() && matches!(can_take(), Flow::Continue) {
+                        sink(&sample);
+                    } else {
+                        // The limiter holds inserts back. Keep receiving (and release the sample
+                        // slot) instead of leaving batches in the queue: the queue serves publishers
+                        // in a fixed order, so pausing there starved the later ones, whereas a FIFO of
+                        // held batches serves actors in the order they sent. The actors still wait:
+                        // a held batch is acknowledged only once it is ingested.
+                        held.push_back(sample.to_vec());
+                    }
                 }
-                None => break 'drain,
+                None => {
+                    if !held.is_empty() {
+                        std::thread::sleep(Duration::from_millis(1));
+                    }
+                    break 'drain;
+                }
             }
         }
         let periodic = last_tick.elapsed() >= Duration::from_millis(100);
@@ -146,5 +173,11 @@ pub fn serve(
             last_tick = Instant::now();
         }
     }
+    // Received batches are never dropped at shutdown: the limiter paces training, it does not
+    // decide what is kept.
+    for b in held.drain(..) {
+        sink(&b);
+    }
+    send_acks(acks(true))?;
     Ok(stats)
 }

@@ -29,6 +29,32 @@ fn push_slot(out: &mut Vec<f32>, cfg: &Config, x: f64, y: f64, vx: f64, vy: f64)
     out.push(norm(vy, o.v_range));
 }
 
+/// Per observation number, the affine map `a·x + b` from its [0, 1] box coordinate to network
+/// input units: positions in tens of metres, velocities in units of 5 m/s, cos ψ and sin ψ in
+/// [−1, 1], the stopped share unchanged. The box coordinates suit the count table (cells are a tenth
+/// of each range), but they squeeze a metre into 1/180 of the input range, finer than a freshly
+/// initialised network resolves in a training budget; whether a car is in front of the ego or a
+/// lane-width away is the whole decision.
+pub fn input_affine(cfg: &Config) -> Vec<[f32; 2]> {
+    let o = &cfg.obs;
+    let lin = |r: Range, unit: f64| [((r.1 - r.0) / unit) as f32, (r.0 / unit) as f32];
+    let slot = |v: &mut Vec<[f32; 2]>| {
+        v.push(lin(o.x_range, 10.0));
+        v.push(lin(o.y_range, 10.0));
+        v.push(lin(o.v_range, 5.0));
+        v.push(lin(o.v_range, 5.0));
+    };
+    let mut v = Vec::new();
+    slot(&mut v);
+    v.push([2.0, -1.0]);
+    v.push([2.0, -1.0]);
+    v.push([1.0, 0.0]);
+    for _ in 0..o.left_slots + o.right_slots {
+        slot(&mut v);
+    }
+    v
+}
+
 /// Numbers in the ego slot.
 pub const EGO_DIMS: usize = 7;
 
@@ -79,5 +105,27 @@ pub fn observe(world: &World, stopped_time: f64, out: &mut Vec<f32>) {
             }
             None => push_slot(out, cfg, cfg.obs.x_range.1, w / 2.0, 0.0, 0.0),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn input_affine_maps_the_box_back_to_physical_units() {
+        let cfg = Config::default();
+        let m = input_affine(&cfg);
+        assert_eq!(m.len(), cfg.obs_dim());
+        let at = |k: usize, v: f32| m[k][0] * v + m[k][1];
+        let o = &cfg.obs;
+        // Ego x: box 0 and 1 are the range ends, in tens of metres.
+        assert!((at(0, 0.0) - (o.x_range.0 / 10.0) as f32).abs() < 1e-5);
+        assert!((at(0, 1.0) - (o.x_range.1 / 10.0) as f32).abs() < 1e-5);
+        // cos ψ stored as (c + 1) / 2 comes back as c.
+        assert!((at(4, 0.0) + 1.0).abs() < 1e-6 && (at(4, 1.0) - 1.0).abs() < 1e-6);
+        // Stopped share unchanged; the first vehicle slot's speed in units of 5 m/s.
+        assert_eq!(m[6], [1.0, 0.0]);
+        assert!((at(EGO_DIMS + 2, 1.0) - (o.v_range.1 / 5.0) as f32).abs() < 1e-5);
     }
 }

@@ -187,11 +187,23 @@ fn a_small_run_trains_end_to_end_and_cleans_up() {
     let actors: Vec<Proc> = (0..2).map(|i| c.actor(i, &[])).collect();
     let (st, log) = learner.wait(Duration::from_secs(300));
     assert!(st.success(), "learner: {log}");
+    let mut frames = Vec::new();
     for a in actors {
         let (st, log) = a.wait(Duration::from_secs(30));
         assert!(st.success(), "actor: {log}");
         assert!(log.contains("learner reached its budget"), "{log}");
+        let summary = log
+            .lines()
+            .rev()
+            .find_map(|l| l.find("{\"frames\"").map(|i| &l[i..]))
+            .expect("actor summary line");
+        let v: serde_json::Value = serde_json::from_str(summary).unwrap();
+        frames.push(v["frames"].as_u64().unwrap());
     }
+    // Both actors are served: the replay service holds batches in arrival order while the rate
+    // limiter pauses inserts, instead of leaving them in a queue that favours the first publisher.
+    let (lo, hi) = (*frames.iter().min().unwrap(), *frames.iter().max().unwrap());
+    assert!(2 * lo >= hi, "actor frames {frames:?}");
     let s = c.stats();
     assert!(s.inserted >= 3000, "{s:?}");
     assert!(s.rejected.values().all(|&v| v == 0), "{s:?}");
