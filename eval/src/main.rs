@@ -31,22 +31,64 @@ enum RulePolicy {
     Oracle,
 }
 
+/// Seeds and threads of a paired evaluation (every policy runs the same episodes).
+#[derive(clap::Args)]
+struct PairedArgs {
+    #[arg(long, default_value_t = 1000)]
+    episodes: usize,
+    /// Base seed; episode i uses a seed derived from it and i.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Worker threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+impl PairedArgs {
+    /// (episodes, base seed, threads), refusing an empty evaluation.
+    fn checked(&self) -> Result<(usize, u64, usize)> {
+        if self.episodes == 0 {
+            bail!("--episodes must be at least 1");
+        }
+        let threads = self
+            .threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+            .max(1);
+        Ok((self.episodes, self.seed, threads))
+    }
+}
+
+/// UBRL's thresholds.
+#[derive(clap::Args)]
+struct UbrlArgs {
+    /// P_o must exceed this.
+    #[arg(long, default_value_t = 0.5)]
+    p_thres: f32,
+    /// N_t(s, a_rl) and N_t(s, a_rb) must reach this.
+    #[arg(long, default_value_t = 40)]
+    n_thres: u32,
+}
+
+impl UbrlArgs {
+    fn params(&self) -> learner::ubrl::UbrlParams {
+        learner::ubrl::UbrlParams {
+            p_thres: self.p_thres,
+            n_thres: self.n_thres,
+        }
+    }
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// Success / collision / stuck rates of a rule-based policy over seeded episodes.
     Baseline {
-        #[arg(long, default_value_t = 1000)]
-        episodes: usize,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
+        #[command(flatten)]
+        paired: PairedArgs,
         #[arg(long, value_enum, default_value = "baseline")]
         policy: RulePolicy,
         /// Also write the report as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
-        /// Worker threads (default: all cores).
-        #[arg(long)]
-        threads: Option<usize>,
     },
     /// Dump the lattice candidates of one decision (the baseline drives until then).
     Trajectories {
@@ -64,19 +106,10 @@ enum Cmd {
         /// Run folder (the one holding `stages/`).
         #[arg(long)]
         run: PathBuf,
-        #[arg(long, default_value_t = 1000)]
-        episodes: usize,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// UBRL's P_o threshold.
-        #[arg(long, default_value_t = 0.5)]
-        p_thres: f32,
-        /// UBRL's training-count threshold.
-        #[arg(long, default_value_t = 40)]
-        n_thres: u32,
-        /// Worker threads (default: all cores).
-        #[arg(long)]
-        threads: Option<usize>,
+        #[command(flatten)]
+        paired: PairedArgs,
+        #[command(flatten)]
+        ubrl: UbrlArgs,
         /// Also write the table as JSON here (default: <run>/stages.json).
         #[arg(long)]
         json: Option<PathBuf>,
@@ -93,17 +126,11 @@ enum Cmd {
         /// Values to try (comma-separated); default 0,0.1,...,1 for p_thres and 0,10,...,100 for n_thres.
         #[arg(long, value_delimiter = ',')]
         values: Vec<f64>,
-        #[arg(long, default_value_t = 1000)]
-        episodes: usize,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// The other threshold, held fixed.
-        #[arg(long, default_value_t = 0.5)]
-        p_thres: f32,
-        #[arg(long, default_value_t = 40)]
-        n_thres: u32,
-        #[arg(long)]
-        threads: Option<usize>,
+        #[command(flatten)]
+        paired: PairedArgs,
+        /// The thresholds; the swept one is overridden.
+        #[command(flatten)]
+        ubrl: UbrlArgs,
     },
     /// Terminal state–action pairs with high, low and zero training counts, followed over the stages.
     Cases {
@@ -129,10 +156,8 @@ enum Cmd {
         seed: u64,
         #[arg(long, value_enum, default_value = "ubrl")]
         policy: eval::render::RenderPolicy,
-        #[arg(long, default_value_t = 0.5)]
-        p_thres: f32,
-        #[arg(long, default_value_t = 40)]
-        n_thres: u32,
+        #[command(flatten)]
+        ubrl: UbrlArgs,
         /// Output SVG (a JSON with every recorded decision is written next to it).
         #[arg(long)]
         out: PathBuf,
@@ -190,19 +215,8 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     let sc = load_scenario(cli.config.as_deref())?;
     match cli.cmd {
-        Cmd::Baseline {
-            episodes,
-            seed,
-            policy,
-            json,
-            threads,
-        } => {
-            if episodes == 0 {
-                bail!("--episodes must be at least 1");
-            }
-            let threads = threads
-                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-                .max(1);
+        Cmd::Baseline { paired, policy, json } => {
+            let (episodes, seed, threads) = paired.checked()?;
             let name = match policy {
                 RulePolicy::Baseline => "baseline",
                 RulePolicy::Oracle => "oracle",
@@ -235,15 +249,12 @@ fn main() -> Result<()> {
         }
         Cmd::Stages {
             run,
-            episodes,
-            seed,
-            p_thres,
-            n_thres,
-            threads,
+            paired,
+            ubrl,
             json,
         } => {
-            let threads = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            let params = learner::ubrl::UbrlParams { p_thres, n_thres };
+            let (episodes, seed, threads) = paired.checked()?;
+            let params = ubrl.params();
             let rows = eval::stages::evaluate(&run, episodes, seed, threads, params, |what| progress(episodes, what))?;
             print!("{}", eval::stages::render(&rows));
             let out = json.unwrap_or_else(|| run.join("stages.json"));
@@ -268,13 +279,10 @@ fn main() -> Result<()> {
             stage,
             param,
             values,
-            episodes,
-            seed,
-            p_thres,
-            n_thres,
-            threads,
+            paired,
+            ubrl,
         } => {
-            let threads = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let (episodes, seed, threads) = paired.checked()?;
             let values = if values.is_empty() {
                 match param {
                     eval::sweep::Param::PThres => (0..=10).map(|i| i as f64 / 10.0).collect(),
@@ -283,7 +291,7 @@ fn main() -> Result<()> {
             } else {
                 values
             };
-            let fixed = learner::ubrl::UbrlParams { p_thres, n_thres };
+            let fixed = ubrl.params();
             let sw = eval::sweep::sweep(&run, &stage, param, &values, episodes, seed, threads, fixed, |w| {
                 progress(episodes, w)
             })?;
@@ -323,8 +331,7 @@ fn main() -> Result<()> {
             stage,
             seed,
             policy,
-            p_thres,
-            n_thres,
+            ubrl,
             out,
         } => {
             let dir = eval::sweep::resolve_stages(&run, &[stage])?.remove(0);
@@ -332,8 +339,7 @@ fn main() -> Result<()> {
             let st = learner::train::Stage::load(&dir)
                 .map_err(anyhow::Error::msg)
                 .with_context(|| format!("loading stage {}", dir.display()))?;
-            let params = learner::ubrl::UbrlParams { p_thres, n_thres };
-            let rec = eval::render::record(&st, &name, seed, policy, params)?;
+            let rec = eval::render::record(&st, &name, seed, policy, ubrl.params())?;
             let sc = sim::Scenario::new(st.meta.scenario.clone());
             eval::write_atomic(&out, eval::render::svg(&rec, &sc.map).as_bytes())?;
             let json = out.with_extension("json");

@@ -113,22 +113,9 @@ pub fn evaluate(
         let r = run_parallel(&sc, seed, episodes, threads, || Drl::new(&stage.net), || pb.inc(1));
         pb.finish_and_clear();
         let drl = Report::new("drl", seed, &r, t.elapsed().as_secs_f64());
-        let stats = UbrlStats::default();
         let pb = bar(&format!("{name} ubrl"));
         let t = std::time::Instant::now();
-        let r = run_parallel(
-            &sc,
-            seed,
-            episodes,
-            threads,
-            || {
-                let mut p = Ubrl::new(&stage.net, &stage.counts, params);
-                p.stats = Some(&stats);
-                p
-            },
-            || pb.inc(1),
-        );
-        pb.finish_and_clear();
+        let (r, stats) = run_ubrl(&sc, &stage, params, seed, episodes, threads, &pb);
         let ubrl = Report::new("ubrl", seed, &r, t.elapsed().as_secs_f64());
         let eval_seconds = t_stage.elapsed().as_secs_f64();
         let base_succ = base.successes();
@@ -151,6 +138,33 @@ pub fn evaluate(
         });
     }
     Ok(rows)
+}
+
+/// UBRL with `params` on `episodes` seeded episodes, with its decision counters.
+pub fn run_ubrl(
+    sc: &sim::Scenario,
+    stage: &Stage,
+    params: UbrlParams,
+    seed: u64,
+    episodes: usize,
+    threads: usize,
+    pb: &ProgressBar,
+) -> (Vec<sim::EpisodeSummary>, UbrlStats) {
+    let stats = UbrlStats::default();
+    let r = run_parallel(
+        sc,
+        seed,
+        episodes,
+        threads,
+        || {
+            let mut p = Ubrl::new(&stage.net, &stage.counts, params);
+            p.stats = Some(&stats);
+            p
+        },
+        || pb.inc(1),
+    );
+    pb.finish_and_clear();
+    (r, stats)
 }
 
 /// N_t lookups per second on one thread, over the observations of a few baseline episodes.

@@ -7,7 +7,6 @@ use crate::stats::{paired, PairedDiff};
 use crate::{run_parallel, Report};
 use anyhow::{bail, Context, Result};
 use indicatif::ProgressBar;
-use learner::policy::{Ubrl, UbrlStats};
 use learner::train::Stage;
 use learner::ubrl::UbrlParams;
 use serde::{Deserialize, Serialize};
@@ -147,22 +146,9 @@ pub fn sweep(
         let (base, base_hashes) = baseline.as_ref().unwrap();
         let base_succ = base.successes();
         for (&v, &p) in values.iter().zip(&params) {
-            let stats = UbrlStats::default();
             let pb = bar(&format!("{name} {}={v}", param.name()));
             let t = std::time::Instant::now();
-            let r = run_parallel(
-                &sc,
-                seed,
-                episodes,
-                threads,
-                || {
-                    let mut u = Ubrl::new(&stage.net, &stage.counts, p);
-                    u.stats = Some(&stats);
-                    u
-                },
-                || pb.inc(1),
-            );
-            pb.finish_and_clear();
+            let (r, stats) = crate::stages::run_ubrl(&sc, &stage, p, seed, episodes, threads, &pb);
             let identical = r.iter().zip(base_hashes).all(|(e, &h)| e.hash == h);
             let ubrl = Report::new("ubrl", seed, &r, t.elapsed().as_secs_f64());
             rows.push(SweepRow {

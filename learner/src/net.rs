@@ -378,7 +378,10 @@ impl Ensemble {
         }
         let d = dims(&cfg);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let init = |d: &[(usize, usize); LAYERS], rng: &mut ChaCha8Rng| {
+        // He-uniform weights. Trained networks start their output biases uniform in [0, 1], one
+        // draw per head and action, so untrained heads disagree across the whole range of true
+        // values; priors use the ordinary ±1/√fan_in there.
+        let init = |d: &[(usize, usize); LAYERS], rng: &mut ChaCha8Rng, out_bias: Option<(f32, f32)>| {
             let mut p = HeadParams::zeros(d);
             for (l, &(i, _)) in d.iter().enumerate() {
                 let last = l == LAYERS - 1;
@@ -389,7 +392,11 @@ impl Ensemble {
                 };
                 p.w[l].iter_mut().for_each(|v| *v = rng.gen_range(-wl..wl));
                 let bl = 1.0 / (i as f32).sqrt();
-                p.b[l].iter_mut().for_each(|v| *v = rng.gen_range(-bl..bl));
+                let (lo, hi) = match out_bias {
+                    Some(r) if last => r,
+                    _ => (-bl, bl),
+                };
+                p.b[l].iter_mut().for_each(|v| *v = rng.gen_range(lo..hi));
             }
             p
         };
@@ -399,25 +406,8 @@ impl Ensemble {
         let pd = dims_h(&cfg, cfg.prior_hidden);
         let heads = (0..cfg.heads)
             .map(|_| {
-                let prior = (cfg.prior_scale > 0.0).then(|| init(&pd, &mut prior_rng));
-                let mut p = HeadParams::zeros(&d);
-                for (l, &(i, _)) in d.iter().enumerate() {
-                    let last = l == LAYERS - 1;
-                    let wl = if last {
-                        1.0 / (i as f32).sqrt()
-                    } else {
-                        (6.0 / i as f32).sqrt()
-                    };
-                    p.w[l].iter_mut().for_each(|v| *v = rng.gen_range(-wl..wl));
-                    let bl = 1.0 / (i as f32).sqrt();
-                    p.b[l].iter_mut().for_each(|v| {
-                        *v = if last {
-                            rng.gen_range(0.0..1.0)
-                        } else {
-                            rng.gen_range(-bl..bl)
-                        }
-                    });
-                }
+                let prior = (cfg.prior_scale > 0.0).then(|| init(&pd, &mut prior_rng, None));
+                let p = init(&d, &mut rng, Some((0.0, 1.0)));
                 Head {
                     prior,
                     target: p.clone(),
