@@ -58,8 +58,7 @@ pub struct Series {
     pub name: String,
     pub points: Vec<(f64, f64)>,
     pub intervals: Option<Vec<(f64, f64)>>,
-    /// Dashed horizontal reference lines are drawn for series with one point repeated; plain lines
-    /// otherwise.
+    /// A reference line (baseline, true value): dashed and black.
     pub dashed: bool,
 }
 
@@ -166,7 +165,12 @@ pub fn line_chart(path: &Path, chart: &Chart) -> Result<(), PlotError> {
         .draw()
         .map_err(|e| err(&e))?;
     for (i, s) in chart.series.iter().enumerate() {
-        let color = PALETTE[i % PALETTE.len()];
+        // Reference lines are black, so they never share a colour with a data series.
+        let color = if s.dashed {
+            RGBColor(0, 0, 0)
+        } else {
+            PALETTE[i % PALETTE.len()]
+        };
         let style = ShapeStyle::from(&color).stroke_width(2);
         let anno = if s.dashed {
             cc.draw_series(DashedLineSeries::new(s.points.iter().copied(), 8, 6, style))
