@@ -185,13 +185,7 @@ fn load_scenario(path: Option<&Path>) -> Result<sim::Scenario> {
 }
 
 fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, serde_json::to_vec_pretty(value)?).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
-    Ok(())
+    eval::write_atomic(path, &serde_json::to_vec_pretty(value)?)
 }
 
 fn plot_or_warn(path: &Path, chart: &eval::plot::Chart) {

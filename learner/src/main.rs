@@ -294,7 +294,7 @@ fn main() -> Result<()> {
                 n_actions: 8,
                 input_affine: learner::net::identity_input(),
                 prior_scale: 0.0,
-                prior_hidden: 32,
+                prior_hidden: learner::net::PRIOR_HIDDEN,
             };
             let train = TrainConfig {
                 target_mode: TargetMode::Double,

@@ -53,12 +53,15 @@ pub struct NetConfig {
     /// disagreeing where there is none; 0 switches the prior off.
     #[serde(default)]
     pub prior_scale: f32,
-    #[serde(default = "default_prior_hidden")]
+    #[serde(default = "prior_hidden_default")]
     pub prior_hidden: usize,
 }
 
-fn default_prior_hidden() -> usize {
-    32
+/// Width of the prior networks unless a config says otherwise.
+pub const PRIOR_HIDDEN: usize = 32;
+
+fn prior_hidden_default() -> usize {
+    PRIOR_HIDDEN
 }
 
 /// Observation numbers the network accepts at most (the scenario config caps obs_dim at 32).
@@ -754,7 +757,7 @@ mod tests {
             n_actions: 8,
             input_affine: identity_input(),
             prior_scale: 0.0,
-            prior_hidden: 32,
+            prior_hidden: PRIOR_HIDDEN,
         }
     }
 

@@ -147,7 +147,7 @@ impl RunConfig {
             n_actions: sc.n_actions(),
             input_affine,
             prior_scale: self.prior_scale,
-            prior_hidden: 32,
+            prior_hidden: crate::net::PRIOR_HIDDEN,
         }
     }
 }
