@@ -10,7 +10,7 @@ pub mod stats;
 pub mod sweep;
 
 use serde::{Deserialize, Serialize};
-use sim::{episode_seed, run_episode, EpisodeSummary, Outcome, Policy, Scenario};
+use sim::{episode_seed, run_episode, BatchPolicy, Episode, EpisodeSummary, Outcome, Policy, Scenario};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
@@ -39,6 +39,70 @@ pub fn run_parallel<P: Policy>(
                     let r = run_episode(sc, episode_seed(base_seed, i as u64), &mut policy);
                     out.lock().unwrap()[i] = Some(r);
                     on_done();
+                }
+            });
+        }
+    });
+    out.into_inner()
+        .unwrap()
+        .into_iter()
+        .map(|r| r.expect("every episode ran"))
+        .collect()
+}
+
+/// Episodes each worker of [`run_lockstep`] steps together: enough rows that the network's weights
+/// are read once for many states, few enough that a worker's batch stays in cache.
+pub const LOCKSTEP_SLOTS: usize = 32;
+
+/// [`run_parallel`] for a [`BatchPolicy`]: each worker keeps up to `slots` episodes in flight, asks
+/// the policy for all their actions at once, steps them, and starts the next seed wherever one ends.
+/// Because a batch policy decides for each episode as it would alone, the results are the same as
+/// `run_parallel`'s, episode by episode, in the same order.
+pub fn run_lockstep<P: BatchPolicy>(
+    sc: &Scenario,
+    base_seed: u64,
+    episodes: usize,
+    threads: usize,
+    slots: usize,
+    make_policy: impl Fn() -> P + Sync,
+    on_done: impl Fn() + Sync,
+) -> Vec<EpisodeSummary> {
+    let next = AtomicUsize::new(0);
+    let out = Mutex::new(vec![None; episodes]);
+    let start = |i: usize| (i < episodes).then(|| (i, sc.episode(episode_seed(base_seed, i as u64))));
+    std::thread::scope(|scope| {
+        for _ in 0..threads.max(1) {
+            scope.spawn(|| {
+                let mut policy = make_policy();
+                let (mut ids, mut eps): (Vec<usize>, Vec<Episode>) = (0..slots.max(1))
+                    .map_while(|_| start(next.fetch_add(1, Ordering::Relaxed)))
+                    .unzip();
+                let mut actions = Vec::new();
+                while !eps.is_empty() {
+                    policy.act_batch(&mut eps, &mut actions);
+                    assert_eq!(actions.len(), eps.len(), "one action per episode");
+                    let mut k = 0;
+                    while k < eps.len() {
+                        let info = eps[k].step(actions[k]).expect("policies return valid actions");
+                        let Some(outcome) = info.outcome else {
+                            k += 1;
+                            continue;
+                        };
+                        out.lock().unwrap()[ids[k]] = Some(eps[k].summary(outcome));
+                        on_done();
+                        match start(next.fetch_add(1, Ordering::Relaxed)) {
+                            Some((i, ep)) => {
+                                (ids[k], eps[k]) = (i, ep);
+                                k += 1;
+                            }
+                            None => {
+                                // This slot's action is consumed; keep the rest aligned with theirs.
+                                ids.remove(k);
+                                eps.remove(k);
+                                actions.remove(k);
+                            }
+                        }
+                    }
                 }
             });
         }
@@ -295,5 +359,50 @@ pub fn bench_decisions(sc: &Scenario, seconds: f64) -> Bench {
         decisions,
         episodes,
         seconds: secs,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use learner::counts::{CountConfig, TrainCounts};
+    use learner::net::{Ensemble, NetConfig, TrainConfig};
+    use learner::policy::{Drl, Ubrl};
+    use learner::ubrl::UbrlParams;
+
+    /// Lockstep evaluation must give every episode exactly the result it has alone, whatever else
+    /// shares its batch: same outcomes, lengths and final simulator states, in seed order.
+    #[test]
+    fn lockstep_matches_one_episode_at_a_time() {
+        let scfg = sim::Config::default();
+        let sc = Scenario::new(scfg.clone());
+        let cfg = NetConfig {
+            heads: 10,
+            hidden: 64,
+            obs_dim: scfg.obs_dim(),
+            n_actions: scfg.n_actions(),
+            input_affine: learner::net::identity_input(),
+            prior_scale: 0.0,
+            prior_hidden: learner::net::PRIOR_HIDDEN,
+        };
+        // Untrained heads disagree and prefer arbitrary actions, so the episodes differ from the
+        // baseline's and end at different times (slots refill out of order).
+        let net = Ensemble::new(cfg, TrainConfig::default(), 3).unwrap();
+        let counts = TrainCounts::new(CountConfig::default(), scfg.obs_dim()).unwrap();
+        let (n, seed) = (24, 5);
+        let drl_seq = run_parallel(&sc, seed, n, 1, || Drl::new(&net), || {});
+        let drl_lock = run_lockstep(&sc, seed, n, 2, 5, || Drl::new(&net), || {});
+        assert_eq!(drl_seq, drl_lock);
+        let params = UbrlParams {
+            p_thres: 0.0,
+            n_thres: 0,
+        };
+        let ubrl_seq = run_parallel(&sc, seed, n, 1, || Ubrl::new(&net, &counts, params), || {});
+        let ubrl_lock = run_lockstep(&sc, seed, n, 1, 7, || Ubrl::new(&net, &counts, params), || {});
+        assert_eq!(ubrl_seq, ubrl_lock);
+        let base = run_parallel(&sc, seed, n, 1, || sim::Baseline, || {});
+        assert_ne!(ubrl_seq, base, "the learned policies really acted");
+        let steps: Vec<u32> = drl_lock.iter().map(|r| r.steps).collect();
+        assert!(steps.iter().any(|&s| s != steps[0]), "episodes end at different times");
     }
 }

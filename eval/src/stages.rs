@@ -1,7 +1,7 @@
 //! `eval stages`: baseline, DRL and UBRL on the same seeds at every stage checkpoint of a run.
 
 use crate::stats::{paired, PairedDiff};
-use crate::{run_parallel, Report};
+use crate::{run_lockstep, run_parallel, Report, LOCKSTEP_SLOTS};
 use anyhow::{bail, Context, Result};
 use indicatif::ProgressBar;
 use learner::policy::{Drl, Ubrl, UbrlStats};
@@ -110,7 +110,15 @@ pub fn evaluate(
         let t_stage = std::time::Instant::now();
         let pb = bar(&format!("{name} drl"));
         let t = std::time::Instant::now();
-        let r = run_parallel(&sc, seed, episodes, threads, || Drl::new(&stage.net), || pb.inc(1));
+        let r = run_lockstep(
+            &sc,
+            seed,
+            episodes,
+            threads,
+            LOCKSTEP_SLOTS,
+            || Drl::new(&stage.net),
+            || pb.inc(1),
+        );
         pb.finish_and_clear();
         let drl = Report::new("drl", seed, &r, t.elapsed().as_secs_f64());
         let pb = bar(&format!("{name} ubrl"));
@@ -151,11 +159,12 @@ pub fn run_ubrl(
     pb: &ProgressBar,
 ) -> (Vec<sim::EpisodeSummary>, UbrlStats) {
     let stats = UbrlStats::default();
-    let r = run_parallel(
+    let r = run_lockstep(
         sc,
         seed,
         episodes,
         threads,
+        LOCKSTEP_SLOTS,
         || {
             let mut p = Ubrl::new(&stage.net, &stage.counts, params);
             p.stats = Some(&stats);

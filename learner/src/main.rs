@@ -337,8 +337,19 @@ fn main() -> Result<()> {
             }
             let infer_us = t0.elapsed().as_secs_f64() * 1e6 / k as f64;
             println!("batch-1 inference, all heads: {infer_us:.1} us");
+            // What a lockstep evaluation does: one pass over the weights for 32 episodes' states.
+            let xs: Vec<f32> = (0..32 * 16).map(|_| rng.gen()).collect();
+            let t0 = Instant::now();
+            let mut k = 0;
+            while t0.elapsed() < Duration::from_secs_f64(seconds.min(3.0)) {
+                std::hint::black_box(net.q_rows(&xs)?);
+                k += 1;
+            }
+            let infer32_us = t0.elapsed().as_secs_f64() * 1e6 / (32 * k) as f64;
+            println!("batch-32 inference, all heads: {infer32_us:.1} us per row");
             if let Some(p) = json {
                 let v = serde_json::json!({"updates_per_s": updates_per_s, "infer_batch1_us": infer_us,
+                    "infer_batch32_us_per_row": infer32_us,
                     "heads": 10, "hidden": hidden, "batch": batch, "threads": std::thread::available_parallelism().map_or(1, |n| n.get())});
                 std::fs::write(&p, serde_json::to_vec_pretty(&v)?)
                     .with_context(|| format!("writing {}", p.display()))?;

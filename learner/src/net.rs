@@ -144,22 +144,155 @@ fn dims_h(cfg: &NetConfig, h: usize) -> [(usize, usize); LAYERS] {
     [(cfg.obs_dim, h), (h, h), (h, h), (h, cfg.n_actions)]
 }
 
-/// `q += scale * prior(x)` (a no-op without a prior).
-fn add_prior(
-    q: &mut [f32],
-    prior: Option<&HeadParams>,
-    cfg: &NetConfig,
-    x: &[f32],
-    n: usize,
-    scratch: &mut [Vec<f32>; LAYERS],
-) {
+/// `q += scale * prior(x)` for inference (a no-op without a prior).
+fn add_prior(q: &mut [f32], prior: Option<&HeadParams>, cfg: &NetConfig, x: &[f32], n: usize) {
     if let Some(p) = prior {
         let pd = dims_h(cfg, cfg.prior_hidden);
-        let out = head_forward(p, &pd, &cfg.input_affine, x, n, scratch);
+        let out = infer_rows(p, &pd, &cfg.input_affine, x, n);
         for (qv, pv) in q.iter_mut().zip(out) {
             *qv += cfg.prior_scale * pv;
         }
     }
+}
+
+/// `z + x·w`, fused where the CPU has FMA. Both inference kernels below accumulate through this one
+/// function, in input order, which is what makes them agree bit for bit.
+#[inline(always)]
+fn madd(x: f32, w: f32, z: f32) -> f32 {
+    if cfg!(target_feature = "fma") {
+        x.mul_add(w, z)
+    } else {
+        z + x * w
+    }
+}
+
+/// `z[r, cols] += x[r, :] · w[:, cols]` for one row, skipping zero inputs (the matrix-vector case:
+/// about half the hidden units are off after ReLU, and their weight rows need not be read).
+#[inline(always)]
+fn row_axpy(x: &[f32], w: &[f32], o: usize, cols: std::ops::Range<usize>, z: &mut [f32]) {
+    for (k, &xi) in x.iter().enumerate() {
+        if xi == 0.0 {
+            continue;
+        }
+        let wrow = &w[k * o + cols.start..k * o + cols.end];
+        for (zv, &wv) in z[cols.clone()].iter_mut().zip(wrow) {
+            *zv = madd(xi, wv, *zv);
+        }
+    }
+}
+
+/// `R` rows from `r0` times the weight columns `j0..j0 + C`, accumulated in registers.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn tile<const R: usize, const C: usize>(x: &[f32], r0: usize, i: usize, w: &[f32], o: usize, j0: usize, z: &mut [f32]) {
+    let mut acc = [[0f32; C]; R];
+    for k in 0..i {
+        let wk: &[f32; C] = w[k * o + j0..k * o + j0 + C].try_into().expect("tile width");
+        for (m, accm) in acc.iter_mut().enumerate() {
+            let xv = x[(r0 + m) * i + k];
+            for (a, &wv) in accm.iter_mut().zip(wk) {
+                *a = madd(xv, wv, *a);
+            }
+        }
+    }
+    for (m, accm) in acc.iter().enumerate() {
+        z[(r0 + m) * o + j0..(r0 + m) * o + j0 + C].copy_from_slice(accm);
+    }
+}
+
+/// One layer's product `z[r, o] = x[r, i] · w[i, o]` for inference, in register tiles of up to `R`
+/// rows × `C` outputs; a lone row and the columns past the last full tile go through [`row_axpy`].
+/// Every output is accumulated through [`madd`] over the inputs in order, and skipping a zero input
+/// is exact (`z + 0·w = z` for the finite, never negative-zero sums here), so every path, and every
+/// vector width, gives the same bits: a row's result does not depend on which rows share its batch.
+#[inline(always)]
+fn layer_tiled<const R: usize, const C: usize>(x: &[f32], r: usize, i: usize, w: &[f32], o: usize, z: &mut [f32]) {
+    if r == 1 {
+        return row_axpy(x, w, o, 0..o, z);
+    }
+    let full_cols = o - o % C;
+    // Column strips outside, row blocks inside: a strip of weights (i × C floats) stays in L1
+    // while every row block passes over it.
+    for j0 in (0..full_cols).step_by(C) {
+        let mut r0 = 0;
+        while r0 < r {
+            let rows = (r - r0).min(R);
+            match rows {
+                8.. => tile::<8, C>(x, r0, i, w, o, j0, z),
+                7 => tile::<7, C>(x, r0, i, w, o, j0, z),
+                6 => tile::<6, C>(x, r0, i, w, o, j0, z),
+                5 => tile::<5, C>(x, r0, i, w, o, j0, z),
+                4 => tile::<4, C>(x, r0, i, w, o, j0, z),
+                3 => tile::<3, C>(x, r0, i, w, o, j0, z),
+                2 => tile::<2, C>(x, r0, i, w, o, j0, z),
+                _ => row_axpy(&x[r0 * i..(r0 + 1) * i], w, o, j0..j0 + C, &mut z[r0 * o..(r0 + 1) * o]),
+            }
+            r0 += rows.min(8);
+        }
+    }
+    if full_cols < o {
+        for m in 0..r {
+            row_axpy(&x[m * i..(m + 1) * i], w, o, full_cols..o, &mut z[m * o..(m + 1) * o]);
+        }
+    }
+}
+
+/// [`layer_tiled`] for AVX-512: 32 registers hold 8 rows × 32 outputs.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn layer_avx512(x: &[f32], r: usize, i: usize, w: &[f32], o: usize, z: &mut [f32]) {
+    layer_tiled::<8, 32>(x, r, i, w, o, z)
+}
+
+/// One inference layer on the widest vectors this CPU has (the build targets AVX2; AVX-512 is
+/// picked at run time). FMA rounds the same at every width, so the choice never changes a result.
+fn infer_layer(x: &[f32], r: usize, i: usize, w: &[f32], o: usize, z: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if cfg!(target_feature = "fma") && std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU supports AVX-512F, checked just above.
+        return unsafe { layer_avx512(x, r, i, w, o, z) };
+    }
+    // 6 rows × 16 outputs = 12 AVX accumulators, which with two weight vectors and a broadcast
+    // still fit the 16 registers.
+    layer_tiled::<6, 16>(x, r, i, w, o, z)
+}
+
+/// Inference forward pass of one head on `n` rows of `x`, returning `[n, A]` Q-values; a row's
+/// values are bit for bit the same alone or in a batch (see [`infer_layer`]), so an evaluation that
+/// steps many episodes in lockstep decides exactly as one episode at a time would. (Training uses
+/// the GEMM path of [`head_forward`], whose summation order depends on its blocking.)
+fn infer_rows(
+    p: &HeadParams,
+    d: &[(usize, usize); LAYERS],
+    affine: &[[f32; 2]; OBS_MAX],
+    x: &[f32],
+    n: usize,
+) -> Vec<f32> {
+    let d0 = d[0].0;
+    let mut cur: Vec<f32> = x[..n * d0]
+        .iter()
+        .enumerate()
+        .map(|(k, &v)| {
+            let [a, b] = affine[k % d0];
+            a * v + b
+        })
+        .collect();
+    let mut nxt = Vec::new();
+    for (l, &(i, o)) in d.iter().enumerate() {
+        nxt.clear();
+        nxt.resize(n * o, 0f32);
+        infer_layer(&cur, n, i, &p.w[l], o, &mut nxt);
+        for row in nxt.chunks_exact_mut(o) {
+            for (v, b) in row.iter_mut().zip(&p.b[l]) {
+                *v += b;
+                if l + 1 < LAYERS && *v < 0.0 {
+                    *v = 0.0;
+                }
+            }
+        }
+        std::mem::swap(&mut cur, &mut nxt);
+    }
+    cur
 }
 
 /// `c[m×n] = a[m×k]·b[k×n] (+ c if accumulate)`, with explicit strides so transposes cost nothing.
@@ -199,7 +332,7 @@ fn gemm(
     }
 }
 
-/// Forward pass of one head on `n` rows of `x`; `acts[l]` receives layer l's input (for backward),
+/// Training forward pass of one head on `n` rows of `x`; `acts[l]` receives layer l's input (for backward),
 /// the returned buffer holds the `[n, A]` Q-values.
 fn head_forward(
     p: &HeadParams,
@@ -219,21 +352,7 @@ fn head_forward(
     for l in 0..LAYERS {
         let (i, o) = d[l];
         let mut z = vec![0f32; n * o];
-        if n == 1 {
-            // Matrix-vector: a row-major axpy per input keeps the inner loop contiguous and
-            // vectorised; GEMM's packing would cost more than the product itself.
-            for (xi, wrow) in acts[l].iter().zip(p.w[l].chunks_exact(o)) {
-                if *xi == 0.0 {
-                    // About half the hidden units are off after ReLU: their rows contribute nothing.
-                    continue;
-                }
-                for (zv, wv) in z.iter_mut().zip(wrow) {
-                    *zv += xi * wv;
-                }
-            }
-        } else {
-            gemm(n, i, o, &acts[l], i, 1, &p.w[l], o, 1, &mut z);
-        }
+        gemm(n, i, o, &acts[l], i, 1, &p.w[l], o, 1, &mut z);
         let bias = &p.b[l];
         for row in z.chunks_exact_mut(o) {
             for (v, b) in row.iter_mut().zip(bias) {
@@ -431,28 +550,50 @@ impl Ensemble {
     }
 
     /// Q-values of every head for a batch of observations (row-major `[n, obs_dim]`): `[E][n][A]`.
+    /// Each row's values are the same bits as [`q`](Self::q) gives for that row alone.
     pub fn q_batch(&self, obs: &[f32]) -> Result<Vec<Vec<Vec<f32>>>, NetError> {
-        let n = obs.len() / self.cfg.obs_dim;
+        let n = self.rows(obs)?;
         let d = dims(&self.cfg);
         Ok(self
             .heads
             .iter()
             .map(|h| {
-                let mut acts: [Vec<f32>; LAYERS] = Default::default();
-                let mut q = head_forward(&h.online, &d, &self.cfg.input_affine, obs, n, &mut acts);
-                add_prior(&mut q, h.prior.as_ref(), &self.cfg, obs, n, &mut acts);
+                let mut q = infer_rows(&h.online, &d, &self.cfg.input_affine, obs, n);
+                add_prior(&mut q, h.prior.as_ref(), &self.cfg, obs, n);
                 q.chunks_exact(self.cfg.n_actions).map(|r| r.to_vec()).collect()
             })
             .collect())
     }
 
+    /// [`q_batch`](Self::q_batch) arranged by row: `[n][E][A]`, one Q table per observation.
+    pub fn q_rows(&self, obs: &[f32]) -> Result<Vec<Vec<Vec<f32>>>, NetError> {
+        let by_head = self.q_batch(obs)?;
+        let n = by_head.first().map_or(0, |h| h.len());
+        Ok((0..n).map(|i| by_head.iter().map(|h| h[i].clone()).collect()).collect())
+    }
+
     /// Q-values of every head at one observation: `q[head][action]`.
     pub fn q(&self, obs: &[f32]) -> Result<Vec<Vec<f32>>, NetError> {
+        if obs.len() < self.cfg.obs_dim {
+            return Err(self.rows(obs).unwrap_err());
+        }
         Ok(self
             .q_batch(&obs[..self.cfg.obs_dim])?
             .into_iter()
             .map(|mut h| h.remove(0))
             .collect())
+    }
+
+    /// Rows in a row-major observation buffer; its length must be a multiple of obs_dim.
+    fn rows(&self, obs: &[f32]) -> Result<usize, NetError> {
+        let d0 = self.cfg.obs_dim;
+        if obs.is_empty() || !obs.len().is_multiple_of(d0) {
+            return Err(NetError::Config(format!(
+                "observation buffer of {} numbers is not a whole number of {d0}-number rows",
+                obs.len()
+            )));
+        }
+        Ok(obs.len() / d0)
     }
 
     /// One TD update on `batch`; returns the loss, new priorities and the pre-clip gradient norm.
@@ -773,6 +914,51 @@ mod tests {
             masks: (0..n).map(|_| rng.gen::<u16>() & 0x3ff).collect(),
             weights: (0..n).map(|_| rng.gen_range(0.2..1.0)).collect(),
         }
+    }
+
+    /// Lockstep evaluation relies on this: a row's Q-values do not depend on what shares its batch,
+    /// and they agree with the training forward pass up to summation order.
+    #[test]
+    fn batched_inference_equals_one_row_at_a_time() {
+        let mut input_affine = identity_input();
+        input_affine[2] = [3.0, -1.0];
+        let c = NetConfig {
+            prior_scale: 0.3,
+            input_affine,
+            ..cfg()
+        };
+        let mut net = Ensemble::new(c, TrainConfig::default(), 4).unwrap();
+        for i in 0..5 {
+            net.step(&batch(64, 10 + i)).unwrap();
+        }
+        // 37 rows: two full blocks and a partial one; some inputs exactly zero.
+        let mut b = batch(37, 3);
+        b.states.iter_mut().step_by(5).for_each(|v| *v = 0.0);
+        let rows = net.q_rows(&b.states).unwrap();
+        assert_eq!(rows.len(), 37);
+        let mut scratch: [Vec<f32>; LAYERS] = Default::default();
+        let d = dims(&c);
+        let pd = dims_h(&c, c.prior_hidden);
+        for (i, row) in rows.iter().enumerate() {
+            let x = &b.states[i * 16..(i + 1) * 16];
+            let alone = net.q(x).unwrap();
+            let bits = |q: &Vec<Vec<f32>>| q.iter().flatten().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(row), bits(&alone), "row {i}");
+            for (e, h) in net.heads.iter().enumerate() {
+                let mut t = head_forward(&h.online, &d, &c.input_affine, x, 1, &mut scratch);
+                let p = head_forward(h.prior.as_ref().unwrap(), &pd, &c.input_affine, x, 1, &mut scratch);
+                t.iter_mut().zip(&p).for_each(|(v, p)| *v += c.prior_scale * p);
+                for (a, v) in t.iter().enumerate() {
+                    assert!(
+                        (v - row[e][a]).abs() < 1e-4,
+                        "head {e} action {a}: {v} vs {}",
+                        row[e][a]
+                    );
+                }
+            }
+        }
+        assert!(net.q(&b.states[..15]).is_err(), "a short observation is refused");
+        assert!(net.q_rows(&b.states[..20]).is_err(), "a ragged buffer is refused");
     }
 
     #[test]

@@ -4,17 +4,22 @@
 use crate::counts::TrainCounts;
 use crate::net::Ensemble;
 use crate::ubrl::{decide, drl_action, Decision, UbrlParams};
-use sim::{Episode, Policy};
+use sim::{BatchPolicy, Episode, Policy};
 
 /// Argmax over actions of the heads' mean Q.
 pub struct Drl<'a> {
     pub net: &'a Ensemble,
     obs: Vec<f32>,
+    rows: Vec<f32>,
 }
 
 impl<'a> Drl<'a> {
     pub fn new(net: &'a Ensemble) -> Drl<'a> {
-        Drl { net, obs: Vec::new() }
+        Drl {
+            net,
+            obs: Vec::new(),
+            rows: Vec::new(),
+        }
     }
 }
 
@@ -23,6 +28,27 @@ impl Policy for Drl<'_> {
         ep.observation(&mut self.obs);
         let q = self.net.q(&self.obs).expect("network shapes match the scenario");
         drl_action(&q)
+    }
+}
+
+/// Every episode's observation, row after row.
+fn gather(eps: &[Episode], obs: &mut Vec<f32>, rows: &mut Vec<f32>) {
+    rows.clear();
+    for ep in eps {
+        ep.observation(obs);
+        rows.extend_from_slice(obs);
+    }
+}
+
+impl BatchPolicy for Drl<'_> {
+    fn act_batch(&mut self, eps: &mut [Episode], actions: &mut Vec<usize>) {
+        actions.clear();
+        if eps.is_empty() {
+            return;
+        }
+        gather(eps, &mut self.obs, &mut self.rows);
+        let q = self.net.q_rows(&self.rows).expect("network shapes match the scenario");
+        actions.extend(q.iter().map(|q| drl_action(q)));
     }
 }
 
@@ -60,6 +86,7 @@ pub struct Ubrl<'a> {
     pub rl_decisions: u64,
     pub last: Option<Decision>,
     obs: Vec<f32>,
+    rows: Vec<f32>,
 }
 
 impl<'a> Ubrl<'a> {
@@ -73,17 +100,15 @@ impl<'a> Ubrl<'a> {
             rl_decisions: 0,
             last: None,
             obs: Vec::new(),
+            rows: Vec::new(),
         }
     }
 }
 
-impl Policy for Ubrl<'_> {
-    fn act(&mut self, ep: &mut Episode) -> usize {
-        let a_rb = ep.baseline_action();
-        ep.observation(&mut self.obs);
-        let q = self.net.q(&self.obs).expect("network shapes match the scenario");
-        let obs = &self.obs;
-        let d = decide(&q, a_rb, |a| self.counts.count(obs, a), &self.params);
+impl Ubrl<'_> {
+    /// The decision at one state, counted.
+    fn decide_counted(&mut self, q: &[Vec<f32>], obs: &[f32], a_rb: usize) -> usize {
+        let d = decide(q, a_rb, |a| self.counts.count(obs, a), &self.params);
         self.decisions += 1;
         self.rl_decisions += d.used_rl() as u64;
         if let Some(s) = self.stats {
@@ -94,5 +119,37 @@ impl Policy for Ubrl<'_> {
         }
         self.last = Some(d);
         d.action
+    }
+}
+
+impl Policy for Ubrl<'_> {
+    fn act(&mut self, ep: &mut Episode) -> usize {
+        let a_rb = ep.baseline_action();
+        let mut obs = std::mem::take(&mut self.obs);
+        ep.observation(&mut obs);
+        let q = self.net.q(&obs).expect("network shapes match the scenario");
+        let a = self.decide_counted(&q, &obs, a_rb);
+        self.obs = obs;
+        a
+    }
+}
+
+impl BatchPolicy for Ubrl<'_> {
+    /// `last` holds the decision for the last episode of the batch.
+    fn act_batch(&mut self, eps: &mut [Episode], actions: &mut Vec<usize>) {
+        actions.clear();
+        if eps.is_empty() {
+            return;
+        }
+        let a_rb: Vec<usize> = eps.iter_mut().map(|ep| ep.baseline_action()).collect();
+        let mut rows = std::mem::take(&mut self.rows);
+        gather(eps, &mut self.obs, &mut rows);
+        let q = self.net.q_rows(&rows).expect("network shapes match the scenario");
+        let d0 = rows.len() / eps.len();
+        for (i, q) in q.iter().enumerate() {
+            let a = self.decide_counted(q, &rows[i * d0..(i + 1) * d0], a_rb[i]);
+            actions.push(a);
+        }
+        self.rows = rows;
     }
 }

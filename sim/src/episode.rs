@@ -260,6 +260,13 @@ pub trait Policy {
     fn act(&mut self, ep: &mut Episode) -> usize;
 }
 
+/// A policy that decides for many episodes at once (one network pass over all their states), in
+/// lockstep evaluation. It must decide for each episode exactly as it would for that episode alone.
+pub trait BatchPolicy {
+    /// Clears `actions` and pushes one action per episode, in order.
+    fn act_batch(&mut self, eps: &mut [Episode], actions: &mut Vec<usize>);
+}
+
 /// The lattice planner as a policy: cheapest collision-free candidate, else brake.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Baseline;
@@ -290,6 +297,19 @@ pub struct EpisodeSummary {
     pub hash: u64,
 }
 
+impl Episode {
+    /// What a finished episode reports.
+    pub fn summary(&self, outcome: Outcome) -> EpisodeSummary {
+        EpisodeSummary {
+            seed: self.seed,
+            outcome,
+            steps: self.steps,
+            sim_time: self.world.time,
+            hash: self.hash(),
+        }
+    }
+}
+
 /// Run one episode to its end with `policy`.
 pub fn run_episode(sc: &Scenario, seed: u64, policy: &mut dyn Policy) -> EpisodeSummary {
     let mut ep = sc.episode(seed);
@@ -297,13 +317,7 @@ pub fn run_episode(sc: &Scenario, seed: u64, policy: &mut dyn Policy) -> Episode
         let a = policy.act(&mut ep);
         let info = ep.step(a).expect("policies return valid actions");
         if let Some(outcome) = info.outcome {
-            return EpisodeSummary {
-                seed,
-                outcome,
-                steps: ep.steps,
-                sim_time: ep.world.time,
-                hash: ep.hash(),
-            };
+            return ep.summary(outcome);
         }
     }
 }
