@@ -354,12 +354,11 @@ fn head_forward(
         let mut z = vec![0f32; n * o];
         gemm(n, i, o, &acts[l], i, 1, &p.w[l], o, 1, &mut z);
         let bias = &p.b[l];
+        let relu = l + 1 < LAYERS;
         for row in z.chunks_exact_mut(o) {
             for (v, b) in row.iter_mut().zip(bias) {
-                *v += b;
-                if l + 1 < LAYERS && *v < 0.0 {
-                    *v = 0.0;
-                }
+                let t = *v + b;
+                *v = if relu && t < 0.0 { 0.0 } else { t };
             }
         }
         if l + 1 < LAYERS {
@@ -395,10 +394,10 @@ fn head_backward(
             // dX = g · W^T ([n, o] · [o, i]); W is [i, o] row-major, read transposed. Then ReLU mask.
             let mut gx = vec![0f32; n * i];
             gemm(n, o, i, &g, o, 1, &p.w[l], 1, o, &mut gx);
+            // A select, not a conditional store, so the loop vectorises (the branch mispredicted
+            // about half the time: which units are off is data).
             for (v, a) in gx.iter_mut().zip(&acts[l]) {
-                if *a <= 0.0 {
-                    *v = 0.0;
-                }
+                *v = if *a <= 0.0 { 0.0 } else { *v };
             }
             g = gx;
         }
@@ -459,6 +458,21 @@ pub struct Ensemble {
     pub train: TrainConfig,
     heads: Vec<Head>,
     pub updates: u64,
+}
+
+/// Σ v² over `v`, in 16 interleaved f32 lanes (vectorised; a single running f64 sum is a chain of
+/// dependent adds and cost about a tenth of an update), the lanes added in f64. Deterministic: the
+/// order depends only on the length.
+fn sum_sq(v: &[f32]) -> f64 {
+    let mut lanes = [0f32; 16];
+    let mut chunks = v.chunks_exact(16);
+    for c in &mut chunks {
+        for (l, x) in lanes.iter_mut().zip(c) {
+            *l += x * x;
+        }
+    }
+    let tail: f64 = chunks.remainder().iter().map(|&x| (x as f64) * (x as f64)).sum();
+    lanes.iter().map(|&l| l as f64).sum::<f64>() + tail
 }
 
 fn huber_grad(td: f32) -> f32 {
@@ -664,14 +678,7 @@ impl Ensemble {
                 let acts = std::mem::take(&mut h.acts);
                 head_backward(&h.online, &d, &acts, g, bsz, &mut h.grads);
                 h.acts = acts;
-                let sq: f64 = h
-                    .grads
-                    .w
-                    .iter()
-                    .chain(&h.grads.b)
-                    .flatten()
-                    .map(|&v| (v as f64) * (v as f64))
-                    .sum();
+                let sq: f64 = h.grads.w.iter().chain(&h.grads.b).map(|g| sum_sq(g)).sum();
                 (tds, loss, sq)
             })
             .collect();

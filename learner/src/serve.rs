@@ -196,13 +196,14 @@ fn weights_message(
 
 /// The replay service settings a run needs (TOML for `replay serve --config`): capacity, α and
 /// heads from the run, the scenario's shapes, and a samples-per-insert limit of
-/// `replay_ratio × batch_size` with about 64 frames of slack, so actors cannot outrun the learner,
+/// `replay_ratio × batch_size` with about 1,000 frames of slack (so actors cannot outrun the learner
+/// by more, yet neither side waits on the other's round trips, as it did with 64),
 /// and a short shared-memory queue (8 samples per actor) so a held-back push blocks the actor instead
 /// of piling up stale transitions.
 pub fn replay_config_toml(run: &RunConfig, sc: &Config) -> String {
     let spi = run.replay_ratio * run.batch_size as f64;
     let max_batch = (run.batch_size * 4).max(64);
-    let error_buffer = spi.max(1.0) + max_batch as f64 + 64.0 * spi.max(1.0);
+    let error_buffer = spi.max(1.0) + max_batch as f64 + 1000.0 * spi.max(1.0);
     format!(
         "capacity = {}\nalpha = {}\nsamples_per_insert = {spi}\nmin_size_to_sample = {}\nerror_buffer = {error_buffer}\nmax_sample_batch = {max_batch}\nsubscriber_buffer = 8\nobs_dim = {}\nn_actions = {}\nn_heads = {}\nseed = {}\n",
         run.capacity,
@@ -238,6 +239,8 @@ struct Sampled {
     items: Vec<replay::Transition>,
     keys: Vec<u64>,
     weights: Vec<f32>,
+    /// The replay's (inserted, sampled) counters once this batch was drawn.
+    counters: (u64, u64),
 }
 
 fn decode_sample(r: SampleReply) -> Result<Sampled, String> {
@@ -249,6 +252,7 @@ fn decode_sample(r: SampleReply) -> Result<Sampled, String> {
         items,
         keys: r.keys,
         weights: r.weights,
+        counters: (r.inserted, r.sampled),
     })
 }
 
@@ -403,30 +407,39 @@ pub fn serve(
                     *warned = true;
                 }
             };
+            // Counters from the last sample reply: while the learner is behind it samples back to
+            // back, asking Stats only when that reply says it has caught up.
+            let mut known: Option<(u64, u64)> = None;
             while !done.load(Ordering::Relaxed) {
-                let st = match c.stats(StatsRequest {}).await {
-                    Ok(s) => s.into_inner(),
-                    Err(e) => {
-                        fail(e.message().to_string(), &mut warned);
-                        tokio::time::sleep(Duration::from_millis(100)).await;
-                        continue;
-                    }
+                let (inserted, sampled) = match known.take() {
+                    Some(k) => k,
+                    None => match c.stats(StatsRequest {}).await {
+                        Ok(s) => {
+                            let s = s.into_inner();
+                            (s.inserted, s.sampled)
+                        }
+                        Err(e) => {
+                            fail(e.message().to_string(), &mut warned);
+                            tokio::time::sleep(Duration::from_millis(100)).await;
+                            continue;
+                        }
+                    },
                 };
                 if !ok.swap(true, Ordering::Relaxed) {
                     tracing::info!("replay service reachable again");
                 }
                 warned = false;
                 seen.store(t0.elapsed().as_millis() as u64, Ordering::Relaxed);
-                frames.store(st.inserted, Ordering::Relaxed);
-                let sb = st.sampled / run.batch_size as u64;
+                frames.store(inserted, Ordering::Relaxed);
+                let sb = sampled / run.batch_size as u64;
                 sampled_batches.store(sb, Ordering::Relaxed);
-                if sb >= updates_due(&run, st.inserted.min(run.frames)) {
+                if sb >= updates_due(&run, inserted.min(run.frames)) {
                     tokio::time::sleep(Duration::from_millis(2)).await;
                     continue;
                 }
                 let req = SampleRequest {
                     batch_size: run.batch_size as u32,
-                    beta: beta_at(&run, st.inserted),
+                    beta: beta_at(&run, inserted),
                     wait_ms: 200,
                 };
                 match c
@@ -436,6 +449,7 @@ pub fn serve(
                     .and_then(|r| decode_sample(r.into_inner()))
                 {
                     Ok(b) => {
+                        known = Some(b.counters);
                         if btx.send(b).await.is_err() {
                             break;
                         }

@@ -325,10 +325,15 @@ impl State {
         }
         let mut batch = std::mem::take(&mut self.batch);
         let r = self.buffer.sample_into(n, beta, &mut self.rng, &mut batch);
-        let reply = r.map(|_| SampleReply {
-            batch: Some(wire::to_columns(&batch.items)),
-            keys: batch.keys.clone(),
-            weights: batch.weights.clone(),
+        let reply = r.map(|_| {
+            let c = self.buffer.counters();
+            SampleReply {
+                batch: Some(wire::to_columns(&batch.items)),
+                keys: batch.keys.clone(),
+                weights: batch.weights.clone(),
+                inserted: c.inserted,
+                sampled: c.sampled,
+            }
         });
         self.batch = batch;
         let reply = reply.map_err(|e| Status::invalid_argument(e.to_string()))?;
