@@ -43,11 +43,7 @@ pub fn run_parallel<P: Policy>(
             });
         }
     });
-    out.into_inner()
-        .unwrap()
-        .into_iter()
-        .map(|r| r.expect("every episode ran"))
-        .collect()
+    in_order(out)
 }
 
 /// Episodes each worker of [`run_lockstep`] steps together: enough rows that the network's weights
@@ -107,6 +103,11 @@ pub fn run_lockstep<P: BatchPolicy>(
             });
         }
     });
+    in_order(out)
+}
+
+/// Every episode's result, in episode order (each worker filled its own slots).
+fn in_order(out: Mutex<Vec<Option<EpisodeSummary>>>) -> Vec<EpisodeSummary> {
     out.into_inner()
         .unwrap()
         .into_iter()

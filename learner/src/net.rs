@@ -268,31 +268,36 @@ fn infer_rows(
     x: &[f32],
     n: usize,
 ) -> Vec<f32> {
-    let d0 = d[0].0;
-    let mut cur: Vec<f32> = x[..n * d0]
-        .iter()
-        .enumerate()
-        .map(|(k, &v)| {
-            let [a, b] = affine[k % d0];
-            a * v + b
-        })
-        .collect();
+    let mut cur = Vec::new();
+    map_input(affine, x, n, d[0].0, &mut cur);
     let mut nxt = Vec::new();
     for (l, &(i, o)) in d.iter().enumerate() {
         nxt.clear();
         nxt.resize(n * o, 0f32);
         infer_layer(&cur, n, i, &p.w[l], o, &mut nxt);
-        for row in nxt.chunks_exact_mut(o) {
-            for (v, b) in row.iter_mut().zip(&p.b[l]) {
-                *v += b;
-                if l + 1 < LAYERS && *v < 0.0 {
-                    *v = 0.0;
-                }
-            }
-        }
+        bias_relu(&mut nxt, &p.b[l], l + 1 < LAYERS);
         std::mem::swap(&mut cur, &mut nxt);
     }
     cur
+}
+
+/// The fixed input map `a·x + b` of every observation number, into `out`.
+fn map_input(affine: &[[f32; 2]; OBS_MAX], x: &[f32], n: usize, d0: usize, out: &mut Vec<f32>) {
+    out.clear();
+    out.extend(x[..n * d0].iter().enumerate().map(|(k, &v)| {
+        let [a, b] = affine[k % d0];
+        a * v + b
+    }));
+}
+
+/// Add the bias to every row of `z`, then ReLU for hidden layers (a select, so it vectorises).
+fn bias_relu(z: &mut [f32], bias: &[f32], relu: bool) {
+    for row in z.chunks_exact_mut(bias.len()) {
+        for (v, b) in row.iter_mut().zip(bias) {
+            let t = *v + b;
+            *v = if relu && t < 0.0 { 0.0 } else { t };
+        }
+    }
 }
 
 /// `c[m×n] = a[m×k]·b[k×n] (+ c if accumulate)`, with explicit strides so transposes cost nothing.
@@ -342,25 +347,13 @@ fn head_forward(
     n: usize,
     acts: &mut [Vec<f32>; LAYERS],
 ) -> Vec<f32> {
-    let d0 = d[0].0;
-    acts[0].clear();
-    acts[0].extend(x[..n * d0].iter().enumerate().map(|(k, &v)| {
-        let [a, b] = affine[k % d0];
-        a * v + b
-    }));
+    map_input(affine, x, n, d[0].0, &mut acts[0]);
     let mut out = Vec::new();
     for l in 0..LAYERS {
         let (i, o) = d[l];
         let mut z = vec![0f32; n * o];
         gemm(n, i, o, &acts[l], i, 1, &p.w[l], o, 1, &mut z);
-        let bias = &p.b[l];
-        let relu = l + 1 < LAYERS;
-        for row in z.chunks_exact_mut(o) {
-            for (v, b) in row.iter_mut().zip(bias) {
-                let t = *v + b;
-                *v = if relu && t < 0.0 { 0.0 } else { t };
-            }
-        }
+        bias_relu(&mut z, &p.b[l], l + 1 < LAYERS);
         if l + 1 < LAYERS {
             acts[l + 1] = z;
         } else {
