@@ -278,26 +278,19 @@ impl Cases {
 
     /// Variance and N_t of the three cases across stages.
     pub fn uncertainty_charts(&self) -> (Chart, Chart) {
-        let var = self
-            .cases
-            .iter()
-            .map(|c| {
-                Series::new(
-                    &format!("{} count", c.name),
-                    c.stages.iter().map(|a| (a.frames as f64, a.variance as f64)).collect(),
-                )
-            })
-            .collect();
-        let cnt = self
-            .cases
-            .iter()
-            .map(|c| {
-                Series::new(
-                    &format!("{} count", c.name),
-                    c.stages.iter().map(|a| (a.frames as f64, a.count as f64)).collect(),
-                )
-            })
-            .collect();
+        let per_case = |what: &str, y: fn(&AtStage) -> f64| -> Vec<Series> {
+            self.cases
+                .iter()
+                .map(|c| {
+                    Series::new(
+                        &format!("{} {what}", c.name),
+                        c.stages.iter().map(|a| (a.frames as f64, y(a))).collect(),
+                    )
+                })
+                .collect()
+        };
+        let var = per_case("variance", |a| a.variance as f64);
+        let cnt = per_case("count", |a| a.count as f64);
         (
             Chart {
                 title: "Ensemble variance of Q(s, a) across stages".into(),

@@ -581,14 +581,9 @@ impl Ensemble {
 
     /// Q-values of every head at one observation: `q[head][action]`.
     pub fn q(&self, obs: &[f32]) -> Result<Vec<Vec<f32>>, NetError> {
-        if obs.len() < self.cfg.obs_dim {
-            return Err(self.rows(obs).unwrap_err());
-        }
-        Ok(self
-            .q_batch(&obs[..self.cfg.obs_dim])?
-            .into_iter()
-            .map(|mut h| h.remove(0))
-            .collect())
+        // A buffer shorter than one row goes to q_batch whole, which refuses it.
+        let row = obs.get(..self.cfg.obs_dim).unwrap_or(obs);
+        Ok(self.q_batch(row)?.into_iter().map(|mut h| h.remove(0)).collect())
     }
 
     /// Rows in a row-major observation buffer; its length must be a multiple of obs_dim.
