@@ -487,6 +487,12 @@ fn argmax(v: &[f32]) -> usize {
 
 impl Ensemble {
     pub fn new(cfg: NetConfig, train: TrainConfig, seed: u64) -> Result<Ensemble, NetError> {
+        Self::build(cfg, train, Some(seed))
+    }
+
+    /// An ensemble of `cfg`'s shape, its weights drawn from `seed`, or all zero without one (for
+    /// loading, which overwrites them: an actor loads a weight message every second).
+    fn build(cfg: NetConfig, train: TrainConfig, seed: Option<u64>) -> Result<Ensemble, NetError> {
         if cfg.heads == 0
             || cfg.heads > 16
             || cfg.hidden == 0
@@ -506,12 +512,15 @@ impl Ensemble {
             )));
         }
         let d = dims(&cfg);
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed.unwrap_or(0));
         // He-uniform weights. Trained networks start their output biases uniform in [0, 1], one
         // draw per head and action, so untrained heads disagree across the whole range of true
         // values; priors use the ordinary ±1/√fan_in there.
         let init = |d: &[(usize, usize); LAYERS], rng: &mut ChaCha8Rng, out_bias: Option<(f32, f32)>| {
             let mut p = HeadParams::zeros(d);
+            if seed.is_none() {
+                return p;
+            }
             for (l, &(i, _)) in d.iter().enumerate() {
                 let last = l == LAYERS - 1;
                 let wl = if last {
@@ -531,7 +540,7 @@ impl Ensemble {
         };
         // Priors come from their own stream, so switching them on leaves the trained networks'
         // initialisation unchanged.
-        let mut prior_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9e37_79b9_7f4a_7c15);
+        let mut prior_rng = ChaCha8Rng::seed_from_u64(seed.unwrap_or(0) ^ 0x9e37_79b9_7f4a_7c15);
         let pd = dims_h(&cfg, cfg.prior_hidden);
         let heads = (0..cfg.heads)
             .map(|_| {
@@ -823,7 +832,7 @@ impl Ensemble {
             .map_err(|e| bad(format!("not a readable safetensors file ({e})")))?;
         let d = dims(&cfg);
         let e = cfg.heads;
-        let mut net = Ensemble::new(cfg, train, 0)?;
+        let mut net = Ensemble::build(cfg, train, None)?;
         net.updates = updates;
         let prefixes: &[(&str, usize)] = match parts {
             Parts::All => &[("online", 0), ("target", 1), ("adam_m", 2), ("adam_v", 3)],
@@ -852,7 +861,7 @@ impl Ensemble {
                             1 => &mut h.target,
                             2 => &mut h.m,
                             3 => &mut h.v,
-                            _ => h.prior.as_mut().expect("new() builds priors when prior_scale > 0"),
+                            _ => h.prior.as_mut().expect("build() makes priors when prior_scale > 0"),
                         };
                         let dst = if kind == "weight" { &mut hp.w[l] } else { &mut hp.b[l] };
                         dst.copy_from_slice(chunk);
@@ -862,7 +871,7 @@ impl Ensemble {
         }
         if parts == Parts::Online {
             for h in &mut net.heads {
-                // Adam moments stay as `new` made them: zero.
+                // Adam moments stay as `build` made them: zero.
                 h.target = h.online.clone();
             }
         }
