@@ -617,25 +617,31 @@ impl Ensemble {
         let cfg = self.cfg;
         let [q_lo, q_hi] = self.train.q_bounds;
         // Phase 1 (parallel over heads): forward, TD errors, backward.
+        let both = match mode {
+            TargetMode::Double => [batch.states.as_slice(), batch.next_states.as_slice()].concat(),
+            TargetMode::Baseline => Vec::new(),
+        };
         let per_head: Vec<(Vec<f32>, f32, f64)> = self
             .heads
             .par_iter_mut()
             .enumerate()
             .map(|(e, h)| {
-                let mut q = head_forward(&h.online, &d, &affine, &batch.states, bsz, &mut h.acts);
+                // Double DQN runs the online network on states and next states in one pass (one
+                // packing of each weight matrix); the states come first, so the stored layer inputs
+                // the backward pass reads are their rows.
+                let (mut q, mut qo) = match mode {
+                    TargetMode::Double => {
+                        let mut q = head_forward(&h.online, &d, &affine, &both, 2 * bsz, &mut h.acts);
+                        let qo = q.split_off(bsz * a_n);
+                        (q, Some(qo))
+                    }
+                    TargetMode::Baseline => (
+                        head_forward(&h.online, &d, &affine, &batch.states, bsz, &mut h.acts),
+                        None,
+                    ),
+                };
                 let mut scratch: [Vec<f32>; LAYERS] = Default::default();
                 let mut qt = head_forward(&h.target, &d, &affine, &batch.next_states, bsz, &mut scratch);
-                let mut qo = match mode {
-                    TargetMode::Double => Some(head_forward(
-                        &h.online,
-                        &d,
-                        &affine,
-                        &batch.next_states,
-                        bsz,
-                        &mut scratch,
-                    )),
-                    TargetMode::Baseline => None,
-                };
                 // The prior is part of every Q the head reports (online and target alike); the
                 // gradient below flows only into the trained network.
                 if let Some(p) = h.prior.as_ref() {
