@@ -468,6 +468,9 @@ fn sum_sq(v: &[f32]) -> f64 {
     lanes.iter().map(|&l| l as f64).sum::<f64>() + tail
 }
 
+/// Adam moments smaller than this are zero (see the Adam loop in `Ensemble::step`).
+const MOMENT_FLOOR: f32 = 1e-30;
+
 fn huber_grad(td: f32) -> f32 {
     td.clamp(-1.0, 1.0)
 }
@@ -710,8 +713,15 @@ impl Ensemble {
             {
                 for (((p, m), v), g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
                     let g = g * scale;
-                    *m = b1 * *m + (1.0 - b1) * g;
-                    *v = b2 * *v + (1.0 - b2) * g * g;
+                    // Where a gradient is exactly zero (a dead unit) the moments decay
+                    // geometrically through the subnormal floats, which x86 computes in microcode:
+                    // in real training that made this loop three times slower than on random data.
+                    // Below MOMENT_FLOOR a moment moves no weight (lr·m/(√v + ε) < 1e-25), so it
+                    // is set to zero instead.
+                    let mn = b1 * *m + (1.0 - b1) * g;
+                    let vn = b2 * *v + (1.0 - b2) * g * g;
+                    *m = if mn.abs() < MOMENT_FLOOR { 0.0 } else { mn };
+                    *v = if vn < MOMENT_FLOOR { 0.0 } else { vn };
                     *p -= lr_t * *m / (v.sqrt() + eps);
                 }
             }
