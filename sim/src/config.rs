@@ -52,8 +52,12 @@ pub struct SimConfig {
     pub substeps: u32,
     /// Episode time limit in seconds; reaching it counts as stuck.
     pub time_limit: f64,
-    /// Below this speed (m/s) the ego counts as stopped.
+    /// Below this speed (m/s) the ego counts as stopped: the stopped clock runs.
     pub stuck_speed: f64,
+    /// The stopped clock resets only once the ego reaches this speed (m/s); between the two speeds
+    /// it holds. Without this hysteresis a policy that alternates braking and pulling away by a few
+    /// centimetres per decision never "keeps stopping", and crawls until the time limit.
+    pub moving_speed: f64,
     /// Stopped this long (s) ends the episode as stuck.
     pub stuck_time: f64,
     /// Success once the ego is this far (m) along the westbound exit lane past the junction edge.
@@ -166,6 +170,7 @@ impl Default for SimConfig {
             substeps: 2,
             time_limit: 40.0,
             stuck_speed: 0.1,
+            moving_speed: 1.0,
             stuck_time: 5.0,
             goal_distance: 20.0,
             lane_width: 3.5,
@@ -299,6 +304,12 @@ impl Config {
         positive("sim.time_limit", s.time_limit)?;
         positive("sim.stuck_time", s.stuck_time)?;
         positive("sim.stuck_speed", s.stuck_speed)?;
+        if !(s.moving_speed.is_finite() && s.moving_speed >= s.stuck_speed) {
+            return Err(ConfigError::Invalid(format!(
+                "sim.moving_speed must be at least sim.stuck_speed ({}), got {}",
+                s.stuck_speed, s.moving_speed
+            )));
+        }
         positive("sim.goal_distance", s.goal_distance)?;
         positive("sim.lane_width", s.lane_width)?;
 
@@ -473,6 +484,7 @@ mod tests {
         let e = err("[planner]\nwobble = 3");
         assert!(e.contains("unknown field") && e.contains("wobble"), "{e}");
         assert!(err("[sim]\nsubsteps = 0").contains("substeps"));
+        assert!(err("[sim]\nmoving_speed = 0.05").contains("sim.moving_speed must be at least sim.stuck_speed"));
         assert!(err("[traffic]\nspawn_headway = [5.0, 1.0]").contains("traffic.spawn_headway"));
         assert!(err("[planner]\nlateral_offsets = [3.0]").contains("outside +-max_width"));
         assert!(err("colour = 1").contains("unknown field"));

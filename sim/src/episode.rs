@@ -203,7 +203,7 @@ impl Episode {
         let sim = &self.world.cfg.sim;
         if self.world.ego.v < sim.stuck_speed {
             self.stopped_time += sim.decision_dt;
-        } else {
+        } else if self.world.ego.v >= sim.moving_speed {
             self.stopped_time = 0.0;
         }
         let outcome = match ev {
@@ -422,6 +422,41 @@ mod tests {
         assert!(plan.candidates[7].traj.is_brake());
         // Cheapest first is the fastest (k_p dominates the cost).
         assert_eq!(plan.by_cost[0], 6);
+    }
+
+    /// Braked to a stop, then pulses: 7 decisions of the 30 km/h candidate, 5 of braking, repeated.
+    /// Each pulse lifts the ego above `stuck_speed` but never to `moving_speed`, so the stopped clock
+    /// holds through the pulses and runs in between: the episode ends stuck. Without the hysteresis
+    /// (`moving_speed = stuck_speed`) every pulse reset the clock and the same crawl, about 2 m in
+    /// 38 s, lasted until the time limit.
+    #[test]
+    fn crawling_by_pulses_still_counts_as_stopped() {
+        let run = |moving_speed: f64| {
+            let mut cfg = Config::default();
+            cfg.sim.moving_speed = moving_speed;
+            cfg.validate().unwrap();
+            let sc = Scenario::new(cfg);
+            let mut ep = sc.episode(3);
+            let brake = ep.n_actions() - 1;
+            let (mut k, mut pulse_v) = (0u32, 0f64);
+            loop {
+                let pulse = k >= 20 && k % 12 < 7;
+                let info = ep.step(if pulse { 6 } else { brake }).unwrap();
+                k += 1;
+                if k > 20 {
+                    pulse_v = pulse_v.max(ep.world.ego.v);
+                }
+                if let Some(o) = info.outcome {
+                    return (o, k, pulse_v);
+                }
+            }
+        };
+        let (o, k, v) = run(1.0);
+        assert_eq!(o, Outcome::Stuck);
+        assert!(v > 0.1 && v < 1.0, "pulses reach {v} m/s");
+        assert!(k < 100, "stuck only after {k} decisions");
+        let (o_old, k_old, _) = run(0.1);
+        assert_eq!((o_old, k_old), (Outcome::Timeout, 400));
     }
 
     #[test]
