@@ -121,6 +121,7 @@ echo "training took $(( T1 - T0 )) s"
 "$BIN/eval" stages --run "$RUN_DIR" --episodes "$EPISODES"
 "$BIN/eval" sweep --run "$RUN_DIR" --param p_thres --values 0,0.25,0.5,0.75,0.9,1 --episodes "$EPISODES"
 "$BIN/eval" sweep --run "$RUN_DIR" --param n_thres --values 0,10,40,100,1000 --episodes "$EPISODES"
+"$BIN/eval" calibrate --run "$RUN_DIR" --episodes "$EPISODES"
 "$BIN/eval" cases --run "$RUN_DIR" --episodes "$EPISODES"
 "$BIN/eval" render --run "$RUN_DIR" --seed 1 --policy ubrl --out "$RUN_DIR/episode-seed1-ubrl.svg"
 "$BIN/eval" report --run "$RUN_DIR" > /dev/null

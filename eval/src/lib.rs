@@ -1,6 +1,7 @@
 //! Evaluation library: run seeded episodes in parallel, summarise outcomes with confidence intervals,
 //! and benchmark the simulator. The `eval` binary is a thin wrapper over this.
 
+pub mod calibrate;
 pub mod cases;
 pub mod plot;
 pub mod render;

@@ -132,6 +132,14 @@ enum Cmd {
         #[command(flatten)]
         ubrl: UbrlArgs,
     },
+    /// Every stage's mean Q of the action taken against the discounted return that followed, along
+    /// baseline-driven and DRL-driven episodes (bias, RMSE, correlation, reliability bins).
+    Calibrate {
+        #[arg(long)]
+        run: PathBuf,
+        #[command(flatten)]
+        paired: PairedArgs,
+    },
     /// Terminal state–action pairs with high, low and zero training counts, followed over the stages.
     Cases {
         #[arg(long)]
@@ -298,6 +306,15 @@ fn main() -> Result<()> {
             let act = run.join(format!("sweep_{}_activation.png", param.name()));
             plot_or_warn(&act, &b);
             println!("wrote {}.{{json,csv,png}} and {}", base.display(), act.display());
+        }
+        Cmd::Calibrate { run, paired } => {
+            let (episodes, seed, threads) = paired.checked()?;
+            let rows = eval::calibrate::calibrate(&run, episodes, seed, threads, |w| progress(episodes, w))?;
+            print!("{}", eval::calibrate::render(&rows));
+            write_json(&run.join("calibrate.json"), &rows)?;
+            eval::write_atomic(&run.join("calibrate.csv"), eval::calibrate::csv(&rows).as_bytes())?;
+            plot_or_warn(&run.join("calibrate.png"), &eval::calibrate::chart(&rows));
+            println!("wrote {}/calibrate.{{json,csv,png}}", run.display());
         }
         Cmd::Cases {
             run,

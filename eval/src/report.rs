@@ -396,6 +396,30 @@ pub fn write(run: &Path) -> Result<std::path::PathBuf> {
             );
         }
     }
+    let calib: Option<Vec<crate::calibrate::CalibRow>> = read(&run.join("calibrate.json"))?;
+    if let Some(rows) = &calib {
+        s += "\n## Q calibration\n\nMean Q of the action taken against the discounted return that followed \
+              (`eval calibrate`), along baseline-driven and DRL-driven episodes.\n\n\
+              ![reliability at the last stage](calibrate.png)\n\n\
+              | frames | target | driver | success | mean Q | mean return | bias | RMSE | correlation |\n\
+              |---|---|---|---|---|---|---|---|---|\n";
+        for r in rows {
+            for c in [&r.baseline, &r.drl] {
+                s += &format!(
+                    "| {} | {} | {} | {} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} |\n",
+                    r.frames,
+                    r.target_mode,
+                    c.policy.name(),
+                    pct(c.success_rate),
+                    c.mean_q,
+                    c.mean_return,
+                    c.bias,
+                    c.rmse,
+                    c.corr
+                );
+            }
+        }
+    }
     let path = run.join("REPORT.md");
     crate::write_atomic(&path, s.as_bytes())?;
     crate::write_atomic(&run.join("claims.json"), &serde_json::to_vec_pretty(&cl)?)?;

@@ -325,6 +325,33 @@ fn reproduction_pipeline_writes_tables_plots_and_checked_claims() {
     let sw = read_json(&run_dir.join("sweep_n_thres.json"));
     let last = sw["rows"].as_array().unwrap().last().unwrap().clone();
     assert_eq!(last["identical_to_baseline"], true, "{last}");
+    let text = ok(&["calibrate", "--run", r, "--episodes", "12"]);
+    assert!(text.contains("mean G"), "{text}");
+    let cal = read_json(&run_dir.join("calibrate.json"));
+    let cal = cal.as_array().unwrap();
+    assert_eq!(cal.len(), 3);
+    for row in cal {
+        for d in ["baseline", "drl"] {
+            let c = &row[d];
+            assert_eq!(c["episodes"], 12, "{c}");
+            let binned: u64 = c["bins"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|b| b["states"].as_u64().unwrap())
+                .sum();
+            assert_eq!(binned, c["states"].as_u64().unwrap());
+            let (q, g, b) = (
+                c["mean_q"].as_f64().unwrap(),
+                c["mean_return"].as_f64().unwrap(),
+                c["bias"].as_f64().unwrap(),
+            );
+            assert!((q - g - b).abs() < 1e-9 && (0.0..=1.0).contains(&g));
+        }
+        // The baseline drives the same seeds at every stage, so its episodes (and returns) agree.
+        assert_eq!(row["baseline"]["states"], cal[0]["baseline"]["states"]);
+        assert_eq!(row["baseline"]["mean_return"], cal[0]["baseline"]["mean_return"]);
+    }
     let text = ok(&["cases", "--run", r, "--episodes", "40"]);
     assert!(text.contains("count group"), "{text}");
     let cases = read_json(&run_dir.join("cases.json"));
@@ -356,6 +383,7 @@ fn reproduction_pipeline_writes_tables_plots_and_checked_claims() {
     for n in 1..=6 {
         assert!(report.contains(&format!("\n| {n} | ")), "claim {n} missing:\n{report}");
     }
+    assert!(report.contains("## Q calibration"), "{report}");
     let claims = read_json(&run_dir.join("claims.json"));
     let claims = claims.as_array().unwrap();
     assert_eq!(claims.len(), 6);
