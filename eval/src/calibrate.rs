@@ -181,7 +181,7 @@ pub fn calibrate_stage(
     on_done: impl Fn() + Sync,
 ) -> Calibration {
     let sc = sim::Scenario::new(stage.meta.scenario.clone());
-    let gamma = stage.meta.run.train.gamma as f32;
+    let gamma = stage.meta.run.train.gamma;
     let sink = Mutex::new(HashMap::new());
     let results = run_lockstep(
         &sc,
