@@ -3,7 +3,13 @@
 //!
 //! Discretisation: every observation number is already normalised into [0, 1] (see `sim::obs`), so
 //! the paper's step 0.1·(max − min) is `1 / bins` with `bins = 10`; cell index
-//! `min(floor(v · bins), bins − 1)` per dimension, plus the action. One entry per distinct cell with
+//! `min(floor(v · bins), bins − 1)` per dimension, plus the action. The default is `bins = 20`
+//! (half the paper's step): at 10 cells the ego's position falls into 18 m × 9 m cells and other
+//! vehicles' into the same, so waiting before the junction and being inside it share a cell, and
+//! N_t(s, a_rl) ≥ n_thres held for actions never tried in the situation at hand. Measured with
+//! `learner train --frames 40000` (0.5 s decisions, Double DQN, τ = 50): UBRL 25.7% at 10 cells
+//! against 61.7% at 20, baseline 63.0%. The authors' code counts samples in a box of about ±2 m
+//! around the ego and ±5 m around other vehicles, which is finer still. One entry per distinct cell with
 //! its count, so memory grows with distinct cells, not with samples. Counting is an ordered-map
 //! update (the learner records 64 pairs per update); the box query of `radius` neighbouring cells
 //! runs on an R-tree (`rstar`) bulk-loaded from the cells when first needed after a change. (Inserting
@@ -57,7 +63,8 @@ pub enum CountError {
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CountConfig {
-    /// Cells per observation dimension (10 = the paper's 0.1·(max − min)).
+    /// Cells per observation dimension (10 = the paper's 0.1·(max − min); the default 20 halves the
+    /// step, see the module docs).
     pub bins: u32,
     /// Query a box of ±radius cells around the pair (0 = the pair's own cell).
     pub radius: u32,
@@ -65,7 +72,7 @@ pub struct CountConfig {
 
 impl Default for CountConfig {
     fn default() -> Self {
-        CountConfig { bins: 10, radius: 0 }
+        CountConfig { bins: 20, radius: 0 }
     }
 }
 
@@ -263,7 +270,7 @@ mod tests {
 
     #[test]
     fn counts_cells_not_samples() {
-        let mut t = TrainCounts::new(CountConfig::default(), 4).unwrap();
+        let mut t = TrainCounts::new(CountConfig { bins: 10, radius: 0 }, 4).unwrap();
         let s = [0.01, 0.52, 0.99, 1.0];
         for _ in 0..5 {
             t.record(&s, 3);

@@ -312,6 +312,7 @@ fn main() -> Result<()> {
                     next_baseline_actions: (0..batch).map(|_| rng.gen_range(0..8)).collect(),
                     masks: (0..batch).map(|_| rng.gen::<u16>() & 0x3ff).collect(),
                     weights: vec![1.0; batch],
+                    next_allowed: Vec::new(),
                 })
                 .collect();
             for b in batches.iter().take(3) {

@@ -80,6 +80,12 @@ pub enum TargetMode {
     Baseline,
     /// Double DQN: r + γ·Q'(s', argmax_a Q(s', a)), per head (the authors' code, the paper's case study).
     Double,
+    /// Double DQN whose argmax ranges only over π_rb(s') and the actions trained at least
+    /// `bound_n_thres` times at s' (N_t, the paper's count estimator): the training-count bound of
+    /// UBRL applied to the backup. An action never tried in a situation gets its Q from the network's
+    /// extrapolation, and the max over those extrapolations is what ran plain Double DQN up to the
+    /// clip (`eval calibrate`: mean Q 0.98 on baseline states whose mean return is 0.45).
+    Bounded,
 }
 
 /// Optimizer and TD settings (paper Table I; Adam ε and clipping from the authors' code).
@@ -100,6 +106,8 @@ pub struct TrainConfig {
     /// so every true Q-value lies in [0, 1]; without the clip, bootstrapping at γ = 0.995 drifted to
     /// Q ≈ 3 within 20k frames in Double-DQN mode.
     pub q_bounds: [f32; 2],
+    /// `bounded` target: N_t(s', a) must reach this for a to be a candidate next action.
+    pub bound_n_thres: u32,
 }
 
 impl Default for TrainConfig {
@@ -111,9 +119,10 @@ impl Default for TrainConfig {
             adam_beta2: 0.999,
             adam_eps: 1e-4,
             grad_clip: 10.0,
-            target_every: 50,
-            target_mode: TargetMode::Double,
+            target_every: 1000,
+            target_mode: TargetMode::Bounded,
             q_bounds: [0.0, 1.0],
+            bound_n_thres: 40,
         }
     }
 }
@@ -421,6 +430,8 @@ pub struct TrainBatch {
     pub next_baseline_actions: Vec<u8>,
     /// Bootstrap masks, bit e = head e learns from this transition.
     pub masks: Vec<u16>,
+    /// `bounded` target only: bit a = action a may be the next action at s' (one per transition).
+    pub next_allowed: Vec<u16>,
     /// Importance-sampling weights.
     pub weights: Vec<f32>,
 }
@@ -486,6 +497,16 @@ fn huber(td: f32) -> f32 {
 
 fn argmax(v: &[f32]) -> usize {
     (0..v.len()).fold(0, |b, a| if v[a] > v[b] { a } else { b })
+}
+
+/// The argmax over the actions whose bit is set in `allowed` (ties to the lower index), if any.
+fn argmax_allowed(v: &[f32], allowed: u16) -> Option<usize> {
+    (0..v.len())
+        .filter(|&a| allowed >> a & 1 == 1)
+        .fold(None, |b: Option<usize>, a| match b {
+            Some(b) if v[b] >= v[a] => Some(b),
+            _ => Some(a),
+        })
 }
 
 impl Ensemble {
@@ -620,8 +641,16 @@ impl Ensemble {
         let cfg = self.cfg;
         let [q_lo, q_hi] = self.train.q_bounds;
         // Phase 1 (parallel over heads): forward, TD errors, backward.
+        if mode == TargetMode::Bounded && batch.next_allowed.len() != bsz {
+            return Err(NetError::Config(format!(
+                "the bounded target needs one allowed-action mask per transition, got {} for {bsz}",
+                batch.next_allowed.len()
+            )));
+        }
         let both = match mode {
-            TargetMode::Double => [batch.states.as_slice(), batch.next_states.as_slice()].concat(),
+            TargetMode::Double | TargetMode::Bounded => {
+                [batch.states.as_slice(), batch.next_states.as_slice()].concat()
+            }
             TargetMode::Baseline => Vec::new(),
         };
         let per_head: Vec<(Vec<f32>, f32, f64)> = self
@@ -633,7 +662,7 @@ impl Ensemble {
                 // packing of each weight matrix); the states come first, so the stored layer inputs
                 // the backward pass reads are their rows.
                 let (mut q, mut qo) = match mode {
-                    TargetMode::Double => {
+                    TargetMode::Double | TargetMode::Bounded => {
                         let mut q = head_forward(&h.online, &d, &affine, &both, 2 * bsz, &mut h.acts);
                         let qo = q.split_off(bsz * a_n);
                         (q, Some(qo))
@@ -666,9 +695,13 @@ impl Ensemble {
                 let mut tds = Vec::with_capacity(bsz);
                 let mut loss = 0f32;
                 for i in 0..bsz {
-                    let a_next = match &qo {
-                        Some(qo) => argmax(&qo[i * a_n..(i + 1) * a_n]),
-                        None => batch.next_baseline_actions[i] as usize,
+                    let a_next = match (&qo, mode) {
+                        (Some(qo), TargetMode::Bounded) => {
+                            argmax_allowed(&qo[i * a_n..(i + 1) * a_n], batch.next_allowed[i])
+                                .unwrap_or(batch.next_baseline_actions[i] as usize)
+                        }
+                        (Some(qo), _) => argmax(&qo[i * a_n..(i + 1) * a_n]),
+                        (None, _) => batch.next_baseline_actions[i] as usize,
                     };
                     let not_done = if batch.dones[i] { 0.0 } else { 1.0 };
                     let y = (batch.rewards[i] + gamma * not_done * qt[i * a_n + a_next]).clamp(q_lo, q_hi);
@@ -933,7 +966,70 @@ mod tests {
             next_baseline_actions: (0..n).map(|_| rng.gen_range(0..8)).collect(),
             masks: (0..n).map(|_| rng.gen::<u16>() & 0x3ff).collect(),
             weights: (0..n).map(|_| rng.gen_range(0.2..1.0)).collect(),
+            // Every action allowed: the default (bounded) target then computes Double DQN's.
+            next_allowed: vec![0xff; n],
         }
+    }
+
+    /// The bounded target is the baseline target when only π_rb(s') is allowed, and Double DQN when
+    /// every action is: same weights to the bit after several updates (the target network is copied
+    /// in between, so the next-state argmax matters).
+    #[test]
+    fn bounded_target_spans_baseline_and_double() {
+        let c = NetConfig {
+            hidden: 16,
+            heads: 4,
+            ..cfg()
+        };
+        let run = |mode: TargetMode, allowed: &dyn Fn(&TrainBatch, usize) -> u16| {
+            let train = TrainConfig {
+                target_mode: mode,
+                target_every: 2,
+                ..Default::default()
+            };
+            let mut net = Ensemble::new(c, train, 3).unwrap();
+            for k in 0..6 {
+                let mut b = batch(32, 10 + k);
+                b.next_allowed = (0..32).map(|i| allowed(&b, i)).collect();
+                net.step(&b).unwrap();
+            }
+            net.heads.iter().map(|h| h.online.clone()).collect::<Vec<_>>()
+        };
+        let only_rb = |b: &TrainBatch, i: usize| 1u16 << b.next_baseline_actions[i];
+        let all = |_: &TrainBatch, _: usize| 0xff;
+        let bounded_rb = run(TargetMode::Bounded, &only_rb);
+        assert_eq!(bounded_rb, run(TargetMode::Baseline, &only_rb));
+        let bounded_all = run(TargetMode::Bounded, &all);
+        assert_eq!(bounded_all, run(TargetMode::Double, &all));
+        assert_ne!(bounded_rb, bounded_all, "the two ends differ on this data");
+        // A missing mask is refused, not read as "everything allowed".
+        let mut net = Ensemble::new(
+            c,
+            TrainConfig {
+                target_mode: TargetMode::Bounded,
+                ..Default::default()
+            },
+            3,
+        )
+        .unwrap();
+        let unmasked = TrainBatch {
+            next_allowed: Vec::new(),
+            ..batch(8, 1)
+        };
+        assert!(net
+            .step(&unmasked)
+            .unwrap_err()
+            .to_string()
+            .contains("allowed-action mask"));
+    }
+
+    #[test]
+    fn argmax_allowed_respects_the_mask_and_breaks_ties_low() {
+        let v = [0.5, 0.9, 0.9, 0.1];
+        assert_eq!(argmax_allowed(&v, 0b1111), Some(1));
+        assert_eq!(argmax_allowed(&v, 0b1001), Some(0));
+        assert_eq!(argmax_allowed(&v, 0b1000), Some(3));
+        assert_eq!(argmax_allowed(&v, 0), None);
     }
 
     /// Lockstep evaluation relies on this: a row's Q-values do not depend on what shares its batch,

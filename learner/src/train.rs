@@ -240,6 +240,9 @@ impl Learner {
         tb.next_baseline_actions.clear();
         tb.masks.clear();
         tb.weights.clear();
+        tb.next_allowed.clear();
+        let bounded = self.net.train.target_mode == crate::net::TargetMode::Bounded;
+        let n_actions = self.net.cfg.n_actions;
         for (t, &w) in items.iter().zip(weights) {
             if t.obs_dim as usize != d {
                 return Err(TrainError::Config(format!(
@@ -255,6 +258,15 @@ impl Learner {
             tb.next_baseline_actions.push(t.next_baseline_action);
             tb.masks.push(t.mask);
             tb.weights.push(w);
+            if bounded {
+                // π_rb(s') is always a candidate; the others once trained often enough at s'.
+                let s1 = &t.next_state[..d];
+                let n_min = self.net.train.bound_n_thres;
+                let allowed = (0..n_actions)
+                    .filter(|&a| self.counts.count(s1, a) >= n_min)
+                    .fold(1u16 << t.next_baseline_action, |m, a| m | 1 << a);
+                tb.next_allowed.push(allowed);
+            }
         }
         let rep = self.net.step(tb)?;
         // N_t counts training uses, not storage (counted once the update has succeeded).
@@ -535,6 +547,52 @@ mod tests {
     use crate::policy::Ubrl;
     use crate::ubrl::UbrlParams;
 
+    /// The bounded target's masks come from the learner's own count table: with nothing counted at
+    /// s' only π_rb(s') is allowed, so the first update is the baseline target's to the bit; once
+    /// (s', a) pairs are trained often enough, they join.
+    #[test]
+    fn bounded_masks_follow_the_count_table() {
+        use crate::net::TargetMode;
+        let cfg = NetConfig {
+            heads: 3,
+            hidden: 8,
+            obs_dim: 4,
+            n_actions: 8,
+            input_affine: crate::net::identity_input(),
+            prior_scale: 0.0,
+            prior_hidden: 4,
+        };
+        let (s0, s1) = ([0.1f32, 0.2, 0.3, 0.4], [0.6f32, 0.7, 0.8, 0.9]);
+        let item = |a: u8, state: &[f32], next: &[f32]| {
+            let mut t = Transition::from_parts(state, next);
+            t.action = a;
+            t.next_baseline_action = 2;
+            t.mask = 0b111;
+            t
+        };
+        let items: Vec<Transition> = (0..8).map(|a| item(a, &s0, &s1)).collect();
+        let learner = |mode| {
+            let train = TrainConfig {
+                target_mode: mode,
+                bound_n_thres: 3,
+                ..Default::default()
+            };
+            let counts = TrainCounts::new(CountConfig::default(), 4).unwrap();
+            Learner::new(Ensemble::new(cfg, train, 5).unwrap(), counts)
+        };
+        let (mut b, mut r) = (learner(TargetMode::Bounded), learner(TargetMode::Baseline));
+        b.update(&items, &[1.0; 8]).unwrap();
+        r.update(&items, &[1.0; 8]).unwrap();
+        assert_eq!(b.net.online_to_bytes().unwrap(), r.net.online_to_bytes().unwrap());
+        assert_eq!(b.tb.next_allowed, vec![1 << 2; 8]);
+        // Train (s1, 5) three times: action 5 becomes a candidate next action at s1.
+        for _ in 0..3 {
+            b.update(&[item(5, &s1, &s0)], &[1.0]).unwrap();
+        }
+        b.update(&items, &[1.0; 8]).unwrap();
+        assert_eq!(b.tb.next_allowed, vec![1 << 2 | 1 << 5; 8]);
+    }
+
     fn tiny() -> RunConfig {
         RunConfig {
             frames: 600,
@@ -742,6 +800,7 @@ mod prior_tests {
                 b.dones.push(true);
                 b.weights.push(1.0);
                 b.masks.push(u16::MAX);
+                b.next_allowed.push(u16::MAX);
             }
             net.step(&b).unwrap();
         }
