@@ -152,6 +152,20 @@ pub struct ExploreParams {
     pub eps_start: f32,
     pub eps_end: f32,
     pub eps_frames: u64,
+    /// Where the ε-random action applies.
+    pub eps_mode: EpsMode,
+}
+
+/// Where exploration's random actions happen.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EpsMode {
+    /// Only once the gate is open, as ε-greedy on head k (the paper's text).
+    Gated,
+    /// At every decision, before the gate (the authors' code): the baseline's own states get tried
+    /// with every action, so the ensemble sees what leaving the baseline costs where the baseline
+    /// would never leave it.
+    Always,
 }
 
 impl Default for ExploreParams {
@@ -162,6 +176,7 @@ impl Default for ExploreParams {
             eps_start: 0.2,
             eps_end: 0.01,
             eps_frames: 300_000,
+            eps_mode: EpsMode::Gated,
         }
     }
 }
@@ -197,11 +212,12 @@ pub fn explore(
     rng: &mut impl Rng,
 ) -> (usize, ExploreBranch) {
     let (_, var) = mean_var(q, a_rb);
-    if !(var < p.sigma_thres && n_rb > p.n_thres) {
-        return (a_rb, ExploreBranch::Baseline);
-    }
-    if rng.gen::<f32>() < p.epsilon(frames) {
+    let open = var < p.sigma_thres && n_rb > p.n_thres;
+    if (open || p.eps_mode == EpsMode::Always) && rng.gen::<f32>() < p.epsilon(frames) {
         return (rng.gen_range(0..q[0].len()), ExploreBranch::Random);
+    }
+    if !open {
+        return (a_rb, ExploreBranch::Baseline);
     }
     let head = &q[k];
     let a = (0..head.len()).fold(0, |b, a| if head[a] > head[b] { a } else { b });
@@ -332,6 +348,19 @@ mod tests {
         assert!((150..250).contains(&random), "{random}");
         assert!(picks.iter().filter(|p| p.1 == ExploreBranch::Greedy).all(|p| p.0 == 1));
         assert!((p.epsilon(300_000) - 0.01).abs() < 1e-6);
+        // The authors' placement: random actions at rate ε even where the gate is closed; the other
+        // decisions stay the baseline's.
+        let always = ExploreParams {
+            eps_mode: EpsMode::Always,
+            ..p
+        };
+        let closed = vec![vec![0.5f32, 0.9]; 10];
+        let picks: Vec<_> = (0..1000).map(|_| explore(&closed, 3, 0, 0, 0, &always, &mut rng)).collect();
+        let random = picks.iter().filter(|p| p.1 == ExploreBranch::Random).count();
+        assert!((150..250).contains(&random), "{random}");
+        assert!(picks
+            .iter()
+            .all(|p| p.1 == ExploreBranch::Random || p == &(0, ExploreBranch::Baseline)));
     }
 
     #[test]
