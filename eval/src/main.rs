@@ -29,6 +29,9 @@ enum RulePolicy {
     Baseline,
     /// Privileged reference: checks candidates against the true future of a cloned world.
     Oracle,
+    /// Hand-written reference: the baseline, but after 3.5 s stopped it accepts a candidate whose
+    /// first predicted collision is more than 2 s away.
+    Gap,
 }
 
 /// Seeds and threads of a paired evaluation (every policy runs the same episodes).
@@ -222,12 +225,14 @@ fn main() -> Result<()> {
             let name = match policy {
                 RulePolicy::Baseline => "baseline",
                 RulePolicy::Oracle => "oracle",
+                RulePolicy::Gap => "gap",
             };
             let pb = progress(episodes, name);
             let t0 = Instant::now();
             let results = match policy {
                 RulePolicy::Baseline => run_parallel(&sc, seed, episodes, threads, || sim::Baseline, || pb.inc(1)),
                 RulePolicy::Oracle => run_parallel(&sc, seed, episodes, threads, || sim::Oracle, || pb.inc(1)),
+                RulePolicy::Gap => run_parallel(&sc, seed, episodes, threads, sim::GapRule::default, || pb.inc(1)),
             };
             pb.finish_and_clear();
             let report = Report::new(name, seed, &results, t0.elapsed().as_secs_f64());

@@ -355,7 +355,9 @@ mod tests {
             ..p
         };
         let closed = vec![vec![0.5f32, 0.9]; 10];
-        let picks: Vec<_> = (0..1000).map(|_| explore(&closed, 3, 0, 0, 0, &always, &mut rng)).collect();
+        let picks: Vec<_> = (0..1000)
+            .map(|_| explore(&closed, 3, 0, 0, 0, &always, &mut rng))
+            .collect();
         let random = picks.iter().filter(|p| p.1 == ExploreBranch::Random).count();
         assert!((150..250).contains(&random), "{random}");
         assert!(picks

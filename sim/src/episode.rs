@@ -287,6 +287,41 @@ impl Policy for Oracle {
     }
 }
 
+/// A hand-written reference rule, not a learner: the baseline, except that once the ego has been
+/// stopped for `after` seconds it takes the cheapest candidate whose first predicted collision is
+/// more than `horizon` seconds away (the baseline accepts none within its whole planning horizon),
+/// else brakes. It uses nothing the planner does not already compute, so it shows how much room
+/// the action space leaves above the baseline for a policy that only sees the road.
+#[derive(Clone, Copy, Debug)]
+pub struct GapRule {
+    pub after: f64,
+    pub horizon: f64,
+}
+
+impl Default for GapRule {
+    fn default() -> Self {
+        GapRule {
+            after: 3.5,
+            horizon: 2.0,
+        }
+    }
+}
+
+impl Policy for GapRule {
+    fn act(&mut self, ep: &mut Episode) -> usize {
+        let waited = ep.stopped_time >= self.after - 1e-9;
+        let p = ep.plan();
+        if !waited {
+            return p.baseline_action;
+        }
+        p.by_cost
+            .iter()
+            .copied()
+            .find(|&i| p.candidates[i].collision_t.is_none_or(|t| t > self.horizon))
+            .unwrap_or(p.brake_action())
+    }
+}
+
 /// Summary of a finished episode.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct EpisodeSummary {
@@ -517,5 +552,26 @@ mod tests {
         let (b, o) = (succ(&mut Baseline), succ(&mut Oracle));
         assert!(o > b, "oracle {o} vs baseline {b} of 40");
         assert!(o >= 36, "oracle {o} of 40");
+    }
+
+    #[test]
+    fn gap_rule_is_the_baseline_until_it_has_waited_and_then_does_better() {
+        let sc = sc();
+        let seeds: Vec<u64> = (0..100).map(|i| episode_seed(5, i)).collect();
+        let never = GapRule {
+            after: f64::INFINITY,
+            ..GapRule::default()
+        };
+        for &s in &seeds[..10] {
+            assert_eq!(run_episode(&sc, s, &mut never.clone()), run_episode(&sc, s, &mut Baseline));
+        }
+        let succ = |p: &mut dyn Policy| {
+            seeds
+                .iter()
+                .filter(|&&s| run_episode(&sc, s, p).outcome == Outcome::Success)
+                .count()
+        };
+        let (b, g) = (succ(&mut Baseline), succ(&mut GapRule::default()));
+        assert!(g > b, "gap rule {g} vs baseline {b} of 100");
     }
 }

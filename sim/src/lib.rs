@@ -17,6 +17,6 @@ pub mod world;
 
 pub use config::{Config, ConfigError};
 pub use episode::{
-    episode_seed, run_episode, Baseline, BatchPolicy, Episode, EpisodeError, EpisodeSummary, Oracle, Outcome, Policy,
-    Scenario, StepInfo,
+    episode_seed, run_episode, Baseline, BatchPolicy, Episode, EpisodeError, EpisodeSummary, GapRule, Oracle, Outcome,
+    Policy, Scenario, StepInfo,
 };
