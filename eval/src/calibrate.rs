@@ -264,26 +264,31 @@ pub fn calibrate(
     Ok(rows)
 }
 
+/// Every (stage, driver) line, baseline first.
+fn lines(rows: &[CalibRow]) -> impl Iterator<Item = (&CalibRow, &Calibration)> {
+    rows.iter().flat_map(|r| [(r, &r.baseline), (r, &r.drl)])
+}
+
 pub fn render(rows: &[CalibRow]) -> String {
     let mut s =
         String::from("stage      frames    target    driver    success  mean Q  mean G    bias   rmse   corr  Q(s0)\n");
-    for r in rows {
-        for c in [&r.baseline, &r.drl] {
-            s += &format!(
-                "{:<10} {:>7}  {:<9} {:<9} {:>6.1}%  {:>6.3}  {:>6.3}  {:>+6.3}  {:>5.3}  {:>5.2}  {:>5.3}\n",
-                r.stage,
-                r.frames,
-                r.target_mode,
-                c.policy.name(),
-                100.0 * c.success_rate,
-                c.mean_q,
-                c.mean_return,
-                c.bias,
-                c.rmse,
-                c.corr,
-                c.mean_q_first
-            );
-        }
+    for (r, c) in lines(rows) {
+        let (succ, q, g, bias, rmse, corr, q0) = (
+            100.0 * c.success_rate,
+            c.mean_q,
+            c.mean_return,
+            c.bias,
+            c.rmse,
+            c.corr,
+            c.mean_q_first,
+        );
+        s += &format!(
+            "{:<10} {:>7}  {:<9} {:<9} {succ:>6.1}%  {q:>6.3}  {g:>6.3}  {bias:>+6.3}  {rmse:>5.3}  {corr:>5.2}  {q0:>5.3}\n",
+            r.stage,
+            r.frames,
+            r.target_mode,
+            c.policy.name()
+        );
     }
     s
 }
@@ -292,24 +297,22 @@ pub fn csv(rows: &[CalibRow]) -> String {
     let mut s = String::from(
         "stage,frames,target_mode,driver,success_rate,states,mean_q,mean_return,bias,rmse,corr,mean_q_first\n",
     );
-    for r in rows {
-        for c in [&r.baseline, &r.drl] {
-            s += &format!(
-                "{},{},{},{},{:.4},{},{:.5},{:.5},{:.5},{:.5},{:.4},{:.5}\n",
-                r.stage,
-                r.frames,
-                r.target_mode,
-                c.policy.name(),
-                c.success_rate,
-                c.states,
-                c.mean_q,
-                c.mean_return,
-                c.bias,
-                c.rmse,
-                c.corr,
-                c.mean_q_first
-            );
-        }
+    for (r, c) in lines(rows) {
+        s += &format!(
+            "{},{},{},{},{:.4},{},{:.5},{:.5},{:.5},{:.5},{:.4},{:.5}\n",
+            r.stage,
+            r.frames,
+            r.target_mode,
+            c.policy.name(),
+            c.success_rate,
+            c.states,
+            c.mean_q,
+            c.mean_return,
+            c.bias,
+            c.rmse,
+            c.corr,
+            c.mean_q_first
+        );
     }
     s
 }

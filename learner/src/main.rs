@@ -156,6 +156,15 @@ fn init_tracing() {
         .init();
 }
 
+/// For the subcommands that only print (`bench | head`): die quietly on a closed stdout instead
+/// of panicking in `println!`. Not for `serve`, which writes to sockets and must see EPIPE.
+fn default_sigpipe() {
+    // SAFETY: SIG_DFL is a valid disposition; these subcommands start no other threads first.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> Result<()> {
     match Cli::parse().cmd {
         Cmd::Train {
@@ -277,6 +286,7 @@ fn main() -> Result<()> {
             Ok(())
         }
         Cmd::ReplayConfig { cfg } => {
+            default_sigpipe();
             let (_, rc, sc) = cfg.load(true)?;
             print!("{}", learner::serve::replay_config_toml(&rc, &sc));
             Ok(())
@@ -287,6 +297,7 @@ fn main() -> Result<()> {
             hidden,
             batch,
         } => {
+            default_sigpipe();
             let cfg = NetConfig {
                 heads: 10,
                 hidden,

@@ -563,7 +563,10 @@ mod tests {
             ..GapRule::default()
         };
         for &s in &seeds[..10] {
-            assert_eq!(run_episode(&sc, s, &mut never.clone()), run_episode(&sc, s, &mut Baseline));
+            assert_eq!(
+                run_episode(&sc, s, &mut never.clone()),
+                run_episode(&sc, s, &mut Baseline)
+            );
         }
         let succ = |p: &mut dyn Policy| {
             seeds
