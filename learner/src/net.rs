@@ -535,6 +535,13 @@ impl Ensemble {
                 cfg.prior_scale, cfg.prior_hidden
             )));
         }
+        if train.target_mode == TargetMode::Bounded && cfg.n_actions > 16 {
+            return Err(NetError::Config(format!(
+                "the bounded target keeps next-action masks in 16 bits, but the planner gives {} actions \
+                 (use target_mode = \"double\" or \"baseline\", or fewer candidates)",
+                cfg.n_actions
+            )));
+        }
         let d = dims(&cfg);
         let mut rng = ChaCha8Rng::seed_from_u64(seed.unwrap_or(0));
         // He-uniform weights. Trained networks start their output biases uniform in [0, 1], one
@@ -1021,6 +1028,17 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("allowed-action mask"));
+        let wide = NetConfig { n_actions: 22, ..c };
+        let e = Ensemble::new(wide, TrainConfig::default(), 3)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("16 bits") && e.contains("22 actions"), "{e}");
+        let double = TrainConfig {
+            target_mode: TargetMode::Double,
+            ..Default::default()
+        };
+        assert!(Ensemble::new(wide, double, 3).is_ok());
     }
 
     #[test]
