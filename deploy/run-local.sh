@@ -61,60 +61,77 @@ cleanup() {
 }
 trap cleanup INT TERM EXIT
 
-wait_for() { # file pattern seconds
+wait_for() { # file pattern seconds pid errlog: give up at once if the process has exited
   for _ in $(seq $(( $3 * 10 ))); do
     grep -q "$2" "$1" 2>/dev/null && return 0
+    if ! kill -0 "$4" 2>/dev/null; then
+      echo "run-local.sh: $(basename "$1" .log) exited before '$2':" >&2; tail -n 20 "$5" >&2; return 1
+    fi
     sleep 0.1
   done
-  echo "run-local.sh: timed out waiting for '$2' in $1:" >&2; tail -n 20 "$1" >&2; return 1
+  echo "run-local.sh: timed out waiting for '$2' in $1:" >&2; tail -n 20 "$5" >&2; return 1
 }
 
+# A run that already holds a stage at the frame budget is not trained again (the learner would
+# refuse); its stages are evaluated again instead.
+done_frames=0
+for m in "$RUN_DIR"/stages/*/meta.json; do
+  [[ -f $m ]] || continue
+  f=$(basename "$(dirname "$m")")
+  if (( 10#$f > done_frames )); then done_frames=$(( 10#$f )); fi
+done
+
 T0=$(date +%s)
-# The replay service holds the run's buffer; its capacity, alpha and samples-per-insert limit come
-# from the run config (so actors cannot outrun the learner).
-RCFG=$LOGS/replay.toml
-"$BIN/learner" replay-config --run "$RUN" --frames "$FRAMES" "${CONFIG[@]}" "${SCENARIO[@]}" >"$RCFG"
-"$BIN/replay" serve --config "$RCFG" --grpc-addr "127.0.0.1:$REPLAY_PORT" --ipc-service "$IPC" \
-  >"$LOGS/replay.log" 2>&1 &
-PIDS+=($!)
-wait_for "$LOGS/replay.log" "replay ready" 30
-
-"$BIN/learner" serve --run "$RUN" --frames "$FRAMES" --stage-every "$STAGE_EVERY" \
-  --replay "127.0.0.1:$REPLAY_PORT" --listen "127.0.0.1:$LEARNER_PORT" "${CONFIG[@]}" "${SCENARIO[@]}" \
-  >"$LOGS/learner.log" 2>"$LOGS/learner.err" &
-LEARNER=$!
-PIDS+=($LEARNER)
-wait_for "$LOGS/learner.log" "learner listening" 60
-
-for i in $(seq 0 $(( N - 1 ))); do
-  "$BIN/actor" --id "$i" --learner "127.0.0.1:$LEARNER_PORT" --ipc-service "$IPC" \
-    >"$LOGS/actor-$i.log" 2>&1 &
+if (( done_frames >= FRAMES )); then
+  echo "$RUN_DIR already holds a stage at $done_frames frames (budget $FRAMES): not training again, evaluating its stages (for a fresh run use --run NAME or remove $RUN_DIR)"
+  T1=$T0
+else
+  # The replay service holds the run's buffer; its capacity, alpha and samples-per-insert limit come
+  # from the run config (so actors cannot outrun the learner).
+  RCFG=$LOGS/replay.toml
+  "$BIN/learner" replay-config --run "$RUN" --frames "$FRAMES" "${CONFIG[@]}" "${SCENARIO[@]}" >"$RCFG"
+  "$BIN/replay" serve --config "$RCFG" --grpc-addr "127.0.0.1:$REPLAY_PORT" --ipc-service "$IPC" \
+    >"$LOGS/replay.log" 2>&1 &
   PIDS+=($!)
-done
-echo "training $RUN: $N actors, $FRAMES frames, a stage every $STAGE_EVERY (logs in $LOGS)"
+  wait_for "$LOGS/replay.log" "replay ready" 30 "${PIDS[0]}" "$LOGS/replay.log"
 
-# One progress line: the learner writes it (frames, frames/s, updates/s, version lag, success).
-last=""
-while kill -0 "$LEARNER" 2>/dev/null; do
-  line=$(grep '^frames' "$LOGS/learner.err" | tail -n1 || true)
-  if [[ -n $line && $line != "$last" ]]; then
-    if [[ -t 1 ]]; then printf '\r\033[2K%s' "$line"; else echo "$line"; fi
-    last=$line
+  "$BIN/learner" serve --run "$RUN" --frames "$FRAMES" --stage-every "$STAGE_EVERY" \
+    --replay "127.0.0.1:$REPLAY_PORT" --listen "127.0.0.1:$LEARNER_PORT" "${CONFIG[@]}" "${SCENARIO[@]}" \
+    >"$LOGS/learner.log" 2>"$LOGS/learner.err" &
+  LEARNER=$!
+  PIDS+=($LEARNER)
+  wait_for "$LOGS/learner.log" "learner listening" 60 "$LEARNER" "$LOGS/learner.err"
+
+  for i in $(seq 0 $(( N - 1 ))); do
+    "$BIN/actor" --id "$i" --learner "127.0.0.1:$LEARNER_PORT" --ipc-service "$IPC" \
+      >"$LOGS/actor-$i.log" 2>&1 &
+    PIDS+=($!)
+  done
+  echo "training $RUN: $N actors, $FRAMES frames, a stage every $STAGE_EVERY (logs in $LOGS)"
+
+  # One progress line: the learner writes it (frames, frames/s, updates/s, version lag, success).
+  last=""
+  while kill -0 "$LEARNER" 2>/dev/null; do
+    line=$(grep '^frames' "$LOGS/learner.err" | tail -n1 || true)
+    if [[ -n $line && $line != "$last" ]]; then
+      if [[ -t 1 ]]; then printf '\r\033[2K%s' "$line"; else echo "$line"; fi
+      last=$line
+    fi
+    sleep 1
+  done
+  echo
+  if ! wait "$LEARNER"; then
+    echo "run-local.sh: the learner failed:" >&2; tail -n 20 "$LOGS/learner.err" >&2; exit 1
   fi
-  sleep 1
-done
-echo
-if ! wait "$LEARNER"; then
-  echo "run-local.sh: the learner failed:" >&2; tail -n 20 "$LOGS/learner.err" >&2; exit 1
+  # Actors stop on the learner's budget message; then the replay service (its stats go to its log).
+  for p in "${PIDS[@]:2}"; do wait "$p" || echo "run-local.sh: an actor exited with an error (see $LOGS)" >&2; done
+  kill -TERM "${PIDS[0]}" 2>/dev/null || true
+  wait "${PIDS[0]}" || true
+  PIDS=()
+  T1=$(date +%s)
+  grep -h "replay stopped" "$LOGS/replay.log" || true
+  echo "training took $(( T1 - T0 )) s"
 fi
-# Actors stop on the learner's budget message; then the replay service (its stats go to its log).
-for p in "${PIDS[@]:2}"; do wait "$p" || echo "run-local.sh: an actor exited with an error (see $LOGS)" >&2; done
-kill -TERM "${PIDS[0]}" 2>/dev/null || true
-wait "${PIDS[0]}" || true
-PIDS=()
-T1=$(date +%s)
-grep -h "replay stopped" "$LOGS/replay.log" || true
-echo "training took $(( T1 - T0 )) s"
 
 # The paper's evaluation: every stage on the same seeds, both threshold sweeps at the last stage,
 # the uncertainty of example cases, one rendered episode, and REPORT.md with the claims checked.
