@@ -143,11 +143,7 @@ impl BatchPolicy for Recorder<'_> {
         if eps.is_empty() {
             return;
         }
-        self.rows.clear();
-        for ep in eps.iter() {
-            ep.observation(&mut self.obs);
-            self.rows.extend_from_slice(&self.obs);
-        }
+        learner::policy::gather(eps, &mut self.obs, &mut self.rows);
         let q = self.net.q_rows(&self.rows).expect("network shapes match the scenario");
         for (ep, q) in eps.iter_mut().zip(&q) {
             let a = match self.driver {

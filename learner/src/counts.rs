@@ -161,7 +161,11 @@ impl TrainCounts {
 
     /// N_t(s, a): the count of the pair's cell, or of the box of ±radius cells around it.
     pub fn count(&self, s: &[f32], a: usize) -> u32 {
-        let c = self.cell(s, a);
+        self.count_cell(&self.cell(s, a))
+    }
+
+    fn count_cell(&self, c: &Cell) -> u32 {
+        let c = *c;
         if self.cfg.radius == 0 {
             return self.cells.get(&key(&c)).copied().unwrap_or(0);
         }
@@ -176,6 +180,17 @@ impl TrainCounts {
             .locate_in_envelope(&AABB::from_corners(lo, hi))
             .map(|e| e.data)
             .fold(0u32, u32::saturating_add)
+    }
+
+    /// N_t(s, a) for every action a < `n_actions`, into `out` (cleared first): the state is
+    /// discretised once and only the action coordinate changes.
+    pub fn count_actions(&self, s: &[f32], n_actions: usize, out: &mut Vec<u32>) {
+        out.clear();
+        let mut c = self.cell(s, 0);
+        for a in 0..n_actions {
+            c.0[CELL_DIMS - 1] = a as f32;
+            out.push(self.count_cell(&c));
+        }
     }
 
     /// Distinct cells stored.
@@ -291,6 +306,23 @@ mod tests {
             6,
             "the box reaches the neighbour"
         );
+    }
+
+    #[test]
+    fn count_actions_equals_count_per_action() {
+        for radius in [0, 1] {
+            let mut t = TrainCounts::new(CountConfig { bins: 10, radius }, 3).unwrap();
+            for i in 0..50u32 {
+                let s = [(i % 7) as f32 / 7.0, 0.5, (i % 3) as f32 / 3.0];
+                t.record(&s, (i % 5) as usize);
+            }
+            let mut out = vec![99];
+            for s in [[0.0, 0.5, 0.0], [0.3, 0.5, 0.4], [0.9, 0.1, 0.9]] {
+                t.count_actions(&s, 6, &mut out);
+                let each: Vec<u32> = (0..6).map(|a| t.count(&s, a)).collect();
+                assert_eq!(out, each, "radius {radius}");
+            }
+        }
     }
 
     #[test]

@@ -31,8 +31,8 @@ impl Policy for Drl<'_> {
     }
 }
 
-/// Every episode's observation, row after row.
-fn gather(eps: &[Episode], obs: &mut Vec<f32>, rows: &mut Vec<f32>) {
+/// Every episode's observation, row after row (the input of one `q_rows` call).
+pub fn gather(eps: &[Episode], obs: &mut Vec<f32>, rows: &mut Vec<f32>) {
     rows.clear();
     for ep in eps {
         ep.observation(obs);

@@ -217,6 +217,8 @@ pub struct Learner {
     pub net: Ensemble,
     pub counts: TrainCounts,
     tb: TrainBatch,
+    /// N_t(s', ·) of one transition (the bounded target's scratch).
+    next_counts: Vec<u32>,
 }
 
 impl Learner {
@@ -225,6 +227,7 @@ impl Learner {
             net,
             counts,
             tb: TrainBatch::default(),
+            next_counts: Vec::new(),
         }
     }
 
@@ -260,10 +263,11 @@ impl Learner {
             tb.weights.push(w);
             if bounded {
                 // π_rb(s') is always a candidate; the others once trained often enough at s'.
-                let s1 = &t.next_state[..d];
+                self.counts
+                    .count_actions(&t.next_state[..d], n_actions, &mut self.next_counts);
                 let n_min = self.net.train.bound_n_thres;
                 let allowed = (0..n_actions)
-                    .filter(|&a| self.counts.count(s1, a) >= n_min)
+                    .filter(|&a| self.next_counts[a] >= n_min)
                     .fold(1u16 << t.next_baseline_action, |m, a| m | 1 << a);
                 tb.next_allowed.push(allowed);
             }
