@@ -117,7 +117,8 @@ enum Cmd {
         #[arg(long)]
         json: Option<PathBuf>,
     },
-    /// UBRL success and DRL activation over a range of p_thres or n_thres values, at one or more stages.
+    /// UBRL success and DRL activation over a range of p_thres or n_thres values, or of count-cell
+    /// widths over other vehicles (vehicle_step, the stage's table re-binned), at one or more stages.
     Sweep {
         #[arg(long)]
         run: PathBuf,
@@ -126,7 +127,8 @@ enum Cmd {
         stage: Vec<String>,
         #[arg(long, value_enum)]
         param: eval::sweep::Param,
-        /// Values to try (comma-separated); default 0,0.1,...,1 for p_thres and 0,10,...,100 for n_thres.
+        /// Values to try (comma-separated); default 0,0.1,...,1 for p_thres, 0,10,...,100 for n_thres
+        /// and 1,2,4 for vehicle_step.
         #[arg(long, value_delimiter = ',')]
         values: Vec<f64>,
         #[command(flatten)]
@@ -304,6 +306,7 @@ fn main() -> Result<()> {
                 match param {
                     eval::sweep::Param::PThres => (0..=10).map(|i| i as f64 / 10.0).collect(),
                     eval::sweep::Param::NThres => (0..=10).map(|i| 10.0 * i as f64).collect(),
+                    eval::sweep::Param::VehicleStep => vec![1.0, 2.0, 4.0],
                 }
             } else {
                 values

@@ -1,5 +1,6 @@
 //! `eval sweep`: UBRL's success and DRL activation as one threshold (p_thres or n_thres) varies, at one
-//! or several stages, on the same seeds as the baseline (the paper's p_thres and n_thres figures).
+//! or several stages, on the same seeds as the baseline (the paper's p_thres and n_thres figures); or
+//! as the count cells over other vehicles widen (`vehicle_step`, the stage's table re-binned).
 
 use crate::plot::{Chart, Series};
 use crate::stages::stage_dirs;
@@ -21,6 +22,10 @@ pub enum Param {
     /// N_t(s, a_rl) and N_t(s, a_rb) must reach this.
     #[value(name = "n_thres")]
     NThres,
+    /// The stage's count table re-binned with other vehicles' cells this many times wider
+    /// (`[counts] vehicle_step`; a multiple of the table's own that divides its bins).
+    #[value(name = "vehicle_step")]
+    VehicleStep,
 }
 
 impl Param {
@@ -28,6 +33,7 @@ impl Param {
         match self {
             Param::PThres => "p_thres",
             Param::NThres => "n_thres",
+            Param::VehicleStep => "vehicle_step",
         }
     }
 
@@ -46,6 +52,12 @@ impl Param {
                     bail!("n_thres must be a non-negative integer, got {v}");
                 }
                 p.n_thres = v as u32;
+            }
+            // Checked against the stage's table when it is re-binned.
+            Param::VehicleStep => {
+                if !(v >= 1.0 && v.fract() == 0.0 && v <= 1000.0) {
+                    bail!("vehicle_step must be an integer in 1..=1000, got {v}");
+                }
             }
         }
         Ok(p)
@@ -131,9 +143,10 @@ pub fn sweep(
     let mut rows = Vec::new();
     for dir in dirs {
         let name = dir.file_name().unwrap().to_string_lossy().to_string();
-        let stage = Stage::load(&dir)
+        let mut stage = Stage::load(&dir)
             .map_err(anyhow::Error::msg)
             .with_context(|| format!("loading stage {name}"))?;
+        let trained_counts = stage.counts.clone();
         let sc = sim::Scenario::new(stage.meta.scenario.clone());
         if baseline.is_none() {
             let pb = bar("baseline");
@@ -146,6 +159,11 @@ pub fn sweep(
         let (base, base_hashes) = baseline.as_ref().unwrap();
         let base_succ = base.successes();
         for (&v, &p) in values.iter().zip(&params) {
+            if param == Param::VehicleStep {
+                stage.counts = trained_counts
+                    .coarsened(v as u32)
+                    .with_context(|| format!("re-binning the count table of stage {name}"))?;
+            }
             let pb = bar(&format!("{name} {}={v}", param.name()));
             let t = std::time::Instant::now();
             let (r, stats) = crate::stages::run_ubrl(&sc, &stage, p, seed, episodes, threads, &pb);
@@ -271,6 +289,11 @@ impl Sweep {
                 "UBRL success rate vs n_thres",
                 "DRL activation proportion vs n_thres",
                 "n_thres",
+            ),
+            Param::VehicleStep => (
+                "UBRL success rate vs vehicle count-cell width",
+                "DRL activation proportion vs vehicle count-cell width",
+                "vehicle_step (cells of bins/step over other vehicles)",
             ),
         };
         (

@@ -325,6 +325,38 @@ fn reproduction_pipeline_writes_tables_plots_and_checked_claims() {
     let sw = read_json(&run_dir.join("sweep_n_thres.json"));
     let last = sw["rows"].as_array().unwrap().last().unwrap().clone();
     assert_eq!(last["identical_to_baseline"], true, "{last}");
+    // Re-binned counts: step 1 is the trained table itself, so it decides exactly as n_thres = 40
+    // did above; a step that does not divide the 20 bins is refused by name.
+    ok(&[
+        "sweep",
+        "--run",
+        r,
+        "--param",
+        "vehicle_step",
+        "--values",
+        "1,2",
+        "--episodes",
+        "16",
+    ]);
+    let vs = read_json(&run_dir.join("sweep_vehicle_step.json"));
+    let vrows = vs["rows"].as_array().unwrap();
+    assert_eq!(vrows.len(), 2);
+    assert_eq!(vrows[0]["ubrl"]["outcomes"], sw["rows"][1]["ubrl"]["outcomes"], "{vs}");
+    assert_eq!(vrows[1]["value"].as_f64(), Some(2.0));
+    let out = eval(&[
+        "sweep",
+        "--run",
+        r,
+        "--param",
+        "vehicle_step",
+        "--values",
+        "3",
+        "--episodes",
+        "4",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("vehicle_step must be a positive divisor of bins"), "{err}");
     let text = ok(&["calibrate", "--run", r, "--episodes", "12"]);
     assert!(text.contains("mean G"), "{text}");
     let cal = read_json(&run_dir.join("calibrate.json"));

@@ -68,11 +68,20 @@ pub struct CountConfig {
     pub bins: u32,
     /// Query a box of ±radius cells around the pair (0 = the pair's own cell).
     pub radius: u32,
+    /// Other vehicles' numbers (every dimension from `sim::obs::EGO_DIMS` on) are counted in cells
+    /// this many times wider than the ego's; it must divide `bins`. 1 = every dimension alike (the
+    /// paper). `eval sweep --param vehicle_step` re-bins a trained table this way, which measures
+    /// what a coarser bound over the traffic admits (see ARCHITECTURE, Training counts).
+    pub vehicle_step: u32,
 }
 
 impl Default for CountConfig {
     fn default() -> Self {
-        CountConfig { bins: 20, radius: 0 }
+        CountConfig {
+            bins: 20,
+            radius: 0,
+            vehicle_step: 1,
+        }
     }
 }
 
@@ -116,6 +125,12 @@ impl TrainCounts {
                 cfg.bins
             )));
         }
+        if cfg.vehicle_step < 1 || !cfg.bins.is_multiple_of(cfg.vehicle_step) {
+            return Err(CountError::Config(format!(
+                "vehicle_step must be a positive divisor of bins ({}), got {}",
+                cfg.bins, cfg.vehicle_step
+            )));
+        }
         if obs_dim == 0 || obs_dim > CELL_DIMS - 1 {
             return Err(CountError::Config(format!(
                 "obs_dim must be in 1..={}, got {obs_dim}",
@@ -139,8 +154,12 @@ impl TrainCounts {
     pub fn cell(&self, s: &[f32], a: usize) -> Cell {
         let mut c = [0f32; CELL_DIMS];
         let b = self.cfg.bins as f32;
+        let step = self.cfg.vehicle_step as f32;
         for (k, &v) in s.iter().take(self.obs_dim).enumerate() {
             c[k] = ((v.clamp(0.0, 1.0) * b).floor()).min(b - 1.0);
+            if k >= sim::obs::EGO_DIMS {
+                c[k] = (c[k] / step).floor();
+            }
         }
         c[CELL_DIMS - 1] = a as f32;
         Cell(c)
@@ -193,6 +212,36 @@ impl TrainCounts {
         }
     }
 
+    /// The same counts over cells `vehicle_step` times wider along the other vehicles' dimensions
+    /// (a multiple of this table's own step that divides `bins`): exactly the table that training
+    /// with that setting would have recorded, since every merged cell lies wholly inside one wider
+    /// cell.
+    pub fn coarsened(&self, vehicle_step: u32) -> Result<TrainCounts, CountError> {
+        let old = self.cfg.vehicle_step;
+        if !vehicle_step.is_multiple_of(old) {
+            return Err(CountError::Config(format!(
+                "vehicle_step {vehicle_step} is not a multiple of the table's own {old}"
+            )));
+        }
+        let mut t = TrainCounts::new(
+            CountConfig {
+                vehicle_step,
+                ..self.cfg
+            },
+            self.obs_dim,
+        )?;
+        let f = (vehicle_step / old) as u16;
+        for (k, &n) in &self.cells {
+            let mut c = *k;
+            for v in c.iter_mut().take(self.obs_dim).skip(sim::obs::EGO_DIMS) {
+                *v /= f;
+            }
+            *t.cells.entry(c).or_insert(0) += n;
+        }
+        t.total = self.total;
+        Ok(t)
+    }
+
     /// Distinct cells stored.
     pub fn cells(&self) -> usize {
         self.cells.len()
@@ -213,13 +262,19 @@ impl TrainCounts {
         map + tree
     }
 
-    /// Compact binary form (checkpoints, the broadcast to actors): magic, version, config, obs_dim,
-    /// total, cell count, then (the obs_dim + 1 used coordinates as u16, count u32) per cell, CRC-32.
+    /// Compact binary form (checkpoints, the broadcast to actors): magic and version, config (bins,
+    /// radius, and in version 2 vehicle_step), obs_dim, total, cell count, then (the obs_dim + 1 used
+    /// coordinates as u16, count u32) per cell, CRC-32. A table with `vehicle_step = 1` is written as
+    /// version 1, byte for byte what earlier builds wrote.
     pub fn to_bytes(&self) -> Vec<u8> {
-        let mut b = Vec::with_capacity(32 + self.cells() * (2 * (self.obs_dim + 1) + 4));
-        b.extend_from_slice(b"UBRLCNT1");
+        let mut b = Vec::with_capacity(40 + self.cells() * (2 * (self.obs_dim + 1) + 4));
+        let v2 = self.cfg.vehicle_step != 1;
+        b.extend_from_slice(if v2 { b"UBRLCNT2" } else { b"UBRLCNT1" });
         b.extend_from_slice(&self.cfg.bins.to_le_bytes());
         b.extend_from_slice(&self.cfg.radius.to_le_bytes());
+        if v2 {
+            b.extend_from_slice(&self.cfg.vehicle_step.to_le_bytes());
+        }
         b.extend_from_slice(&(self.obs_dim as u32).to_le_bytes());
         b.extend_from_slice(&self.total.to_le_bytes());
         b.extend_from_slice(&(self.cells() as u64).to_le_bytes());
@@ -237,7 +292,8 @@ impl TrainCounts {
 
     pub fn from_bytes(b: &[u8]) -> Result<TrainCounts, CountError> {
         let bad = |m: String| CountError::Corrupt(m);
-        if b.len() < 40 || &b[..8] != b"UBRLCNT1" {
+        let v2 = b.get(..8) == Some(b"UBRLCNT2");
+        if b.len() < 40 + 4 * v2 as usize || !(v2 || &b[..8] == b"UBRLCNT1") {
             return Err(bad("not a count table (bad magic or too short)".into()));
         }
         let (body, tail) = b.split_at(b.len() - 4);
@@ -246,27 +302,38 @@ impl TrainCounts {
         }
         let u32_at = |o: usize| u32::from_le_bytes(body[o..o + 4].try_into().unwrap());
         let u64_at = |o: usize| u64::from_le_bytes(body[o..o + 8].try_into().unwrap());
+        // Version 2 inserts vehicle_step after radius; everything after shifts by 4 bytes.
+        let h = 4 * v2 as usize;
         let cfg = CountConfig {
             bins: u32_at(8),
             radius: u32_at(12),
+            vehicle_step: if v2 { u32_at(16) } else { 1 },
         };
-        let obs_dim = u32_at(16) as usize;
+        let obs_dim = u32_at(16 + h) as usize;
         let mut t = TrainCounts::new(cfg, obs_dim).map_err(|e| bad(e.to_string()))?;
-        t.total = u64_at(20);
-        let n = u64_at(28) as usize;
+        t.total = u64_at(20 + h);
+        let n = u64_at(28 + h) as usize;
         let rec = 2 * (obs_dim + 1) + 4;
-        if body.len() != 36 + n.saturating_mul(rec) {
+        if body.len() != 36 + h + n.saturating_mul(rec) {
             return Err(bad(format!("length {} does not match {n} cells", b.len())));
         }
         for i in 0..n {
-            let o = 36 + i * rec;
+            let o = 36 + h + i * rec;
             let mut c = [0u16; CELL_DIMS];
             for (k, v) in c.iter_mut().take(obs_dim).enumerate() {
                 *v = u16::from_le_bytes(body[o + 2 * k..o + 2 * k + 2].try_into().unwrap());
             }
             let a = o + 2 * obs_dim;
             c[CELL_DIMS - 1] = u16::from_le_bytes(body[a..a + 2].try_into().unwrap());
-            if c.iter().take(obs_dim).any(|&v| v >= cfg.bins as u16) {
+            let outside = c.iter().take(obs_dim).enumerate().any(|(k, &v)| {
+                let cells = if k >= sim::obs::EGO_DIMS {
+                    cfg.bins / cfg.vehicle_step
+                } else {
+                    cfg.bins
+                };
+                v as u32 >= cells
+            });
+            if outside {
                 return Err(bad(format!("cell {i} lies outside the {} bins", cfg.bins)));
             }
             t.cells.insert(c, u32_at(a + 2));
@@ -285,7 +352,14 @@ mod tests {
 
     #[test]
     fn counts_cells_not_samples() {
-        let mut t = TrainCounts::new(CountConfig { bins: 10, radius: 0 }, 4).unwrap();
+        let mut t = TrainCounts::new(
+            CountConfig {
+                bins: 10,
+                ..CountConfig::default()
+            },
+            4,
+        )
+        .unwrap();
         let s = [0.01, 0.52, 0.99, 1.0];
         for _ in 0..5 {
             t.record(&s, 3);
@@ -298,7 +372,11 @@ mod tests {
         assert_eq!(t.cells(), 1);
         assert_eq!(t.total(), 6);
         let wide = TrainCounts {
-            cfg: CountConfig { bins: 10, radius: 1 },
+            cfg: CountConfig {
+                bins: 10,
+                radius: 1,
+                ..CountConfig::default()
+            },
             ..t.clone()
         };
         assert_eq!(
@@ -311,7 +389,15 @@ mod tests {
     #[test]
     fn count_actions_equals_count_per_action() {
         for radius in [0, 1] {
-            let mut t = TrainCounts::new(CountConfig { bins: 10, radius }, 3).unwrap();
+            let mut t = TrainCounts::new(
+                CountConfig {
+                    bins: 10,
+                    radius,
+                    ..CountConfig::default()
+                },
+                3,
+            )
+            .unwrap();
             for i in 0..50u32 {
                 let s = [(i % 7) as f32 / 7.0, 0.5, (i % 3) as f32 / 3.0];
                 t.record(&s, (i % 5) as usize);
@@ -345,7 +431,71 @@ mod tests {
             TrainCounts::from_bytes(&c).unwrap_err(),
             CountError::Corrupt("checksum mismatch".into())
         );
-        assert!(TrainCounts::new(CountConfig { bins: 0, radius: 0 }, 16).is_err());
+        assert!(TrainCounts::new(
+            CountConfig {
+                bins: 0,
+                ..CountConfig::default()
+            },
+            16
+        )
+        .is_err());
+    }
+
+    /// A state of 7 ego numbers and 4 of one vehicle.
+    fn veh_state(i: u32) -> Vec<f32> {
+        (0..11).map(|k| ((i * 7 + k * 13) % 97) as f32 / 97.0).collect()
+    }
+
+    #[test]
+    fn coarsened_tables_equal_training_with_wider_vehicle_cells() {
+        let fine = CountConfig::default();
+        let wide = CountConfig {
+            vehicle_step: 4,
+            ..fine
+        };
+        let (mut a, mut b) = (TrainCounts::new(fine, 11).unwrap(), TrainCounts::new(wide, 11).unwrap());
+        for i in 0..3000 {
+            a.record(&veh_state(i), (i % 3) as usize);
+            b.record(&veh_state(i), (i % 3) as usize);
+        }
+        let c = a.coarsened(4).unwrap();
+        assert_eq!(c.cells, b.cells);
+        assert_eq!((c.total(), c.config()), (b.total(), wide));
+        assert!(
+            b.cells() < a.cells(),
+            "wider cells merge: {} vs {}",
+            b.cells(),
+            a.cells()
+        );
+        // The ego's cells stay as fine: a state differing only in the ego's speed is another cell.
+        let s = veh_state(5);
+        let mut s2 = s.clone();
+        s2[2] = (s2[2] + 0.1).min(1.0);
+        assert!(b.cell(&s, 0) != b.cell(&s2, 0));
+        // A vehicle moved to another fine cell of the same wide one: the same wide cell.
+        let mut s3 = s.clone();
+        s3[8] = (s[8] * 5.0).floor() / 5.0
+            + if ((s[8] * 20.0).floor() as u32).is_multiple_of(4) {
+                0.06
+            } else {
+                0.001
+            };
+        assert!(a.cell(&s, 0) != a.cell(&s3, 0));
+        assert_eq!(b.cell(&s, 0), b.cell(&s3, 0));
+        // Version 2 of the format round-trips; a step that is not a multiple, or not a divisor, is refused.
+        let back = TrainCounts::from_bytes(&b.to_bytes()).unwrap();
+        assert_eq!((&back.cells, back.config()), (&b.cells, wide));
+        assert!(&b.to_bytes()[..8] == b"UBRLCNT2" && &a.to_bytes()[..8] == b"UBRLCNT1");
+        assert!(b.coarsened(2).is_err());
+        assert!(a.coarsened(3).is_err(), "3 does not divide 20 bins");
+        assert!(TrainCounts::new(
+            CountConfig {
+                vehicle_step: 0,
+                ..fine
+            },
+            11
+        )
+        .is_err());
     }
 
     proptest! {

@@ -4,7 +4,7 @@
 
 use crate::counts::TrainCounts;
 use crate::net::{Ensemble, NetError};
-use crate::ubrl::{explore, ExploreBranch, ExploreParams};
+use crate::ubrl::{explore, ExploreBranch, ExploreParams, Held};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use replay::Transition;
@@ -57,6 +57,8 @@ pub struct Worker {
     next_obs: Vec<f32>,
     /// Actions of the current episode so far (to rebuild it on resume).
     actions: Vec<u8>,
+    /// A random action being held across decisions (`ExploreParams::hold`).
+    held: Option<Held>,
 }
 
 /// A worker's resumable state.
@@ -68,6 +70,9 @@ pub struct WorkerState {
     /// ChaCha word position, high and low halves.
     pub rng_word_pos: [u64; 2],
     pub actions: Vec<u8>,
+    /// A random action being held (absent in checkpoints from before holds existed).
+    #[serde(default)]
+    pub held: Option<Held>,
 }
 
 impl Worker {
@@ -87,6 +92,7 @@ impl Worker {
             obs: Vec::new(),
             next_obs: Vec::new(),
             actions: Vec::new(),
+            held: None,
         }
     }
 
@@ -99,6 +105,7 @@ impl Worker {
             head: self.head,
             rng_word_pos: [(pos >> 64) as u64, pos as u64],
             actions: self.actions.clone(),
+            held: self.held,
         }
     }
 
@@ -115,6 +122,7 @@ impl Worker {
             w.ep.step(a as usize).expect("recorded actions are valid");
         }
         w.actions = st.actions.clone();
+        w.held = st.held;
         w
     }
 
@@ -133,7 +141,7 @@ impl Worker {
             Some(m) => {
                 let q = m.net.q(&self.obs)?;
                 let n_rb = m.counts.count(&self.obs, a_rb);
-                let (a, b) = explore(&q, self.head, a_rb, n_rb, frames, params, &mut self.rng);
+                let (a, b) = explore(&q, self.head, a_rb, n_rb, frames, params, &mut self.held, &mut self.rng);
                 (a, b, m.version)
             }
             None => (a_rb, ExploreBranch::Baseline, 0),
@@ -157,6 +165,7 @@ impl Worker {
         t.policy_version = version;
         if done {
             self.actions.clear();
+            self.held = None;
             self.episodes += 1;
             self.ep = sc.episode(episode_seed(self.base, self.episodes));
             self.head = self.rng.gen_range(0..self.heads);

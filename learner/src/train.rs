@@ -130,6 +130,12 @@ impl RunConfig {
         if self.heads == 0 || self.heads > replay::HEADS_MAX {
             return bad(format!("heads must be in 1..={}", replay::HEADS_MAX));
         }
+        if !(1..=1000).contains(&self.explore.hold) {
+            return bad(format!(
+                "explore.hold must be in 1..=1000 decisions, got {}",
+                self.explore.hold
+            ));
+        }
         Ok(())
     }
 

@@ -154,6 +154,19 @@ pub struct ExploreParams {
     pub eps_frames: u64,
     /// Where the ε-random action applies.
     pub eps_mode: EpsMode,
+    /// A random action is held for a duration drawn uniformly from 1..=hold decisions (temporally
+    /// extended ε-greedy, Dabney et al. 2021); holds start at rate ε / mean duration, so about a
+    /// share ε of decisions stays random. 1 = the classic one-decision ε-greedy. At 10 Hz one random
+    /// decision followed by the baseline moves the car a few centimetres, so the data never shows
+    /// what keeping on going would have cost or won.
+    pub hold: u32,
+}
+
+/// A random action being held (see [`ExploreParams::hold`]): the action and the decisions left.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct Held {
+    pub action: u8,
+    pub left: u32,
 }
 
 /// Where exploration's random actions happen.
@@ -177,6 +190,7 @@ impl Default for ExploreParams {
             eps_end: 0.01,
             eps_frames: 300_000,
             eps_mode: EpsMode::Gated,
+            hold: 1,
         }
     }
 }
@@ -201,7 +215,9 @@ pub enum ExploreBranch {
 
 /// Lattice-guarded exploration: the baseline action until the ensemble agrees on Q(s, a_rb)
 /// (variance below `sigma_thres`) and the pair has been trained more than `n_thres` times; then
-/// ε-greedy on the episode's head `k`.
+/// ε-greedy on the episode's head `k`. `held` carries a random action still being held across
+/// decisions (`None` at an episode's start); a hold runs its course whatever the gate says.
+#[allow(clippy::too_many_arguments)]
 pub fn explore(
     q: QTable,
     k: usize,
@@ -209,12 +225,33 @@ pub fn explore(
     n_rb: u32,
     frames: u64,
     p: &ExploreParams,
+    held: &mut Option<Held>,
     rng: &mut impl Rng,
 ) -> (usize, ExploreBranch) {
+    if let Some(h) = held.as_mut() {
+        let a = h.action as usize;
+        h.left -= 1;
+        if h.left == 0 {
+            *held = None;
+        }
+        return (a, ExploreBranch::Random);
+    }
     let (_, var) = mean_var(q, a_rb);
     let open = var < p.sigma_thres && n_rb > p.n_thres;
-    if (open || p.eps_mode == EpsMode::Always) && rng.gen::<f32>() < p.epsilon(frames) {
-        return (rng.gen_range(0..q[0].len()), ExploreBranch::Random);
+    let hold = p.hold.max(1);
+    let start = p.epsilon(frames) * 2.0 / (hold + 1) as f32;
+    if (open || p.eps_mode == EpsMode::Always) && rng.gen::<f32>() < start {
+        let a = rng.gen_range(0..q[0].len());
+        if hold > 1 {
+            let d = rng.gen_range(1..=hold);
+            if d > 1 {
+                *held = Some(Held {
+                    action: a as u8,
+                    left: d - 1,
+                });
+            }
+        }
+        return (a, ExploreBranch::Random);
     }
     if !open {
         return (a_rb, ExploreBranch::Baseline);
@@ -338,12 +375,20 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
         // Heads disagree about a_rb: baseline.
         let q: Vec<Vec<f32>> = (0..10).map(|h| vec![h as f32 / 10.0, 1.0]).collect();
-        assert_eq!(explore(&q, 3, 0, 1000, 0, &p, &mut rng).1, ExploreBranch::Baseline);
+        assert_eq!(
+            explore(&q, 3, 0, 1000, 0, &p, &mut None, &mut rng).1,
+            ExploreBranch::Baseline
+        );
         // They agree but the pair is rarely trained: baseline.
         let q = vec![vec![0.5f32, 0.9]; 10];
-        assert_eq!(explore(&q, 3, 0, 30, 0, &p, &mut rng).1, ExploreBranch::Baseline);
+        assert_eq!(
+            explore(&q, 3, 0, 30, 0, &p, &mut None, &mut rng).1,
+            ExploreBranch::Baseline
+        );
         // Open gate: mostly head k's greedy action, sometimes random (eps 0.2 at frame 0).
-        let picks: Vec<_> = (0..1000).map(|_| explore(&q, 3, 0, 31, 0, &p, &mut rng)).collect();
+        let picks: Vec<_> = (0..1000)
+            .map(|_| explore(&q, 3, 0, 31, 0, &p, &mut None, &mut rng))
+            .collect();
         let random = picks.iter().filter(|p| p.1 == ExploreBranch::Random).count();
         assert!((150..250).contains(&random), "{random}");
         assert!(picks.iter().filter(|p| p.1 == ExploreBranch::Greedy).all(|p| p.0 == 1));
@@ -356,13 +401,67 @@ mod tests {
         };
         let closed = vec![vec![0.5f32, 0.9]; 10];
         let picks: Vec<_> = (0..1000)
-            .map(|_| explore(&closed, 3, 0, 0, 0, &always, &mut rng))
+            .map(|_| explore(&closed, 3, 0, 0, 0, &always, &mut None, &mut rng))
             .collect();
         let random = picks.iter().filter(|p| p.1 == ExploreBranch::Random).count();
         assert!((150..250).contains(&random), "{random}");
         assert!(picks
             .iter()
             .all(|p| p.1 == ExploreBranch::Random || p == &(0, ExploreBranch::Baseline)));
+    }
+
+    #[test]
+    fn held_random_actions_run_their_course() {
+        let p = ExploreParams {
+            eps_mode: EpsMode::Always,
+            hold: 9,
+            ..ExploreParams::default()
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        // The gate stays closed (heads disagree), so every non-random decision is the baseline's.
+        let q: Vec<Vec<f32>> = (0..10).map(|h| vec![h as f32 / 10.0, 1.0, 0.3, 0.2]).collect();
+        let mut held = None;
+        let picks: Vec<_> = (0..20_000)
+            .map(|_| explore(&q, 3, 0, 0, 0, &p, &mut held, &mut rng))
+            .collect();
+        // Runs of one random action: mean length (1 + 9) / 2 = 5, never longer than 9.
+        let mut runs = Vec::new();
+        let mut i = 0;
+        while i < picks.len() {
+            if picks[i].1 == ExploreBranch::Random {
+                let j = (i..picks.len()).find(|&j| picks[j] != picks[i]).unwrap_or(picks.len());
+                runs.push(j - i);
+                i = j;
+            } else {
+                i += 1;
+            }
+        }
+        // Back-to-back holds of the same action merge, so runs can exceed 9 only rarely.
+        assert!(runs.iter().filter(|&&r| r > 9).count() * 50 < runs.len(), "{runs:?}");
+        let mean = runs.iter().sum::<usize>() as f64 / runs.len() as f64;
+        assert!((4.0..6.5).contains(&mean), "mean hold {mean}");
+        // About a share ε = 0.2 of decisions random.
+        let share = picks.iter().filter(|p| p.1 == ExploreBranch::Random).count() as f64 / picks.len() as f64;
+        assert!((0.15..0.25).contains(&share), "random share {share}");
+        // A hold continues once started, whatever the gate: a wide-open gate with ε = 0 still plays it.
+        let mut held = Some(Held { action: 2, left: 2 });
+        let no_eps = ExploreParams {
+            eps_start: 0.0,
+            eps_end: 0.0,
+            ..p
+        };
+        let open = vec![vec![0.5f32, 0.9, 0.1, 0.1]; 10];
+        let seq: Vec<_> = (0..3)
+            .map(|_| explore(&open, 3, 0, 1000, 0, &no_eps, &mut held, &mut rng))
+            .collect();
+        assert_eq!(
+            seq,
+            vec![
+                (2, ExploreBranch::Random),
+                (2, ExploreBranch::Random),
+                (1, ExploreBranch::Greedy)
+            ]
+        );
     }
 
     #[test]
