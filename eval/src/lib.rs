@@ -3,6 +3,7 @@
 
 pub mod calibrate;
 pub mod cases;
+pub mod deviations;
 pub mod plot;
 pub mod render;
 pub mod report;

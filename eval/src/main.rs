@@ -145,6 +145,21 @@ enum Cmd {
         #[command(flatten)]
         paired: PairedArgs,
     },
+    /// The ensemble's values of the actions the baseline does not take, at one stage: along baseline
+    /// episodes, every action is tried once from sampled states and followed by the baseline, and
+    /// its discounted return compared with the heads' mean Q.
+    Deviations {
+        #[arg(long)]
+        run: PathBuf,
+        /// Stage folder name, frame count or `last`.
+        #[arg(long, default_value = "last")]
+        stage: String,
+        /// Sample every this many decisions (each sample costs one rollout per action).
+        #[arg(long, default_value_t = 5)]
+        every: u32,
+        #[command(flatten)]
+        paired: PairedArgs,
+    },
     /// Terminal state–action pairs with high, low and zero training counts, followed over the stages.
     Cases {
         #[arg(long)]
@@ -333,6 +348,22 @@ fn main() -> Result<()> {
             eval::write_atomic(&run.join("calibrate.csv"), eval::calibrate::csv(&rows).as_bytes())?;
             plot_or_warn(&run.join("calibrate.png"), &eval::calibrate::chart(&rows));
             println!("wrote {}/calibrate.{{json,csv,png}}", run.display());
+        }
+        Cmd::Deviations {
+            run,
+            stage,
+            every,
+            paired,
+        } => {
+            let (episodes, seed, threads) = paired.checked()?;
+            let dir = eval::sweep::resolve_stages(&run, &[stage])?.remove(0);
+            let pb = progress(episodes, "deviations");
+            let d = eval::deviations::deviations(&dir, episodes, seed, every, threads, || pb.inc(1))?;
+            pb.finish_and_clear();
+            print!("{}", d.render());
+            write_json(&run.join("deviations.json"), &d)?;
+            eval::write_atomic(&run.join("deviations.csv"), d.csv().as_bytes())?;
+            println!("wrote {}/deviations.{{json,csv}}", run.display());
         }
         Cmd::Cases {
             run,

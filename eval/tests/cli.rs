@@ -384,6 +384,23 @@ fn reproduction_pipeline_writes_tables_plots_and_checked_claims() {
         assert_eq!(row["baseline"]["states"], cal[0]["baseline"]["states"]);
         assert_eq!(row["baseline"]["mean_return"], cal[0]["baseline"]["mean_return"]);
     }
+    let text = ok(&["deviations", "--run", r, "--episodes", "4", "--every", "10"]);
+    assert!(text.contains("prefers a deviation"), "{text}");
+    let dv = read_json(&run_dir.join("deviations.json"));
+    let states = dv["states"].as_u64().unwrap();
+    let g = dv["groups"].as_array().unwrap();
+    let pairs = |k: usize| g[k]["pairs"].as_u64().unwrap();
+    assert!(states > 0 && pairs(0) + pairs(1) == states, "{dv}");
+    // Every (state, action) pair is in exactly one of the first four groups.
+    let n_act = sim::Config::default().n_actions() as u64;
+    let split: u64 = (0..4).map(pairs).sum();
+    assert_eq!(split, states * n_act, "{dv}");
+    let pref = dv["q_prefers_deviation"].as_u64().unwrap();
+    let parts: u64 = ["truly_better", "equal", "truly_worse"]
+        .iter()
+        .map(|k| dv[k].as_u64().unwrap())
+        .sum();
+    assert_eq!(parts, pref);
     let text = ok(&["cases", "--run", r, "--episodes", "40"]);
     assert!(text.contains("count group"), "{text}");
     let cases = read_json(&run_dir.join("cases.json"));
