@@ -119,7 +119,7 @@ pub fn sample_episode(sc: &Scenario, stage: &Stage, seed: u64, every: u32) -> Ve
     let mut out = Vec::new();
     while ep.outcome().is_none() {
         let a_rb = ep.baseline_action();
-        if ep.steps % every == 0 {
+        if ep.steps.is_multiple_of(every) {
             let brakes = a_rb == ep.plan().brake_action();
             ep.observation(&mut obs);
             let q = stage.net.q(&obs).expect("network shapes match the scenario");
