@@ -462,6 +462,13 @@ mod tests {
                 (1, ExploreBranch::Greedy)
             ]
         );
+        // A hold with nothing left is over, not a wrap-around to four billion decisions.
+        let mut held = Some(Held { action: 2, left: 0 });
+        assert_eq!(
+            explore(&open, 3, 0, 1000, 0, &no_eps, &mut held, &mut rng),
+            (1, ExploreBranch::Greedy)
+        );
+        assert_eq!(held, None);
     }
 
     #[test]
