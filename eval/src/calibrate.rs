@@ -76,21 +76,8 @@ impl Calibration {
     /// outcomes (`first` holds each episode's first-decision Q).
     pub fn from_pairs(policy: Driver, pairs: &[(f32, f32)], first: &[f32], successes: usize) -> Calibration {
         let n = pairs.len().max(1) as f64;
-        let mq = pairs.iter().map(|p| p.0 as f64).sum::<f64>() / n;
-        let mg = pairs.iter().map(|p| p.1 as f64).sum::<f64>() / n;
-        let (mut cov, mut vq, mut vg, mut se) = (0.0, 0.0, 0.0, 0.0);
-        for &(q, g) in pairs {
-            let (dq, dg) = (q as f64 - mq, g as f64 - mg);
-            cov += dq * dg;
-            vq += dq * dq;
-            vg += dg * dg;
-            se += (q as f64 - g as f64).powi(2);
-        }
-        let corr = if vq > 0.0 && vg > 0.0 {
-            cov / (vq * vg).sqrt()
-        } else {
-            0.0
-        };
+        let (mq, mg, corr) = crate::stats::mean_corr(pairs);
+        let se: f64 = pairs.iter().map(|&(q, g)| (q as f64 - g as f64).powi(2)).sum();
         let mut bins: Vec<Bin> = (0..BINS)
             .map(|k| Bin {
                 lo: k as f64 / BINS as f64,

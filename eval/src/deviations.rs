@@ -49,27 +49,14 @@ pub struct Group {
 
 impl Group {
     fn from_pairs(name: &str, pairs: &[(f32, f32)]) -> Group {
-        let n = pairs.len().max(1) as f64;
-        let mq = pairs.iter().map(|p| p.0 as f64).sum::<f64>() / n;
-        let mg = pairs.iter().map(|p| p.1 as f64).sum::<f64>() / n;
-        let (mut cov, mut vq, mut vg) = (0.0, 0.0, 0.0);
-        for &(q, g) in pairs {
-            let (dq, dg) = (q as f64 - mq, g as f64 - mg);
-            cov += dq * dg;
-            vq += dq * dq;
-            vg += dg * dg;
-        }
+        let (mean_q, mean_return, corr) = crate::stats::mean_corr(pairs);
         Group {
             name: name.into(),
             pairs: pairs.len(),
-            mean_q: mq,
-            mean_return: mg,
-            bias: mq - mg,
-            corr: if vq > 0.0 && vg > 0.0 {
-                cov / (vq * vg).sqrt()
-            } else {
-                0.0
-            },
+            mean_q,
+            mean_return,
+            bias: mean_q - mean_return,
+            corr,
         }
     }
 }

@@ -14,6 +14,27 @@ pub fn wilson(k: usize, n: usize, z: f64) -> (f64, f64) {
     ((centre - half).max(0.0), (centre + half).min(1.0))
 }
 
+/// Means of predictions and outcomes over `(predicted, realised)` pairs and their Pearson
+/// correlation (0 when either side is constant or there are no pairs).
+pub fn mean_corr(pairs: &[(f32, f32)]) -> (f64, f64, f64) {
+    let n = pairs.len().max(1) as f64;
+    let mq = pairs.iter().map(|p| p.0 as f64).sum::<f64>() / n;
+    let mg = pairs.iter().map(|p| p.1 as f64).sum::<f64>() / n;
+    let (mut cov, mut vq, mut vg) = (0.0, 0.0, 0.0);
+    for &(q, g) in pairs {
+        let (dq, dg) = (q as f64 - mq, g as f64 - mg);
+        cov += dq * dg;
+        vq += dq * dq;
+        vg += dg * dg;
+    }
+    let corr = if vq > 0.0 && vg > 0.0 {
+        cov / (vq * vg).sqrt()
+    } else {
+        0.0
+    };
+    (mq, mg, corr)
+}
+
 /// One-sided exact McNemar test on paired binary outcomes: `b` pairs where the new policy succeeded
 /// and the reference failed, `c` the other way round. Returns P(X >= b) for X ~ Binomial(b + c, 1/2),
 /// the p-value of "the new policy is better" against "both are equally good". Concordant pairs carry
@@ -98,6 +119,17 @@ pub fn paired(new: &[bool], reference: &[bool]) -> PairedDiff {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn mean_corr_of_lines_and_constants() {
+        let up: Vec<(f32, f32)> = (0..10).map(|i| (i as f32, 2.0 * i as f32 + 1.0)).collect();
+        let (mq, mg, r) = mean_corr(&up);
+        assert!((mq - 4.5).abs() < 1e-12 && (mg - 10.0).abs() < 1e-12 && (r - 1.0).abs() < 1e-12);
+        let down: Vec<(f32, f32)> = up.iter().map(|&(q, g)| (q, -g)).collect();
+        assert!((mean_corr(&down).2 + 1.0).abs() < 1e-12);
+        assert_eq!(mean_corr(&[(0.3, 1.0), (0.7, 1.0)]).2, 0.0, "a constant side");
+        assert_eq!(mean_corr(&[]), (0.0, 0.0, 0.0));
+    }
 
     #[test]
     fn mcnemar_known_values() {
