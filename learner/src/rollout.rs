@@ -223,4 +223,42 @@ mod tests {
             assert_eq!(a.transition.as_bytes(), b.transition.as_bytes());
         }
     }
+
+    /// A snapshot taken in the middle of a held random action resumes inside the hold.
+    #[test]
+    fn a_worker_restored_mid_hold_continues_the_hold() {
+        let sc = Scenario::new(sim::Config::default());
+        let run = crate::train::RunConfig::default();
+        let model = Model {
+            net: Ensemble::new(run.net_config(&sc.cfg), run.train, 1).unwrap(),
+            counts: TrainCounts::new(run.counts, sc.cfg.obs_dim()).unwrap(),
+            version: 1,
+        };
+        let p = ExploreParams {
+            eps_mode: crate::ubrl::EpsMode::Always,
+            eps_start: 0.5,
+            hold: 12,
+            ..ExploreParams::default()
+        };
+        let mut w = Worker::new(&sc, 4, 0, 10, 0.8);
+        let mut steps = 0;
+        while w.held.is_none_or(|h| h.left < 3) {
+            w.step(&sc, Some(model.view()), 0, &p).unwrap();
+            steps += 1;
+            assert!(steps < 5000, "no hold of 3 or more decisions started");
+        }
+        let json = serde_json::to_string(&w.state()).unwrap();
+        let mut r = Worker::restore(&sc, 4, 10, 0.8, &serde_json::from_str(&json).unwrap());
+        assert_eq!(r.held, w.held);
+        for k in 0..200 {
+            let (a, b) = (
+                w.step(&sc, Some(model.view()), 0, &p).unwrap(),
+                r.step(&sc, Some(model.view()), 0, &p).unwrap(),
+            );
+            if k < 3 {
+                assert_eq!(a.branch, ExploreBranch::Random, "decision {k} is still held");
+            }
+            assert_eq!(a.transition.as_bytes(), b.transition.as_bytes());
+        }
+    }
 }
