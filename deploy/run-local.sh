@@ -134,11 +134,13 @@ else
 fi
 
 # The paper's evaluation: every stage on the same seeds, both threshold sweeps at the last stage,
-# the uncertainty of example cases, one rendered episode, and REPORT.md with the claims checked.
+# Q calibration and the value of one deviation, the uncertainty of example cases, one rendered episode, and REPORT.md with the claims checked.
 "$BIN/eval" stages --run "$RUN_DIR" --episodes "$EPISODES"
 "$BIN/eval" sweep --run "$RUN_DIR" --param p_thres --values 0,0.25,0.5,0.75,0.9,1 --episodes "$EPISODES"
 "$BIN/eval" sweep --run "$RUN_DIR" --param n_thres --values 0,10,40,100,1000 --episodes "$EPISODES"
 "$BIN/eval" calibrate --run "$RUN_DIR" --episodes "$EPISODES"
+# One rollout per action from every 5th state: a tenth of the episodes keeps it under a minute.
+"$BIN/eval" deviations --run "$RUN_DIR" --episodes $(( EPISODES / 10 > 10 ? EPISODES / 10 : 10 ))
 "$BIN/eval" cases --run "$RUN_DIR" --episodes "$EPISODES"
 "$BIN/eval" render --run "$RUN_DIR" --seed 1 --policy ubrl --out "$RUN_DIR/episode-seed1-ubrl.svg"
 "$BIN/eval" report --run "$RUN_DIR" > /dev/null

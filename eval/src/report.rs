@@ -420,6 +420,27 @@ pub fn write(run: &Path) -> Result<std::path::PathBuf> {
             }
         }
     }
+    let dev: Option<crate::deviations::Deviations> = read(&run.join("deviations.json"))?;
+    if let Some(d) = &dev {
+        s += &format!(
+            "\n## One deviation\n\nAt stage {} ({} frames), every {} decisions of {} baseline episodes, each \
+             action taken once and the baseline followed to the end (`eval deviations`): the heads' mean Q \
+             against that sampled return.\n\n\
+             | group | pairs | mean Q | sampled return | bias | correlation |\n|---|---|---|---|---|---|\n",
+            d.stage, d.frames, d.every, d.episodes
+        );
+        for g in &d.groups {
+            s += &format!(
+                "| {} | {} | {:.3} | {:.3} | {:+.3} | {:.2} |\n",
+                g.name, g.pairs, g.mean_q, g.mean_return, g.bias, g.corr
+            );
+        }
+        s += &format!(
+            "\nMean Q prefers another action than the baseline's at {} of {} states; that action's sampled \
+             return is higher at {}, equal at {} and lower at {} (mean difference {:+.4}).\n",
+            d.q_prefers_deviation, d.states, d.truly_better, d.equal, d.truly_worse, d.mean_gain
+        );
+    }
     let path = run.join("REPORT.md");
     crate::write_atomic(&path, s.as_bytes())?;
     crate::write_atomic(&run.join("claims.json"), &serde_json::to_vec_pretty(&cl)?)?;

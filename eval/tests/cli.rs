@@ -433,6 +433,10 @@ fn reproduction_pipeline_writes_tables_plots_and_checked_claims() {
         assert!(report.contains(&format!("\n| {n} | ")), "claim {n} missing:\n{report}");
     }
     assert!(report.contains("## Q calibration"), "{report}");
+    assert!(
+        report.contains("## One deviation") && report.contains("| baseline's action, baseline goes |"),
+        "{report}"
+    );
     let claims = read_json(&run_dir.join("claims.json"));
     let claims = claims.as_array().unwrap();
     assert_eq!(claims.len(), 6);
