@@ -161,6 +161,19 @@ pub struct ObsConfig {
     pub x_range: Range,
     pub y_range: Range,
     pub v_range: Range,
+    /// Add each vehicle's longitudinal acceleration to its slot (not in the paper's state, which has
+    /// location, velocity and heading): a vehicle slowing to yield or to turn looks, in one frame
+    /// without it, like one that will not. Off by default.
+    pub vehicle_accel: bool,
+    /// Normalisation bounds of that acceleration (m/s²).
+    pub a_range: Range,
+}
+
+impl ObsConfig {
+    /// Numbers per vehicle slot: x, y, vx, vy, and the acceleration when enabled.
+    pub fn slot_dims(&self) -> usize {
+        4 + self.vehicle_accel as usize
+    }
 }
 
 impl Default for SimConfig {
@@ -249,6 +262,8 @@ impl Default for ObsConfig {
             x_range: Range(-90.0, 90.0),
             y_range: Range(-60.0, 30.0),
             v_range: Range(-15.0, 15.0),
+            vehicle_accel: false,
+            a_range: Range(-7.0, 3.0),
         }
     }
 }
@@ -292,7 +307,7 @@ impl Config {
 
     /// Length of the observation vector.
     pub fn obs_dim(&self) -> usize {
-        crate::obs::EGO_DIMS + 4 * (self.obs.left_slots + self.obs.right_slots)
+        crate::obs::EGO_DIMS + self.obs.slot_dims() * (self.obs.left_slots + self.obs.right_slots)
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {
@@ -431,6 +446,7 @@ impl Config {
             ("obs.x_range", o.x_range),
             ("obs.y_range", o.y_range),
             ("obs.v_range", o.v_range),
+            ("obs.a_range", o.a_range),
         ] {
             if !(r.0.is_finite() && r.1.is_finite() && r.0 < r.1) {
                 return Err(ConfigError::Invalid(format!(
@@ -440,12 +456,12 @@ impl Config {
             }
         }
         // A transition record holds at most 32 observation numbers.
-        if crate::obs::EGO_DIMS + 4 * (o.left_slots + o.right_slots) > 32 {
+        if self.obs_dim() > 32 {
             return Err(ConfigError::Invalid(format!(
-                "obs slots ({} left + {} right) make {} numbers; at most 32 fit a transition (6 slots)",
+                "obs slots ({} left + {} right) make {} numbers; at most 32 fit a transition",
                 o.left_slots,
                 o.right_slots,
-                crate::obs::EGO_DIMS + 4 * (o.left_slots + o.right_slots)
+                self.obs_dim()
             )));
         }
         Ok(())

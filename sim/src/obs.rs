@@ -1,7 +1,7 @@
 //! The observation vector the learner sees (paper section IV.B.1).
 //!
 //! Layout (default 19 numbers): `[ego, left_1..left_L, right_1..right_R]`. Every vehicle slot is
-//! `x, y, vx, vy` in world coordinates; the ego slot adds its heading as `cos ψ, sin ψ` (the paper's
+//! `x, y, vx, vy` in world coordinates (and its longitudinal acceleration, with `vehicle_accel`); the ego slot adds its heading as `cos ψ, sin ψ` (the paper's
 //! state has headings; a stopped ego's velocity carries none, and a single angle would wrap at the
 //! westward heading the turn ends on) and the share of `stuck_time` it has been stopped (the stuck
 //! rule ends episodes on it, so without it the state is not Markov: a learner cannot tell a car that
@@ -29,6 +29,15 @@ fn push_slot(out: &mut Vec<f32>, cfg: &Config, x: f64, y: f64, vx: f64, vy: f64)
     out.push(norm(vy, o.v_range));
 }
 
+/// A vehicle slot: [`push_slot`], then the acceleration when `vehicle_accel` is on.
+#[allow(clippy::too_many_arguments)]
+fn push_vehicle(out: &mut Vec<f32>, cfg: &Config, x: f64, y: f64, vx: f64, vy: f64, acc: f64) {
+    push_slot(out, cfg, x, y, vx, vy);
+    if cfg.obs.vehicle_accel {
+        out.push(norm(acc, cfg.obs.a_range));
+    }
+}
+
 /// Per observation number, the affine map `a·x + b` from its [0, 1] box coordinate to network
 /// input units: positions in tens of metres, velocities in units of 5 m/s, cos ψ and sin ψ in
 /// [−1, 1], the stopped share unchanged. The box coordinates suit the count table (cells are a tenth
@@ -51,6 +60,9 @@ pub fn input_affine(cfg: &Config) -> Vec<[f32; 2]> {
     v.push([1.0, 0.0]);
     for _ in 0..o.left_slots + o.right_slots {
         slot(&mut v);
+        if o.vehicle_accel {
+            v.push(lin(o.a_range, 2.5));
+        }
     }
     v
 }
@@ -92,18 +104,18 @@ pub fn observe(world: &World, stopped_time: f64, out: &mut Vec<f32>) {
         match left.get(k) {
             Some(&(_, i)) => {
                 let n = &world.npcs[i];
-                push_slot(out, cfg, n.x, n.y, n.vx(), n.vy());
+                push_vehicle(out, cfg, n.x, n.y, n.vx(), n.vy(), n.acc);
             }
-            None => push_slot(out, cfg, cfg.obs.x_range.0, -w / 2.0, 0.0, 0.0),
+            None => push_vehicle(out, cfg, cfg.obs.x_range.0, -w / 2.0, 0.0, 0.0, 0.0),
         }
     }
     for k in 0..cfg.obs.right_slots {
         match right.get(k) {
             Some(&(_, i)) => {
                 let n = &world.npcs[i];
-                push_slot(out, cfg, n.x, n.y, n.vx(), n.vy());
+                push_vehicle(out, cfg, n.x, n.y, n.vx(), n.vy(), n.acc);
             }
-            None => push_slot(out, cfg, cfg.obs.x_range.1, w / 2.0, 0.0, 0.0),
+            None => push_vehicle(out, cfg, cfg.obs.x_range.1, w / 2.0, 0.0, 0.0, 0.0),
         }
     }
 }
@@ -111,6 +123,36 @@ pub fn observe(world: &World, stopped_time: f64, out: &mut Vec<f32>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn vehicle_accel_adds_one_number_per_slot() {
+        let mut cfg = Config::default();
+        cfg.obs.vehicle_accel = true;
+        assert_eq!(cfg.obs_dim(), EGO_DIMS + 5 * 3);
+        assert_eq!(input_affine(&cfg).len(), cfg.obs_dim());
+        let sc = crate::Scenario::new(cfg.clone());
+        let mut ep = sc.episode(3);
+        let mut obs = Vec::new();
+        let mut seen_braking = false;
+        for _ in 0..80 {
+            ep.observation(&mut obs);
+            assert_eq!(obs.len(), cfg.obs_dim());
+            // Each slot's fifth number is its vehicle's acceleration mapped from a_range.
+            for (k, n) in obs[EGO_DIMS..].chunks_exact(5).enumerate() {
+                assert!((0.0..=1.0).contains(&n[4]), "slot {k}: {n:?}");
+            }
+            let zero = ((0.0 - cfg.obs.a_range.0) / (cfg.obs.a_range.1 - cfg.obs.a_range.0)) as f32;
+            seen_braking |= obs[EGO_DIMS..].chunks_exact(5).any(|n| n[4] < zero - 0.01);
+            if ep.outcome().is_some() {
+                break;
+            }
+            let a = ep.baseline_action();
+            ep.step(a).unwrap();
+        }
+        assert!(seen_braking, "some vehicle slowed down in 8 s of traffic");
+        // Off (the default), the slots keep their four numbers.
+        assert_eq!(Config::default().obs_dim(), EGO_DIMS + 4 * 3);
+    }
 
     #[test]
     fn input_affine_maps_the_box_back_to_physical_units() {
