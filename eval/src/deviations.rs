@@ -15,8 +15,6 @@ use learner::ubrl::mean_var;
 use serde::{Deserialize, Serialize};
 use sim::{episode_seed, Episode, Scenario};
 use std::path::Path;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
 
 /// One sampled state: the heads' mean Q and the sampled return of every action.
 #[derive(Clone, Debug, PartialEq)]
@@ -217,22 +215,14 @@ pub fn deviations(
         .map_err(anyhow::Error::msg)
         .with_context(|| format!("loading stage {name}"))?;
     let sc = Scenario::new(stage.meta.scenario.clone());
-    let next = AtomicUsize::new(0);
-    let out = Mutex::new(vec![Vec::new(); episodes]);
-    std::thread::scope(|scope| {
-        for _ in 0..threads.max(1) {
-            scope.spawn(|| loop {
-                let i = next.fetch_add(1, Ordering::Relaxed);
-                if i >= episodes {
-                    break;
-                }
-                let s = sample_episode(&sc, &stage, episode_seed(base_seed, i as u64), every);
-                out.lock().unwrap()[i] = s;
-                on_done();
-            });
-        }
-    });
-    let samples: Vec<StateSample> = out.into_inner().unwrap().into_iter().flatten().collect();
+    let per_episode = crate::par_indexed(
+        episodes,
+        threads,
+        || (),
+        |_, i| sample_episode(&sc, &stage, episode_seed(base_seed, i as u64), every),
+        on_done,
+    );
+    let samples: Vec<StateSample> = per_episode.into_iter().flatten().collect();
     Ok(summarise(
         &name,
         stage.meta.frames,

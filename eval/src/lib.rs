@@ -27,18 +27,37 @@ pub fn run_parallel<P: Policy>(
     make_policy: impl Fn() -> P + Sync,
     on_done: impl Fn() + Sync,
 ) -> Vec<EpisodeSummary> {
+    par_indexed(
+        episodes,
+        threads,
+        make_policy,
+        |policy, i| run_episode(sc, episode_seed(base_seed, i as u64), policy),
+        on_done,
+    )
+}
+
+/// `job(&mut state, i)` for every `i < n` on `threads` scoped workers pulling indices from one
+/// counter, each with its own `state` from `make_state`; `on_done` after every job. Results are
+/// stored by index, so the thread count never changes them.
+pub fn par_indexed<S, T: Send>(
+    n: usize,
+    threads: usize,
+    make_state: impl Fn() -> S + Sync,
+    job: impl Fn(&mut S, usize) -> T + Sync,
+    on_done: impl Fn() + Sync,
+) -> Vec<T> {
     let next = AtomicUsize::new(0);
-    let out = Mutex::new(vec![None; episodes]);
+    let out: Mutex<Vec<Option<T>>> = Mutex::new((0..n).map(|_| None).collect());
     std::thread::scope(|scope| {
         for _ in 0..threads.max(1) {
             scope.spawn(|| {
-                let mut policy = make_policy();
+                let mut state = make_state();
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
-                    if i >= episodes {
+                    if i >= n {
                         break;
                     }
-                    let r = run_episode(sc, episode_seed(base_seed, i as u64), &mut policy);
+                    let r = job(&mut state, i);
                     out.lock().unwrap()[i] = Some(r);
                     on_done();
                 }
@@ -109,7 +128,7 @@ pub fn run_lockstep<P: BatchPolicy>(
 }
 
 /// Every episode's result, in episode order (each worker filled its own slots).
-fn in_order(out: Mutex<Vec<Option<EpisodeSummary>>>) -> Vec<EpisodeSummary> {
+fn in_order<T>(out: Mutex<Vec<Option<T>>>) -> Vec<T> {
     out.into_inner()
         .unwrap()
         .into_iter()

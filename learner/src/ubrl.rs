@@ -229,13 +229,12 @@ pub fn explore(
     rng: &mut impl Rng,
 ) -> (usize, ExploreBranch) {
     // A hold with nothing left (only a hand-edited resume file has one) is simply over.
-    if let Some(h) = held.take_if(|h| h.left > 0) {
+    if let Some(h) = held.take().filter(|h| h.left > 0) {
         if h.left > 1 {
             *held = Some(Held { left: h.left - 1, ..h });
         }
         return ((h.action as usize).min(q[0].len() - 1), ExploreBranch::Random);
     }
-    *held = None;
     let (_, var) = mean_var(q, a_rb);
     let open = var < p.sigma_thres && n_rb > p.n_thres;
     let hold = p.hold.max(1);
