@@ -226,7 +226,7 @@ fn act(
     let seed = opts
         .seed
         .unwrap_or_else(|| run.seed ^ model.version.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xac7);
-    let mut worker = Worker::new(&sc, seed, opts.id, run.heads, run.bootstrap_p);
+    let mut worker = Worker::new(&sc, seed, opts.id, &run);
     let mut sink = connect_sink(opts)?;
     let mut pending: Vec<Transition> = Vec::with_capacity(opts.batch);
     let mut recent: VecDeque<bool> = VecDeque::new();
@@ -268,7 +268,7 @@ fn act(
             latest.frames.load(Ordering::Relaxed),
             &run.explore,
         )?;
-        pending.push(out.transition);
+        pending.extend(out.transitions);
         summary.frames += 1;
         if let Some(o) = out.outcome {
             summary.episodes += 1;
@@ -291,6 +291,8 @@ fn act(
         counters.version.store(model.version, Ordering::Relaxed);
     };
     let budget_done = || latest.stop.load(Ordering::Relaxed);
+    // The n-step window of the unfinished episode, spanning to its latest decision.
+    pending.extend(worker.flush());
     let mut undelivered = if deliver(&mut sink, &pending, opts, budget_done)? {
         0
     } else {

@@ -5,6 +5,7 @@
 
 pub mod counts;
 pub mod net;
+pub mod nstep;
 pub mod policy;
 pub mod rollout;
 pub mod serve;

@@ -35,6 +35,10 @@ struct RunArgs {
     /// Updates per collected frame (overrides the run config).
     #[arg(long)]
     replay_ratio: Option<f64>,
+    /// Diagnostic: every actor cycles the first K evaluation episodes of --seed
+    /// (`eval ... --episodes K --seed S` evaluates exactly the training set); 0 = ordinary training.
+    #[arg(long, value_name = "K")]
+    repeat_cases: Option<u64>,
     /// Training config (TOML, fields of RunConfig); default: the latest stage's, else built in.
     #[arg(long)]
     config: Option<PathBuf>,
@@ -77,6 +81,9 @@ impl RunArgs {
         }
         if let Some(v) = self.replay_ratio {
             rc.replay_ratio = v;
+        }
+        if let Some(v) = self.repeat_cases {
+            rc.repeat_cases = v;
         }
         let sc = match &self.scenario_config {
             Some(p) => sim::Config::load(p).with_context(|| format!("loading {}", p.display()))?,
@@ -184,16 +191,23 @@ fn main() -> Result<()> {
             );
             let t0 = Instant::now();
             let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-            let stages =
-                learner::train::train(&sc, &rc, &dir, learner::train::TrainOptions { resume, stop_at }, |p| {
+            let stages = learner::train::train(
+                &sc,
+                &rc,
+                &dir,
+                learner::train::TrainOptions { resume, stop_at },
+                |p| {
                     if !tty && p.frames.is_multiple_of(10_000) {
                         eprintln!(
-                            "frames {} updates {} episodes {} recent success {:.1}% RL acting {:.1}% ({:.0} s)",
+                            "frames {} updates {} episodes {} recent success {:.1}% RL acting {:.1}% IS weight {:.3} grad {:.1e} |TD| {:.3} ({:.0} s)",
                             p.frames,
                             p.updates,
                             p.episodes,
                             100.0 * p.recent_success,
                             100.0 * p.rl_share,
+                            p.diag.mean_weight,
+                            p.diag.grad_norm,
+                            p.diag.mean_abs_td,
                             t0.elapsed().as_secs_f64()
                         );
                     }
@@ -206,7 +220,8 @@ fn main() -> Result<()> {
                         100.0 * p.recent_success,
                         100.0 * p.rl_share
                     ));
-                })?;
+                },
+            )?;
             pb.finish();
             println!(
                 "trained {} frames in {:.1} s; {} stages under {}",
@@ -251,7 +266,7 @@ fn main() -> Result<()> {
                 stop,
                 |p| {
                     let line = format!(
-                        "frames {}/{} ({:.0}/s) | updates {} ({:.0}/s) | version lag {} | recent success {} | {} actors",
+                        "frames {}/{} ({:.0}/s) | updates {} ({:.0}/s) | version lag {} | recent success {} | {} actors | IS weight {:.3} grad {:.1e}",
                         p.frames,
                         p.frames_budget,
                         p.frames_per_s,
@@ -259,7 +274,9 @@ fn main() -> Result<()> {
                         p.updates_per_s,
                         p.max_lag().map_or("-".into(), |l| l.to_string()),
                         p.recent_success().map_or("-".into(), |s| format!("{:.1}%", 100.0 * s)),
-                        p.actors.len()
+                        p.actors.len(),
+                        p.diag.mean_weight,
+                        p.diag.grad_norm
                     );
                     if tty {
                         eprint!("\r\x1b[2K{line}");
@@ -307,36 +324,33 @@ fn main() -> Result<()> {
                 prior_scale: 0.0,
                 prior_hidden: learner::net::PRIOR_HIDDEN,
             };
-            let train = TrainConfig {
-                target_mode: TargetMode::Double,
-                ..Default::default()
-            };
-            let mut net = Ensemble::new(cfg, train, 0)?;
+            // Three variants side by side, so their ratios come from one run: one-step targets with
+            // hard target copies (the old learner), n-step records (γ^n per transition), and n-step
+            // with a Polyak-averaged target (one more pass over the weights per update).
+            let variants = [
+                ("one-step, hard copies", false, 0.0),
+                ("n-step, hard copies", true, 0.0),
+                ("n-step, Polyak τ", true, 0.005),
+            ];
+            let mut rates = Vec::new();
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-            let batches: Vec<TrainBatch> = (0..16)
-                .map(|_| TrainBatch {
-                    states: (0..batch * 16).map(|_| rng.gen()).collect(),
-                    next_states: (0..batch * 16).map(|_| rng.gen()).collect(),
-                    actions: (0..batch).map(|_| rng.gen_range(0..8)).collect(),
-                    rewards: (0..batch).map(|_| rng.gen()).collect(),
-                    dones: vec![false; batch],
-                    next_baseline_actions: (0..batch).map(|_| rng.gen_range(0..8)).collect(),
-                    masks: (0..batch).map(|_| rng.gen::<u16>() & 0x3ff).collect(),
-                    weights: vec![1.0; batch],
-                    next_allowed: Vec::new(),
-                })
-                .collect();
-            for b in batches.iter().take(3) {
-                net.step(b)?;
+            for (name, nstep, tau) in variants {
+                let train = TrainConfig {
+                    target_mode: TargetMode::Double,
+                    target_tau: tau,
+                    ..Default::default()
+                };
+                let r = bench_updates(cfg, train, batch, nstep, seconds / 3.0)?;
+                println!("ensemble update E=10 H={hidden} B={batch} (double DQN + Adam, {name}): {r:.1} updates/s");
+                rates.push(r);
             }
-            let t0 = Instant::now();
-            let mut n = 0;
-            while t0.elapsed() < Duration::from_secs_f64(seconds) {
-                net.step(&batches[n % batches.len()])?;
-                n += 1;
-            }
-            let updates_per_s = n as f64 / t0.elapsed().as_secs_f64();
-            println!("ensemble update E=10 H={hidden} B={batch} (double DQN + Adam): {updates_per_s:.1} updates/s");
+            println!(
+                "n-step / one-step: {:.3}; n-step + Polyak / one-step: {:.3}",
+                rates[1] / rates[0],
+                rates[2] / rates[0]
+            );
+            let updates_per_s = rates[2];
+            let net = Ensemble::new(cfg, TrainConfig::default(), 0)?;
             let x: Vec<f32> = (0..16).map(|_| rng.gen()).collect();
             for _ in 0..100 {
                 net.q(&x)?;
@@ -360,7 +374,8 @@ fn main() -> Result<()> {
             let infer32_us = t0.elapsed().as_secs_f64() * 1e6 / (32 * k) as f64;
             println!("batch-32 inference, all heads: {infer32_us:.1} us per row");
             if let Some(p) = json {
-                let v = serde_json::json!({"updates_per_s": updates_per_s, "infer_batch1_us": infer_us,
+                let v = serde_json::json!({"updates_per_s": updates_per_s, "updates_per_s_one_step": rates[0],
+                    "updates_per_s_n_step": rates[1], "infer_batch1_us": infer_us,
                     "infer_batch32_us_per_row": infer32_us,
                     "heads": 10, "hidden": hidden, "batch": batch, "threads": std::thread::available_parallelism().map_or(1, |n| n.get())});
                 std::fs::write(&p, serde_json::to_vec_pretty(&v)?)
@@ -369,4 +384,38 @@ fn main() -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// Updates per second of an E = 10 ensemble on random batches (`nstep`: horizons 1..=5).
+fn bench_updates(cfg: NetConfig, train: TrainConfig, batch: usize, nstep: bool, seconds: f64) -> Result<f64> {
+    let mut net = Ensemble::new(cfg, train, 0)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let batches: Vec<TrainBatch> = (0..16)
+        .map(|_| TrainBatch {
+            states: (0..batch * 16).map(|_| rng.gen()).collect(),
+            next_states: (0..batch * 16).map(|_| rng.gen()).collect(),
+            actions: (0..batch).map(|_| rng.gen_range(0..8)).collect(),
+            rewards: (0..batch).map(|_| rng.gen()).collect(),
+            dones: vec![false; batch],
+            next_baseline_actions: (0..batch).map(|_| rng.gen_range(0..8)).collect(),
+            horizons: if nstep {
+                (0..batch).map(|_| rng.gen_range(1..=5)).collect()
+            } else {
+                Vec::new()
+            },
+            masks: (0..batch).map(|_| rng.gen::<u16>() & 0x3ff).collect(),
+            weights: vec![1.0; batch],
+            next_allowed: Vec::new(),
+        })
+        .collect();
+    for b in batches.iter().take(3) {
+        net.step(b)?;
+    }
+    let t0 = Instant::now();
+    let mut n = 0;
+    while t0.elapsed() < Duration::from_secs_f64(seconds) {
+        net.step(&batches[n % batches.len()])?;
+        n += 1;
+    }
+    Ok(n as f64 / t0.elapsed().as_secs_f64())
 }

@@ -99,8 +99,11 @@ pub struct TrainConfig {
     pub adam_eps: f64,
     /// Global gradient-norm clip.
     pub grad_clip: f64,
-    /// Copy online → target every this many updates.
+    /// Copy online → target every this many updates (when `target_tau` is 0).
     pub target_every: u64,
+    /// Polyak averaging: after every update target ← target + τ·(online − target). 0 = hard copies
+    /// every `target_every` updates.
+    pub target_tau: f64,
     pub target_mode: TargetMode,
     /// TD targets are clipped into this range. Rewards are 0 or 1 and only terminal (paper Table II),
     /// so every true Q-value lies in [0, 1]; without the clip, bootstrapping at γ = 0.995 drifted to
@@ -120,6 +123,7 @@ impl Default for TrainConfig {
             adam_eps: 1e-4,
             grad_clip: 10.0,
             target_every: 1000,
+            target_tau: 0.005,
             target_mode: TargetMode::Bounded,
             q_bounds: [0.0, 1.0],
             bound_n_thres: 40,
@@ -428,6 +432,9 @@ pub struct TrainBatch {
     pub rewards: Vec<f32>,
     pub dones: Vec<bool>,
     pub next_baseline_actions: Vec<u8>,
+    /// Decisions each transition spans (n-step returns): the bootstrap is discounted by γ^n. Empty
+    /// means every transition is one-step.
+    pub horizons: Vec<u32>,
     /// Bootstrap masks, bit e = head e learns from this transition.
     pub masks: Vec<u16>,
     /// `bounded` target only: bit a = action a may be the next action at s' (one per transition).
@@ -449,9 +456,13 @@ impl TrainBatch {
 #[derive(Clone, Debug, Default)]
 pub struct StepReport {
     pub loss: f32,
-    /// New priorities: |mean over the masked heads of the TD error| + 1e-6 per transition.
+    /// New priorities: mean over the masked heads of |TD error|, + 1e-6, per transition.
     pub priorities: Vec<f32>,
     pub grad_norm: f32,
+    /// Mean importance-sampling weight of the batch.
+    pub mean_weight: f32,
+    /// Mean |TD error| over every head and transition.
+    pub mean_abs_td: f32,
 }
 
 /// The ensemble with its target networks and optimizer state. Heads are independent through the
@@ -648,6 +659,16 @@ impl Ensemble {
         let cfg = self.cfg;
         let [q_lo, q_hi] = self.train.q_bounds;
         // Phase 1 (parallel over heads): forward, TD errors, backward.
+        if !batch.horizons.is_empty() && batch.horizons.len() != bsz {
+            return Err(NetError::Config(format!(
+                "{} horizons for {bsz} transitions",
+                batch.horizons.len()
+            )));
+        }
+        // γ^n for each transition's bootstrap.
+        let discounts: Vec<f32> = (0..bsz)
+            .map(|i| gamma.powi(batch.horizons.get(i).map_or(1, |&n| n.max(1)) as i32))
+            .collect();
         if mode == TargetMode::Bounded && batch.next_allowed.len() != bsz {
             return Err(NetError::Config(format!(
                 "the bounded target needs one allowed-action mask per transition, got {} for {bsz}",
@@ -711,7 +732,7 @@ impl Ensemble {
                         (None, _) => batch.next_baseline_actions[i] as usize,
                     };
                     let not_done = if batch.dones[i] { 0.0 } else { 1.0 };
-                    let y = (batch.rewards[i] + gamma * not_done * qt[i * a_n + a_next]).clamp(q_lo, q_hi);
+                    let y = (batch.rewards[i] + discounts[i] * not_done * qt[i * a_n + a_next]).clamp(q_lo, q_hi);
                     let a = batch.actions[i] as usize;
                     let td = q[i * a_n + a] - y;
                     tds.push(td);
@@ -737,11 +758,17 @@ impl Ensemble {
         // Phase 2 (parallel over heads): Adam.
         let t = (self.updates + 1) as i32;
         let tc = self.train;
+        let tau = tc.target_tau as f32;
         let lr_t = (tc.lr * (1.0 - tc.adam_beta2.powi(t)).sqrt() / (1.0 - tc.adam_beta1.powi(t))) as f32;
         let (b1, b2, eps) = (tc.adam_beta1 as f32, tc.adam_beta2 as f32, tc.adam_eps as f32);
         self.heads.par_iter_mut().for_each(|h| {
             let Head {
-                online, m, v, grads, ..
+                online,
+                target,
+                m,
+                v,
+                grads,
+                ..
             } = h;
             for (((p, m), v), g) in online
                 .w
@@ -765,32 +792,49 @@ impl Ensemble {
                     *p -= lr_t * *m / (v.sqrt() + eps);
                 }
             }
+            if tau > 0.0 {
+                for (t, p) in target
+                    .w
+                    .iter_mut()
+                    .chain(target.b.iter_mut())
+                    .zip(online.w.iter().chain(&online.b))
+                {
+                    for (t, p) in t.iter_mut().zip(p) {
+                        *t += tau * (p - *t);
+                    }
+                }
+            }
         });
         self.updates += 1;
-        if self.updates.is_multiple_of(self.train.target_every) {
+        if tau == 0.0 && self.updates.is_multiple_of(self.train.target_every) {
             for h in &mut self.heads {
                 h.target = h.online.clone();
             }
         }
         let loss = per_head.iter().map(|p| p.1).sum();
+        // The heads' |TD| (not |mean signed TD|: errors of opposite sign cancelled, and priorities
+        // fell to the 1e-6 floor while every head was still wrong).
         let priorities = (0..bsz)
             .map(|i| {
                 let (mut s, mut k, mut all) = (0f32, 0f32, 0f32);
                 for (e, p) in per_head.iter().enumerate() {
-                    all += p.0[i];
+                    all += p.0[i].abs();
                     if batch.masks[i] >> e & 1 == 1 {
-                        s += p.0[i];
+                        s += p.0[i].abs();
                         k += 1.0;
                     }
                 }
-                let mean = if k > 0.0 { s / k } else { all / per_head.len() as f32 };
-                mean.abs() + 1e-6
+                (if k > 0.0 { s / k } else { all / per_head.len() as f32 }) + 1e-6
             })
             .collect();
+        let mean_abs_td =
+            per_head.iter().flat_map(|p| &p.0).map(|t| t.abs()).sum::<f32>() / (per_head.len() * bsz).max(1) as f32;
         Ok(StepReport {
             loss,
             priorities,
             grad_norm: norm as f32,
+            mean_weight: batch.weights.iter().sum::<f32>() / bsz.max(1) as f32,
+            mean_abs_td,
         })
     }
 
@@ -971,6 +1015,7 @@ mod tests {
             rewards: (0..n).map(|_| rng.gen_range(0..2) as f32).collect(),
             dones: (0..n).map(|_| rng.gen_bool(0.3)).collect(),
             next_baseline_actions: (0..n).map(|_| rng.gen_range(0..8)).collect(),
+            horizons: Vec::new(),
             masks: (0..n).map(|_| rng.gen::<u16>() & 0x3ff).collect(),
             weights: (0..n).map(|_| rng.gen_range(0.2..1.0)).collect(),
             // Every action allowed: the default (bounded) target then computes Double DQN's.
@@ -1152,6 +1197,108 @@ mod tests {
                 "layer {l} head {e} weight {k}: numeric {numeric} analytic {analytic}"
             );
         }
+    }
+
+    /// An n-step record bootstraps with γ^n: the same update as a one-step record under γ' = γ^n.
+    #[test]
+    fn horizons_discount_the_bootstrap_by_gamma_to_the_n() {
+        let c = NetConfig {
+            hidden: 16,
+            heads: 3,
+            ..cfg()
+        };
+        let step = |gamma: f32, horizons: Vec<u32>| {
+            let train = TrainConfig {
+                gamma,
+                target_mode: TargetMode::Double,
+                q_bounds: [-10.0, 10.0],
+                ..Default::default()
+            };
+            let mut net = Ensemble::new(c, train, 7).unwrap();
+            let b = TrainBatch {
+                horizons,
+                ..batch(16, 3)
+            };
+            let r = net.step(&b).unwrap();
+            (net.online_to_bytes().unwrap(), r.priorities)
+        };
+        let g = 0.9f32;
+        assert_eq!(step(g, vec![4; 16]), step(g.powi(4), Vec::new()));
+        assert_ne!(
+            step(g, vec![4; 16]),
+            step(g, Vec::new()),
+            "the horizon changes the update"
+        );
+        assert_eq!(step(g, vec![1; 16]), step(g, Vec::new()), "no horizons means one-step");
+        let mut net = Ensemble::new(c, TrainConfig::default(), 7).unwrap();
+        let short = TrainBatch {
+            horizons: vec![1; 3],
+            ..batch(16, 3)
+        };
+        assert!(net.step(&short).unwrap_err().to_string().contains("horizons"));
+    }
+
+    /// Polyak averaging: after each update target ← target + τ·(online − target), exactly.
+    #[test]
+    fn polyak_target_follows_the_formula() {
+        let c = NetConfig {
+            hidden: 8,
+            heads: 2,
+            ..cfg()
+        };
+        let tau = 0.25;
+        let train = TrainConfig {
+            target_tau: tau,
+            target_every: 1,
+            target_mode: TargetMode::Double,
+            ..Default::default()
+        };
+        let mut net = Ensemble::new(c, train, 4).unwrap();
+        for k in 0..3 {
+            let before: Vec<HeadParams> = net.heads.iter().map(|h| h.target.clone()).collect();
+            net.step(&batch(8, k)).unwrap();
+            for (h, t0) in net.heads.iter().zip(&before) {
+                for (l, (tw, ow)) in h.target.w.iter().zip(&h.online.w).enumerate() {
+                    for (i, (&t, &o)) in tw.iter().zip(ow).enumerate() {
+                        let want = t0.w[l][i] + tau as f32 * (o - t0.w[l][i]);
+                        assert_eq!(t, want, "layer {l} weight {i} after update {k}");
+                    }
+                }
+                assert_ne!(
+                    &h.target, &h.online,
+                    "τ < 1 keeps the target behind (target_every ignored)"
+                );
+            }
+        }
+    }
+
+    /// Priorities are the masked heads' mean |TD error|: heads erring in opposite directions do
+    /// not cancel. Terminal transitions (y = r) make the TD errors Q_e(s, a) − r, known up front.
+    #[test]
+    fn priorities_are_the_heads_mean_absolute_td_error() {
+        let c = NetConfig {
+            hidden: 16,
+            heads: 4,
+            ..cfg()
+        };
+        let mut net = Ensemble::new(c, TrainConfig::default(), 9).unwrap();
+        let mut b = batch(12, 5);
+        b.dones = vec![true; 12];
+        b.rewards = vec![0.5; 12];
+        let rows = net.q_rows(&b.states).unwrap();
+        let r = net.step(&b).unwrap();
+        for (i, &p) in r.priorities.iter().enumerate() {
+            let a = b.actions[i] as usize;
+            let masked: Vec<f32> = (0..4)
+                .filter(|&e| b.masks[i] >> e & 1 == 1)
+                .map(|e| (rows[i][e][a] - 0.5).abs())
+                .collect();
+            let all: Vec<f32> = (0..4).map(|e| (rows[i][e][a] - 0.5).abs()).collect();
+            let use_ = if masked.is_empty() { &all } else { &masked };
+            let want = use_.iter().sum::<f32>() / use_.len() as f32 + 1e-6;
+            assert!((p - want).abs() < 1e-5, "transition {i}: {p} vs {want}");
+        }
+        assert!(r.mean_weight > 0.0 && r.mean_abs_td > 0.0);
     }
 
     #[test]

@@ -4,6 +4,8 @@
 
 use crate::counts::TrainCounts;
 use crate::net::{Ensemble, NetError};
+use crate::nstep::NStep;
+use crate::train::RunConfig;
 use crate::ubrl::{explore, ExploreBranch, ExploreParams, Held};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -37,7 +39,9 @@ pub struct ModelRef<'a> {
 
 /// What one decision produced.
 pub struct StepOut {
-    pub transition: Transition,
+    /// The n-step records this decision completed, oldest first: none while the window fills, one
+    /// per decision after that, and the rest of the window when the episode ends.
+    pub transitions: Vec<Transition>,
     pub branch: ExploreBranch,
     /// Set when this decision ended the episode.
     pub outcome: Option<Outcome>,
@@ -47,6 +51,11 @@ pub struct StepOut {
 pub struct Worker {
     pub id: u32,
     base: u64,
+    /// `repeat_cases`: episodes cycle `episode_seed(run seed, 0..k)` (base, k).
+    cases: Option<(u64, u64)>,
+    /// A time limit ends the episode without making its last state terminal.
+    bootstrap_timeouts: bool,
+    nstep: NStep,
     ep: Episode,
     pub episodes: u64,
     head: usize,
@@ -73,21 +82,31 @@ pub struct WorkerState {
     /// A random action being held (absent in checkpoints from before holds existed).
     #[serde(default)]
     pub held: Option<Held>,
+    /// One-step records of the current episode still waiting in the n-step window (their bytes).
+    #[serde(default)]
+    pub pending: Vec<Vec<u8>>,
 }
 
 impl Worker {
-    /// Actor `id` of a run seeded `seed`: its episodes and draws depend on nothing else.
-    pub fn new(sc: &Scenario, seed: u64, id: u32, heads: usize, bootstrap_p: f64) -> Worker {
+    /// Actor `id` of `run`, its own draws seeded `seed`: its episodes and draws depend on nothing
+    /// else. With `run.repeat_cases = k` it cycles the run's first k evaluation episodes
+    /// (`episode_seed(run.seed, i)`), starting at case `id mod k`.
+    pub fn new(sc: &Scenario, seed: u64, id: u32, run: &RunConfig) -> Worker {
         let base = seed.wrapping_mul(1_000_003).wrapping_add(id as u64);
         let mut rng = ChaCha8Rng::seed_from_u64(base ^ 0xac70);
+        let cases = (run.repeat_cases > 0).then_some((run.seed, run.repeat_cases));
+        let first = case_seed(base, cases, id, 0);
         Worker {
             id,
             base,
-            ep: sc.episode(episode_seed(base, 0)),
+            cases,
+            bootstrap_timeouts: run.bootstrap_timeouts,
+            nstep: NStep::new(run.n_step, run.train.gamma),
+            ep: sc.episode(first),
             episodes: 0,
-            head: rng.gen_range(0..heads),
-            heads,
-            bootstrap_p,
+            head: rng.gen_range(0..run.heads),
+            heads: run.heads,
+            bootstrap_p: run.bootstrap_p,
             rng,
             obs: Vec::new(),
             next_obs: Vec::new(),
@@ -106,24 +125,47 @@ impl Worker {
             rng_word_pos: [(pos >> 64) as u64, pos as u64],
             actions: self.actions.clone(),
             held: self.held,
+            pending: self.nstep.pending().map(|t| t.as_bytes().to_vec()).collect(),
         }
+    }
+
+    /// The records still in the n-step window, spanning to the latest decision (an actor stopping
+    /// mid-episode delivers them rather than dropping them).
+    pub fn flush(&mut self) -> Vec<Transition> {
+        let mut out = Vec::new();
+        self.nstep.flush(&mut out);
+        out
+    }
+
+    /// Seed of this worker's `i`-th episode.
+    fn episode_seed(&self, i: u64) -> u64 {
+        case_seed(self.base, self.cases, self.id, i)
     }
 
     /// Rebuild a worker from [`state`](Self::state): the episode is re-simulated from its seed with
     /// the recorded actions (episodes are pure functions of seed and actions), so it continues exactly.
-    pub fn restore(sc: &Scenario, seed: u64, heads: usize, bootstrap_p: f64, st: &WorkerState) -> Worker {
-        let mut w = Worker::new(sc, seed, st.id, heads, bootstrap_p);
+    pub fn restore(sc: &Scenario, seed: u64, run: &RunConfig, st: &WorkerState) -> Result<Worker, String> {
+        let mut w = Worker::new(sc, seed, st.id, run);
         w.episodes = st.episodes;
         w.head = st.head;
         w.rng
             .set_word_pos(((st.rng_word_pos[0] as u128) << 64) | st.rng_word_pos[1] as u128);
-        w.ep = sc.episode(episode_seed(w.base, w.episodes));
+        let pending = st
+            .pending
+            .iter()
+            .map(|b| Transition::from_bytes(b).ok_or_else(|| format!("a pending record of {} bytes", b.len())))
+            .collect::<Result<Vec<_>, _>>()?;
+        if pending.len() >= run.n_step as usize {
+            return Err(format!("{} pending records for n = {}", pending.len(), run.n_step));
+        }
+        w.nstep.restore(pending);
+        w.ep = sc.episode(w.episode_seed(w.episodes));
         for &a in &st.actions {
             w.ep.step(a as usize).expect("recorded actions are valid");
         }
         w.actions = st.actions.clone();
         w.held = st.held;
-        w
+        Ok(w)
     }
 
     /// One decision. Without a model (no weights received yet) the actor drives the baseline, whose
@@ -148,7 +190,10 @@ impl Worker {
         };
         let info = self.ep.step(a).expect("exploration picks valid actions");
         self.actions.push(a as u8);
-        let done = info.outcome.is_some();
+        let ended = info.outcome.is_some();
+        // A time limit is not a terminal state (the observation holds no clock): the learner
+        // bootstraps from the last state, which needs its baseline action.
+        let done = ended && !(self.bootstrap_timeouts && info.outcome == Some(Outcome::Timeout));
         let next_rb = if done { a_rb } else { self.ep.baseline_action() };
         self.ep.observation(&mut self.next_obs);
         let mut t = Transition::from_parts(&self.obs, &self.next_obs);
@@ -163,18 +208,28 @@ impl Worker {
         t.episode_id = self.episodes;
         t.step = self.ep.steps - 1;
         t.policy_version = version;
-        if done {
+        let mut transitions = Vec::new();
+        self.nstep.push(t, ended, &mut transitions);
+        if ended {
             self.actions.clear();
             self.held = None;
             self.episodes += 1;
-            self.ep = sc.episode(episode_seed(self.base, self.episodes));
+            self.ep = sc.episode(self.episode_seed(self.episodes));
             self.head = self.rng.gen_range(0..self.heads);
         }
         Ok(StepOut {
-            transition: t,
+            transitions,
             branch,
             outcome: info.outcome,
         })
+    }
+}
+
+/// Seed of episode `i` of worker `id` (own stream `base`, or case `(id + i) mod k` of `cases`).
+fn case_seed(base: u64, cases: Option<(u64, u64)>, id: u32, i: u64) -> u64 {
+    match cases {
+        Some((seed, k)) => episode_seed(seed, (id as u64 % k + i % k) % k),
+        None => episode_seed(base, i),
     }
 }
 
@@ -186,16 +241,21 @@ mod tests {
     fn without_a_model_the_worker_drives_the_baseline_reproducibly() {
         let sc = Scenario::new(sim::Config::default());
         let run = |seed| {
-            let mut w = Worker::new(&sc, seed, 3, 10, 0.8);
+            let one_step = RunConfig {
+                n_step: 1,
+                ..RunConfig::default()
+            };
+            let mut w = Worker::new(&sc, seed, 3, &one_step);
             let mut out = Vec::new();
             let mut ends = 0;
             while ends < 2 {
                 let s = w.step(&sc, None, 0, &ExploreParams::default()).unwrap();
                 assert_eq!(s.branch, ExploreBranch::Baseline);
-                assert_eq!(s.transition.actor_id, 3);
-                assert!(s.transition.mask < 1 << 10);
+                assert_eq!(s.transitions.len(), 1, "one-step records come out at once");
+                assert_eq!(s.transitions[0].actor_id, 3);
+                assert!(s.transitions[0].mask < 1 << 10);
                 ends += s.outcome.is_some() as usize;
-                out.push(s.transition);
+                out.extend(s.transitions);
             }
             out
         };
@@ -210,17 +270,26 @@ mod tests {
     fn a_restored_worker_continues_exactly() {
         let sc = Scenario::new(sim::Config::default());
         let p = ExploreParams::default();
-        let mut w = Worker::new(&sc, 9, 1, 10, 0.8);
+        // n-step records: the snapshot holds the window of the unfinished episode.
+        let run = RunConfig {
+            n_step: 5,
+            ..RunConfig::default()
+        };
+        let mut w = Worker::new(&sc, 9, 1, &run);
         for _ in 0..37 {
             w.step(&sc, None, 0, &p).unwrap();
         }
         let st = w.state();
         assert!(!st.actions.is_empty(), "the snapshot is taken mid-episode");
+        assert_eq!(st.pending.len(), 4, "the window holds n - 1 records");
         let json = serde_json::to_string(&st).unwrap();
-        let mut r = Worker::restore(&sc, 9, 10, 0.8, &serde_json::from_str(&json).unwrap());
+        let mut r = Worker::restore(&sc, 9, &run, &serde_json::from_str(&json).unwrap()).unwrap();
         for _ in 0..300 {
             let (a, b) = (w.step(&sc, None, 0, &p).unwrap(), r.step(&sc, None, 0, &p).unwrap());
-            assert_eq!(a.transition.as_bytes(), b.transition.as_bytes());
+            assert_eq!(a.transitions.len(), b.transitions.len());
+            for (x, y) in a.transitions.iter().zip(&b.transitions) {
+                assert_eq!(x.as_bytes(), y.as_bytes());
+            }
         }
     }
 
@@ -240,7 +309,7 @@ mod tests {
             hold: 12,
             ..ExploreParams::default()
         };
-        let mut w = Worker::new(&sc, 4, 0, 10, 0.8);
+        let mut w = Worker::new(&sc, 4, 0, &run);
         let mut steps = 0;
         while w.held.is_none_or(|h| h.left < 3) {
             w.step(&sc, Some(model.view()), 0, &p).unwrap();
@@ -248,7 +317,7 @@ mod tests {
             assert!(steps < 5000, "no hold of 3 or more decisions started");
         }
         let json = serde_json::to_string(&w.state()).unwrap();
-        let mut r = Worker::restore(&sc, 4, 10, 0.8, &serde_json::from_str(&json).unwrap());
+        let mut r = Worker::restore(&sc, 4, &run, &serde_json::from_str(&json).unwrap()).unwrap();
         assert_eq!(r.held, w.held);
         for k in 0..200 {
             let (a, b) = (
@@ -258,7 +327,54 @@ mod tests {
             if k < 3 {
                 assert_eq!(a.branch, ExploreBranch::Random, "decision {k} is still held");
             }
-            assert_eq!(a.transition.as_bytes(), b.transition.as_bytes());
+            assert_eq!(a.transitions.len(), b.transitions.len());
+            for (x, y) in a.transitions.iter().zip(&b.transitions) {
+                assert_eq!(x.as_bytes(), y.as_bytes());
+            }
+        }
+    }
+
+    /// `repeat_cases = k`: K workers cycle the run's first k evaluation episodes, each case equally
+    /// often over whole cycles, worker `id` starting at case `id mod k`.
+    #[test]
+    fn repeated_cases_are_visited_equally() {
+        let sc = Scenario::new(sim::Config::default());
+        let (k, actors, cycles) = (3u64, 2u32, 2u64);
+        let run = RunConfig {
+            repeat_cases: k,
+            seed: 41,
+            n_step: 1,
+            ..RunConfig::default()
+        };
+        let cases: Vec<u64> = (0..k).map(|i| episode_seed(41, i)).collect();
+        let mut visits = vec![0u64; k as usize];
+        for id in 0..actors {
+            let mut w = Worker::new(&sc, 1234, id, &run);
+            for e in 0..k * cycles {
+                let case = cases.iter().position(|&c| c == w.ep.seed).expect("a training case");
+                assert_eq!(case as u64, (id as u64 + e) % k, "actor {id}, episode {e}");
+                visits[case] += 1;
+                while w
+                    .step(&sc, None, 0, &ExploreParams::default())
+                    .unwrap()
+                    .outcome
+                    .is_none()
+                {}
+            }
+        }
+        assert_eq!(visits, vec![actors as u64 * cycles; k as usize]);
+        // Episodes of a case are the same episode: the baseline drives them identically.
+        let mut a = Worker::new(&sc, 1, 0, &run);
+        let mut b = Worker::new(&sc, 2, 0, &run);
+        loop {
+            let (x, y) = (
+                a.step(&sc, None, 0, &ExploreParams::default()).unwrap(),
+                b.step(&sc, None, 0, &ExploreParams::default()).unwrap(),
+            );
+            assert_eq!(x.transitions[0].state, y.transitions[0].state);
+            if x.outcome.is_some() {
+                break;
+            }
         }
     }
 }

@@ -97,6 +97,8 @@ pub struct ServeProgress {
     pub frames_per_s: f64,
     pub version: u64,
     pub actors: Vec<ActorReport>,
+    /// Means of the updates since the previous report (loss, gradient norm, IS weight, |TD|).
+    pub diag: crate::train::DiagMeans,
 }
 
 impl ServeProgress {
@@ -482,6 +484,7 @@ pub fn serve(
     let mut last_progress = Instant::now();
     let (mut rate_t, mut rate_updates, mut rate_frames) = (Instant::now(), learner.net.updates, 0u64);
     let (mut ups, mut fps) = (0.0, 0.0);
+    let mut diag = crate::train::Diag::default();
     let result = loop {
         if stop.load(Ordering::Relaxed) {
             tracing::info!("stop requested at {} updates", learner.net.updates);
@@ -527,8 +530,9 @@ pub fn serve(
         }
         let b = rt.block_on(async { tokio::time::timeout(Duration::from_millis(20), brx.recv()).await });
         if let Ok(Some(b)) = b {
-            let pr = learner.update(&b.items, &b.weights)?;
-            let _ = ptx.send((b.keys, pr));
+            let rep = learner.update(&b.items, &b.weights)?;
+            diag.add(&rep);
+            let _ = ptx.send((b.keys, rep.priorities));
         }
         // Actors stop as soon as the budget is collected; the remaining updates need no new data.
         let budget_reached = f >= run.frames;
@@ -575,6 +579,7 @@ pub fn serve(
                 frames_per_s: fps,
                 version: wtx.borrow().version,
                 actors: shared.actors.lock().unwrap().values().cloned().collect(),
+                diag: diag.take(),
             });
         }
     };

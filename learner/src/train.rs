@@ -5,7 +5,7 @@
 //! run in parallel but each head's arithmetic is sequential).
 
 use crate::counts::{CountConfig, TrainCounts};
-use crate::net::{Ensemble, NetConfig, TrainBatch, TrainConfig};
+use crate::net::{Ensemble, NetConfig, StepReport, TrainBatch, TrainConfig};
 use crate::rollout::{ModelRef, Worker, WorkerState};
 use crate::ubrl::{ExploreBranch, ExploreParams};
 use rand::SeedableRng;
@@ -70,8 +70,19 @@ pub struct RunConfig {
     pub learning_starts: u64,
     pub capacity: usize,
     pub alpha: f64,
-    /// IS exponent, rising linearly from `beta_start` to 1 over the run.
+    /// IS exponent, rising linearly from `beta_start` to 1 over `beta_frames` frames.
     pub beta_start: f32,
+    /// Frames over which β rises to 1 (the paper's budget by default), independent of `frames`, so a
+    /// short diagnostic run sees the same weights as the first part of a long one.
+    pub beta_frames: u64,
+    /// n-step returns: each stored record spans up to this many decisions (1 = one-step TD).
+    pub n_step: u32,
+    /// A time limit ends an episode without making it terminal: its records bootstrap from the last
+    /// state (the observation holds no clock, so a terminal timeout is a value the state cannot tell).
+    pub bootstrap_timeouts: bool,
+    /// Diagnostic, not the default (0 = off): every actor cycles the first k evaluation episodes
+    /// `episode_seed(seed, 0..k)`, which `eval ... --episodes k --seed <seed>` evaluates exactly.
+    pub repeat_cases: u64,
     /// Probability that a head trains on a transition (Bernoulli bootstrap mask).
     pub bootstrap_p: f64,
     pub heads: usize,
@@ -103,6 +114,10 @@ impl Default for RunConfig {
             capacity: 1_000_000,
             alpha: 0.9,
             beta_start: 0.1,
+            beta_frames: 300_000,
+            n_step: 10,
+            bootstrap_timeouts: true,
+            repeat_cases: 0,
             bootstrap_p: 0.8,
             heads: 10,
             hidden: 256,
@@ -129,6 +144,32 @@ impl RunConfig {
         }
         if self.heads == 0 || self.heads > replay::HEADS_MAX {
             return bad(format!("heads must be in 1..={}", replay::HEADS_MAX));
+        }
+        if self.beta_frames == 0 {
+            return bad("beta_frames must be positive".into());
+        }
+        if !(1..=crate::nstep::N_MAX).contains(&self.n_step) {
+            return bad(format!(
+                "n_step must be in 1..={} decisions, got {}",
+                crate::nstep::N_MAX,
+                self.n_step
+            ));
+        }
+        let t = &self.train;
+        if !(t.target_tau.is_finite() && (0.0..=1.0).contains(&t.target_tau)) {
+            return bad(format!("train.target_tau must lie in [0, 1], got {}", t.target_tau));
+        }
+        if t.target_every == 0 {
+            return bad("train.target_every must be positive".into());
+        }
+        if !(t.gamma.is_finite() && t.gamma > 0.0 && t.gamma <= 1.0) {
+            return bad(format!("train.gamma must lie in (0, 1], got {}", t.gamma));
+        }
+        if !(t.adam_eps.is_finite() && t.adam_eps > 0.0 && t.adam_eps <= 1.0) {
+            return bad(format!("train.adam_eps must lie in (0, 1], got {}", t.adam_eps));
+        }
+        if !(t.lr.is_finite() && t.lr > 0.0 && t.lr <= 1.0) {
+            return bad(format!("train.lr must lie in (0, 1], got {}", t.lr));
         }
         if !(1..=1000).contains(&self.explore.hold) {
             return bad(format!(
@@ -207,6 +248,74 @@ pub struct Progress {
     pub episodes: u64,
     pub recent_success: f64,
     pub rl_share: f64,
+    /// Means over the updates since the previous report.
+    pub diag: DiagMeans,
+}
+
+/// Means of the learner's step reports over a window of updates (the training curve).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct DiagMeans {
+    pub updates: u64,
+    pub loss: f64,
+    pub grad_norm: f64,
+    pub mean_weight: f64,
+    pub mean_abs_td: f64,
+}
+
+/// Running sums behind [`DiagMeans`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Diag {
+    n: u64,
+    loss: f64,
+    grad_norm: f64,
+    mean_weight: f64,
+    mean_abs_td: f64,
+}
+
+impl Diag {
+    pub fn add(&mut self, r: &StepReport) {
+        self.n += 1;
+        self.loss += r.loss as f64;
+        self.grad_norm += r.grad_norm as f64;
+        self.mean_weight += r.mean_weight as f64;
+        self.mean_abs_td += r.mean_abs_td as f64;
+    }
+
+    /// The window's means; the window starts anew.
+    pub fn take(&mut self) -> DiagMeans {
+        let k = self.n.max(1) as f64;
+        let m = DiagMeans {
+            updates: self.n,
+            loss: self.loss / k,
+            grad_norm: self.grad_norm / k,
+            mean_weight: self.mean_weight / k,
+            mean_abs_td: self.mean_abs_td / k,
+        };
+        *self = Diag::default();
+        m
+    }
+}
+
+/// The training curve, one row per 1,000 frames: `train_log.csv` in the run folder.
+pub const TRAIN_LOG: &str = "train_log.csv";
+const TRAIN_LOG_HEADER: &str =
+    "frames,updates,episodes,recent_success,rl_share,beta,loss,grad_norm,mean_is_weight,mean_abs_td\n";
+
+fn log_row(p: &Progress, beta: f32) -> String {
+    let d = &p.diag;
+    format!(
+        "{},{},{},{:.4},{:.4},{:.4},{:.6e},{:.6e},{:.6e},{:.6e}\n",
+        p.frames,
+        p.updates,
+        p.episodes,
+        p.recent_success,
+        p.rl_share,
+        beta,
+        d.loss,
+        d.grad_norm,
+        d.mean_weight,
+        d.mean_abs_td
+    )
 }
 
 /// Write `bytes` atomically (the replay service's temp file, fsync, rename).
@@ -237,8 +346,9 @@ impl Learner {
         }
     }
 
-    /// Train on `items` with importance weights `weights`; returns the new priorities.
-    pub fn update(&mut self, items: &[Transition], weights: &[f32]) -> Result<Vec<f32>, TrainError> {
+    /// Train on `items` with importance weights `weights`; returns the step's report (new
+    /// priorities, loss, gradient norm, mean weight).
+    pub fn update(&mut self, items: &[Transition], weights: &[f32]) -> Result<StepReport, TrainError> {
         let d = self.net.cfg.obs_dim;
         let tb = &mut self.tb;
         tb.states.clear();
@@ -247,6 +357,7 @@ impl Learner {
         tb.rewards.clear();
         tb.dones.clear();
         tb.next_baseline_actions.clear();
+        tb.horizons.clear();
         tb.masks.clear();
         tb.weights.clear();
         tb.next_allowed.clear();
@@ -265,6 +376,7 @@ impl Learner {
             tb.rewards.push(t.reward);
             tb.dones.push(t.done != 0);
             tb.next_baseline_actions.push(t.next_baseline_action);
+            tb.horizons.push(t.horizon());
             tb.masks.push(t.mask);
             tb.weights.push(w);
             if bounded {
@@ -283,13 +395,13 @@ impl Learner {
         for t in items {
             self.counts.record(&t.state[..d], t.action as usize);
         }
-        Ok(rep.priorities)
+        Ok(rep)
     }
 }
 
-/// β at `frames` of a run: linear from `beta_start` to 1 over the frame budget.
+/// β at `frames` of a run: linear from `beta_start` to 1 over `beta_frames`.
 pub fn beta_at(run: &RunConfig, frames: u64) -> f32 {
-    run.beta_start + (1.0 - run.beta_start) * (frames as f32 / run.frames as f32).min(1.0)
+    run.beta_start + (1.0 - run.beta_start) * (frames as f32 / run.beta_frames as f32).min(1.0)
 }
 
 /// Updates due once `frames` have been collected.
@@ -408,8 +520,9 @@ pub fn train(
             let workers = rs
                 .workers
                 .iter()
-                .map(|w| Worker::restore(&sc, run.seed, run.heads, run.bootstrap_p, w))
-                .collect();
+                .map(|w| Worker::restore(&sc, run.seed, run, w))
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(TrainError::Resume)?;
             tracing::info!("resuming from {} at {frames} frames", last.display());
             (Learner::new(stage.net, stage.counts), buffer, workers)
         }
@@ -424,11 +537,14 @@ pub fn train(
                 eps: 1e-6,
             })?,
             (0..run.actors as u32)
-                .map(|id| Worker::new(&sc, run.seed, id, run.heads, run.bootstrap_p))
+                .map(|id| Worker::new(&sc, run.seed, id, run))
                 .collect::<Vec<_>>(),
         ),
     };
     let mut batch = Batch::default();
+    let mut diag = Diag::default();
+    let mut seq = buffer.counters().inserted;
+    let mut log = open_log(run_dir, frames)?;
     let mut stages = Vec::new();
     let mut prev_stage: Option<PathBuf> = existing.last().cloned();
     while frames < run.frames {
@@ -442,9 +558,11 @@ pub fn train(
         let out = w.step(&sc, Some(view), frames, &run.explore)?;
         rl_steps += (out.branch != ExploreBranch::Baseline) as u64;
         steps += 1;
-        let mut t = out.transition;
-        t.seq = frames;
-        buffer.insert(&t);
+        for mut t in out.transitions {
+            t.seq = seq;
+            seq += 1;
+            buffer.insert(&t);
+        }
         frames += 1;
         if let Some(o) = out.outcome {
             episodes += 1;
@@ -456,19 +574,28 @@ pub fn train(
         // Learn at the configured replay ratio.
         while updates_done < updates_due(run, frames) {
             buffer.sample_into(run.batch_size, beta_at(run, frames), &mut rng, &mut batch)?;
-            let pr = learner.update(&batch.items, &batch.weights)?;
-            buffer.update_priorities(&batch.keys, &pr)?;
+            let rep = learner.update(&batch.items, &batch.weights)?;
+            buffer.update_priorities(&batch.keys, &rep.priorities)?;
+            diag.add(&rep);
             updates_done += 1;
         }
         let recent_success = recent.iter().filter(|&&s| s).count() as f64 / recent.len().max(1) as f64;
         if frames.is_multiple_of(1000) {
-            progress(&Progress {
+            let p = Progress {
                 frames,
                 updates: learner.net.updates,
                 episodes,
                 recent_success,
                 rl_share: rl_steps as f64 / steps.max(1) as f64,
-            });
+                diag: diag.take(),
+            };
+            std::io::Write::write_all(&mut log, log_row(&p, beta_at(run, frames)).as_bytes()).map_err(|source| {
+                TrainError::Io {
+                    path: run_dir.join(TRAIN_LOG).display().to_string(),
+                    source,
+                }
+            })?;
+            progress(&p);
         }
         if frames.is_multiple_of(run.stage_every) || frames == run.frames {
             let dir = stage_dir(run_dir, frames);
@@ -514,6 +641,31 @@ pub fn train(
         }
     }
     Ok(stages)
+}
+
+/// The run's training curve for appending: rows past `frames` (from a run that died after its
+/// last stage) are dropped, so a resumed run's curve has each frame count once.
+fn open_log(run_dir: &Path, frames: u64) -> Result<std::fs::File, TrainError> {
+    let path = run_dir.join(TRAIN_LOG);
+    let io = |source| TrainError::Io {
+        path: path.display().to_string(),
+        source,
+    };
+    std::fs::create_dir_all(run_dir).map_err(io)?;
+    let old = std::fs::read_to_string(&path).unwrap_or_default();
+    let kept: String = old
+        .lines()
+        .skip(1)
+        .filter(|l| {
+            l.split(',')
+                .next()
+                .and_then(|f| f.parse::<u64>().ok())
+                .is_some_and(|f| f <= frames)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    std::fs::write(&path, format!("{TRAIN_LOG_HEADER}{kept}")).map_err(io)?;
+    std::fs::OpenOptions::new().append(true).open(&path).map_err(io)
 }
 
 fn read(p: &Path) -> Result<Vec<u8>, TrainError> {
@@ -745,6 +897,106 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("wobble"));
+    }
+}
+
+/// TD-learning sanity check (a `cargo test`, seconds): a deterministic chain of `len` decisions whose
+/// last pays 1, replayed through the run's own n-step assembly, prioritized buffer, β schedule and
+/// learner for `updates` updates. Returns the largest error of the heads' mean Q(s_k, a_k) against
+/// the true γ^(len − 1 − k) over the chain's states.
+#[cfg(test)]
+pub(crate) fn chain_value_error(run: &RunConfig, len: u32, updates: u64) -> f64 {
+    use crate::nstep::NStep;
+    use rand::Rng;
+    let cfg = NetConfig {
+        heads: 4,
+        hidden: 64,
+        obs_dim: 4,
+        n_actions: 8,
+        input_affine: crate::net::identity_input(),
+        prior_scale: 0.0,
+        prior_hidden: crate::net::PRIOR_HIDDEN,
+    };
+    let obs = |k: u32| {
+        let x = k as f32 / len as f32;
+        [x, 1.0 - x, (k % 2) as f32, 0.5]
+    };
+    let mut learner = Learner::new(
+        Ensemble::new(cfg, run.train, 1).unwrap(),
+        TrainCounts::new(run.counts, cfg.obs_dim).unwrap(),
+    );
+    let mut buffer = PrioritizedBuffer::new(BufferConfig {
+        capacity: 100_000,
+        alpha: run.alpha,
+        eps: 1e-6,
+    })
+    .unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let mut nstep = NStep::new(run.n_step, run.train.gamma);
+    let (mut frames, mut done_updates, mut batch, mut out) = (0u64, 0u64, Batch::default(), Vec::new());
+    while done_updates < updates {
+        let k = (frames % len as u64) as u32;
+        let mut t = Transition::from_parts(&obs(k), &obs(k + 1));
+        let last = k + 1 == len;
+        t.reward = last as u8 as f32;
+        t.done = last as u8;
+        t.mask = (0..cfg.heads)
+            .filter(|_| rng.gen_bool(run.bootstrap_p))
+            .fold(0, |m, e| m | 1 << e);
+        nstep.push(t, last, &mut out);
+        for t in out.drain(..) {
+            buffer.insert(&t);
+        }
+        frames += 1;
+        while done_updates < updates_due(run, frames).min(updates) {
+            buffer
+                .sample_into(run.batch_size, beta_at(run, frames), &mut rng, &mut batch)
+                .unwrap();
+            let rep = learner.update(&batch.items, &batch.weights).unwrap();
+            buffer.update_priorities(&batch.keys, &rep.priorities).unwrap();
+            done_updates += 1;
+        }
+    }
+    (0..len)
+        .map(|k| {
+            let q = learner.net.q(&obs(k)).unwrap();
+            let mean = q.iter().map(|h| h[0] as f64).sum::<f64>() / q.len() as f64;
+            (mean - (run.train.gamma as f64).powi((len - 1 - k) as i32)).abs()
+        })
+        .fold(0.0, f64::max)
+}
+
+#[cfg(test)]
+mod td_sanity {
+    use super::*;
+
+    /// The value of the first decision of a 40-decision episode reaches the discounted terminal
+    /// reward within 3,000 updates with the default settings. One-step targets with a target copy
+    /// every 1,000 updates (the old defaults) move the reward back about one decision per copy.
+    #[test]
+    fn the_first_decision_learns_the_discounted_terminal_reward() {
+        let run = RunConfig {
+            learning_starts: 500,
+            ..RunConfig::default()
+        };
+        let err = chain_value_error(&run, 40, 3000);
+        eprintln!("defaults: largest |mean Q − γ^(T−1−k)| over the chain {err:.4}");
+        assert!(err < 0.1, "the chain's values are off by {err:.3}");
+        let old = RunConfig {
+            n_step: 1,
+            train: TrainConfig {
+                target_every: 1000,
+                target_tau: 0.0,
+                ..run.train
+            },
+            ..run.clone()
+        };
+        let err_old = chain_value_error(&old, 40, 3000);
+        eprintln!("one-step, hard copies every 1000: {err_old:.4}");
+        assert!(
+            err_old > 2.0 * err,
+            "the old defaults are not measurably worse here: {err_old:.3} vs {err:.3}"
+        );
     }
 }
 

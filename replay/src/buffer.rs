@@ -222,8 +222,12 @@ impl PrioritizedBuffer {
         first
     }
 
-    /// Stratified proportional sample of `n` items with importance weights for exponent `beta`,
-    /// normalised by the largest possible weight (that of the lowest-priority item).
+    /// Stratified proportional sample of `n` items with importance weights (N·P(i))^−β for exponent
+    /// `beta`, normalised by the batch's own largest weight, so the largest is exactly 1.
+    ///
+    /// Normalising by the largest weight the *whole buffer* could give (that of its lowest-priority
+    /// item) made the batch weights shrink with the buffer's extreme: priorities near the floor
+    /// (1e-6) at β → 1 gave mean weights of 1e-4 and gradients below Adam's ε, and learning stopped.
     pub fn sample_into(&mut self, n: usize, beta: f32, rng: &mut impl Rng, out: &mut Batch) -> Result<(), BufferError> {
         if n == 0 {
             return Err(BufferError::ZeroBatch);
@@ -242,7 +246,6 @@ impl PrioritizedBuffer {
         let seg = total / n as f64;
         let len = self.len as f64;
         let beta = beta as f64;
-        let max_w = (len * self.tree.min() / total).powf(-beta);
         // Phase 1: every descent at once (independent loads); phase 2: gather.
         let mut us = std::mem::take(&mut self.scratch);
         us.clear();
@@ -260,8 +263,10 @@ impl PrioritizedBuffer {
             out.items.push(self.items[slot]);
             out.keys.push(self.ids[slot]);
             out.probs.push(p);
-            out.weights.push(((len * p).powf(-beta) / max_w) as f32);
+            out.weights.push((len * p).powf(-beta) as f32);
         }
+        let max_w = out.weights.iter().fold(0f32, |m, &w| m.max(w));
+        out.weights.iter_mut().for_each(|w| *w /= max_w);
         self.scratch = us;
         self.slots = slots;
         self.rem = rem;
@@ -511,6 +516,28 @@ mod tests {
         );
     }
 
+    /// A few items near the priority floor elsewhere in the buffer must not shrink the weights of a
+    /// batch whose own priorities (its TD errors) are ordinary: at β = 1 the old buffer-wide
+    /// normalisation gave this batch a mean weight of about 1e-5.
+    #[test]
+    fn a_floor_priority_elsewhere_does_not_collapse_a_batch() {
+        let mut b = PrioritizedBuffer::new(cfg(4096)).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        for i in 0..4000 {
+            b.insert(&item(i, rng.gen_range(0.05..0.5)));
+        }
+        for i in 4000..4010 {
+            b.insert(&item(i, 1e-6));
+        }
+        for _ in 0..20 {
+            let batch = b.sample(64, 1.0, &mut rng).unwrap();
+            let mean = batch.weights.iter().sum::<f32>() / 64.0;
+            // Ordinary priorities span a factor 10, so (p^0.9)^-1 spans under 8: weights stay near 1.
+            assert!(mean > 0.1, "mean importance weight {mean} collapsed");
+            assert!(batch.weights.iter().all(|&w| w > 0.0 && w <= 1.0));
+        }
+    }
+
     #[test]
     fn bad_requests_are_refused_without_side_effects() {
         let mut b = PrioritizedBuffer::new(cfg(8)).unwrap();
@@ -581,14 +608,14 @@ mod tests {
             let batch = b.sample(16, beta, &mut rng).unwrap();
             let n = prios.len() as f64;
             let total: f64 = prios.iter().map(|&p| (p as f64).powf(0.7)).sum();
-            let pmin = prios.iter().map(|&p| (p as f64).powf(0.7)).fold(f64::INFINITY, f64::min) / total;
-            let wmax = (n * pmin).powf(-(beta as f64));
+            let raw = |t: &Transition| (n * (prios[t.seq as usize] as f64).powf(0.7) / total).powf(-(beta as f64));
+            let wmax = batch.items.iter().map(raw).fold(0f64, f64::max);
             for (t, &w) in batch.items.iter().zip(&batch.weights) {
-                let p = (prios[t.seq as usize] as f64).powf(0.7) / total;
-                let want = (n * p).powf(-(beta as f64)) / wmax;
+                let want = raw(t) / wmax;
                 prop_assert!((w as f64 - want).abs() < 1e-5 * want.max(1.0), "w {} want {}", w, want);
                 prop_assert!(w <= 1.0 + 1e-6);
             }
+            prop_assert!(batch.weights.iter().any(|&w| w == 1.0), "the batch's largest weight is 1");
         }
 
         #[test]

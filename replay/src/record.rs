@@ -18,10 +18,13 @@
 //! | 302 | `mask` | `u16` | bootstrap mask, bit k = head k trains on this transition |
 //! | 304 | `action` | `u8` | a_t |
 //! | 305 | `next_baseline_action` | `u8` | π_rb(s_{t+1}), the paper's TD-target action |
-//! | 306 | `done` | `u8` | 1 if s_{t+1} is terminal, else 0 |
-//! | 307 | `_reserved` | `[u8; 5]` | must be 0 (pads the record to 312 bytes) |
+//! | 306 | `done` | `u8` | 1 if `next_state` is terminal, else 0 |
+//! | 307 | `horizon` | `u8` | n: decisions from `state` to `next_state` (n-step returns); `reward` is then Σ γ^i r_{t+i} and the bootstrap is discounted by γ^n; 0 reads as 1 |
+//! | 308 | `_reserved` | `[u8; 4]` | must be 0 (pads the record to 312 bytes) |
 //!
-//! The iceoryx2 type name is `ubrl::Transition/v1`; changing the layout means a new name.
+//! With n-step returns `next_state`, `next_baseline_action` and `done` describe s_{t+n}, not s_{t+1}.
+//! The iceoryx2 type name is `ubrl::Transition/v1`; changing the layout means a new name. (`horizon`
+//! took a byte that was reserved and zero, which reads as a one-step record: same layout, same name.)
 
 use iceoryx2::prelude::*;
 
@@ -49,7 +52,8 @@ pub struct Transition {
     pub action: u8,
     pub next_baseline_action: u8,
     pub done: u8,
-    pub _reserved: [u8; 5],
+    pub horizon: u8,
+    pub _reserved: [u8; 4],
 }
 
 const _: () = assert!(std::mem::size_of::<Transition>() == 312);
@@ -83,7 +87,8 @@ impl Default for Transition {
             action: 0,
             next_baseline_action: 0,
             done: 0,
-            _reserved: [0; 5],
+            horizon: 1,
+            _reserved: [0; 4],
         }
     }
 }
@@ -169,6 +174,11 @@ impl Transition {
         &self.next_state[..(self.obs_dim as usize).min(OBS_MAX)]
     }
 
+    /// Decisions from `state` to `next_state` (at least 1: a zero byte is a one-step record).
+    pub fn horizon(&self) -> u32 {
+        (self.horizon as u32).max(1)
+    }
+
     /// Check the record against `shape`; the first problem found is reported.
     pub fn validate(&self, shape: &Shape) -> Result<(), Reject> {
         let d = self.obs_dim as usize;
@@ -214,7 +224,7 @@ impl Transition {
         if self.done > 1 {
             return Err(Reject::BadDone(self.done));
         }
-        if self._reserved != [0; 5]
+        if self._reserved != [0; 4]
             || self.state[d..]
                 .iter()
                 .chain(&self.next_state[d..])
@@ -283,7 +293,8 @@ mod tests {
         assert_eq!(&t.seq as *const u64 as usize - base, 280);
         assert_eq!(&t.incarnation as *const u32 as usize - base, 296);
         assert_eq!(&t.obs_dim as *const u16 as usize - base, 300);
-        assert_eq!(&t._reserved as *const [u8; 5] as usize - base, 307);
+        assert_eq!(&t.horizon as *const u8 as usize - base, 307);
+        assert_eq!(&t._reserved as *const [u8; 4] as usize - base, 308);
         assert_eq!(Transition::from_bytes(t.as_bytes()), Some(t));
         assert_eq!(Transition::from_bytes(&t.as_bytes()[1..]), None);
     }

@@ -44,6 +44,7 @@ pub fn to_columns(ts: &[Transition]) -> Transitions {
         c.steps.push(t.step);
         c.policy_versions.push(t.policy_version);
         c.seqs.push(t.seq);
+        c.horizons.push(t.horizon as u32);
     }
     c
 }
@@ -75,6 +76,10 @@ pub fn from_columns(c: &Transitions) -> Result<Vec<Transition>, WireError> {
     check("steps", c.steps.len(), n)?;
     check("policy_versions", c.policy_versions.len(), n)?;
     check("seqs", c.seqs.len(), n)?;
+    // An empty column is a sender from before n-step returns: every record one-step.
+    if !c.horizons.is_empty() {
+        check("horizons", c.horizons.len(), n)?;
+    }
     let fit = |column: &'static str, index: usize, value: u32, max: u32| {
         if value <= max {
             Ok(())
@@ -91,6 +96,8 @@ pub fn from_columns(c: &Transitions) -> Result<Vec<Transition>, WireError> {
         fit("actions", i, c.actions[i], u8::MAX as u32)?;
         fit("next_baseline_actions", i, c.next_baseline_actions[i], u8::MAX as u32)?;
         fit("masks", i, c.masks[i], u16::MAX as u32)?;
+        let horizon = c.horizons.get(i).copied().unwrap_or(1);
+        fit("horizons", i, horizon, u8::MAX as u32)?;
         let mut t = Transition::from_parts(&c.states[i * d..(i + 1) * d], &c.next_states[i * d..(i + 1) * d]);
         t.action = c.actions[i] as u8;
         t.reward = c.rewards[i];
@@ -103,6 +110,7 @@ pub fn from_columns(c: &Transitions) -> Result<Vec<Transition>, WireError> {
         t.step = c.steps[i];
         t.policy_version = c.policy_versions[i];
         t.seq = c.seqs[i];
+        t.horizon = horizon as u8;
         out.push(t);
     }
     Ok(out)
@@ -121,11 +129,22 @@ mod tests {
                 t.action = i as u8;
                 t.mask = 0x3ff;
                 t.seq = 10 + i;
+                t.horizon = 1 + i as u8;
                 t
             })
             .collect();
         let c = to_columns(&ts);
         assert_eq!(from_columns(&c).unwrap(), ts);
+        // A sender without the horizons column sends one-step records.
+        let mut old = c.clone();
+        old.horizons.clear();
+        assert!(from_columns(&old).unwrap().iter().all(|t| t.horizon() == 1));
+        let mut bad = c.clone();
+        bad.horizons[2] = 256;
+        assert!(matches!(
+            from_columns(&bad),
+            Err(WireError::Range { column: "horizons", .. })
+        ));
         let mut bad = c.clone();
         bad.rewards.pop();
         assert_eq!(
