@@ -283,6 +283,7 @@ mod tests {
             meta: StageMeta::new(0, 0, 0.0, 0.0, &run, &sc, &learner),
             net: learner.net,
             counts: learner.counts,
+            counted: Default::default(),
         }
     }
 

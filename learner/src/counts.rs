@@ -73,6 +73,18 @@ pub struct CountConfig {
     /// paper). `eval sweep --param vehicle_step` re-bins a trained table this way, which measures
     /// what a coarser bound over the traffic admits (see ARCHITECTURE, Training counts).
     pub vehicle_step: u32,
+    /// What one count is: every training use of a sample (`uses`, the authors' code: about
+    /// replay_ratio × batch_size uses per stored transition) or each stored sample once, the first
+    /// time it is trained (`samples`: in a deterministic world one visit is the truth).
+    pub count: CountWhat,
+}
+
+/// What N_t counts (see [`CountConfig::count`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CountWhat {
+    Uses,
+    Samples,
 }
 
 impl Default for CountConfig {
@@ -81,9 +93,71 @@ impl Default for CountConfig {
             bins: 20,
             radius: 0,
             vehicle_step: 1,
+            count: CountWhat::Uses,
         }
     }
 }
+
+/// The replay keys already counted (`count = "samples"`): one bit per key. Keys are the buffer's
+/// insertion numbers, consecutive from 0, so a bit vector is exact and small (300k keys = 37 KB).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct KeySet {
+    words: Vec<u64>,
+}
+
+impl KeySet {
+    /// Mark `k`; true when it was not marked before. A key at or past [`KEYS_MAX`] (no buffer
+    /// inserts that many; a corrupt or hostile reply) is refused rather than allocated for.
+    pub fn insert(&mut self, k: u64) -> Result<bool, CountError> {
+        if k >= KEYS_MAX {
+            return Err(CountError::Corrupt(format!("replay key {k} is past {KEYS_MAX}")));
+        }
+        let (w, b) = ((k / 64) as usize, k % 64);
+        if w >= self.words.len() {
+            self.words.resize(w + 1, 0);
+        }
+        let new = self.words[w] >> b & 1 == 0;
+        self.words[w] |= 1 << b;
+        Ok(new)
+    }
+
+    pub fn len(&self) -> u64 {
+        self.words.iter().map(|w| w.count_ones() as u64).sum()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// `ubrl-keys1`, then the words little-endian.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut out = KEYS_MAGIC.to_vec();
+        out.extend(self.words.iter().flat_map(|w| w.to_le_bytes()));
+        out
+    }
+
+    pub fn from_bytes(b: &[u8]) -> Result<KeySet, CountError> {
+        let body = b
+            .strip_prefix(KEYS_MAGIC)
+            .ok_or_else(|| CountError::Corrupt("not a counted-key set (bad magic)".into()))?;
+        if !body.len().is_multiple_of(8) {
+            return Err(CountError::Corrupt(format!(
+                "counted-key set of {} bytes is not whole words",
+                body.len()
+            )));
+        }
+        Ok(KeySet {
+            words: body
+                .chunks_exact(8)
+                .map(|c| u64::from_le_bytes(c.try_into().expect("8 bytes")))
+                .collect(),
+        })
+    }
+}
+
+const KEYS_MAGIC: &[u8; 10] = b"ubrl-keys1";
+/// Largest replay key a [`KeySet`] holds (2^32 keys: 512 MiB of bits at most).
+pub const KEYS_MAX: u64 = 1 << 32;
 
 type Entry = GeomWithData<Cell, u32>;
 
@@ -148,6 +222,13 @@ impl TrainCounts {
 
     pub fn config(&self) -> CountConfig {
         self.cfg
+    }
+
+    /// The table with `count` as what its counts mean (a loaded table reads as `uses`; the run's
+    /// config says which it was).
+    pub fn with_count(mut self, count: CountWhat) -> TrainCounts {
+        self.cfg.count = count;
+        self
     }
 
     /// The cell of `(s, a)`.
@@ -308,6 +389,8 @@ impl TrainCounts {
             bins: u32_at(8),
             radius: u32_at(12),
             vehicle_step: if v2 { u32_at(16) } else { 1 },
+            // What a count means is the run's setting, not the table's geometry: not stored.
+            count: CountWhat::Uses,
         };
         let obs_dim = u32_at(16 + h) as usize;
         let mut t = TrainCounts::new(cfg, obs_dim).map_err(|e| bad(e.to_string()))?;
@@ -348,6 +431,21 @@ impl TrainCounts {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn key_sets_mark_once_round_trip_and_refuse_wild_keys() {
+        let mut k = KeySet::default();
+        assert!(k.insert(5).unwrap());
+        assert!(!k.insert(5).unwrap());
+        assert!(k.insert(700).unwrap());
+        assert_eq!(k.len(), 2);
+        assert_eq!(KeySet::from_bytes(&k.to_bytes()).unwrap(), k);
+        assert!(k.insert(KEYS_MAX).is_err());
+        assert_eq!(k.len(), 2, "a refused key changes nothing");
+        let b = k.to_bytes();
+        assert!(KeySet::from_bytes(&b[..b.len() - 3]).is_err());
+        assert!(KeySet::from_bytes(b"garbage").is_err());
+    }
     use proptest::prelude::*;
 
     #[test]

@@ -303,11 +303,12 @@ pub fn serve(
                 stage.meta.frames,
                 stage.meta.updates
             );
+            let (frames, wall, episodes) = (stage.meta.frames, stage.meta.wall_time_s, stage.meta.episodes);
             (
-                Learner::new(stage.net, stage.counts),
-                (stage.meta.frames + run.stage_every).min(run.frames),
-                stage.meta.wall_time_s,
-                stage.meta.episodes,
+                stage.into_learner(),
+                (frames + run.stage_every).min(run.frames),
+                wall,
+                episodes,
             )
         }
         None => (
@@ -530,7 +531,7 @@ pub fn serve(
         }
         let b = rt.block_on(async { tokio::time::timeout(Duration::from_millis(20), brx.recv()).await });
         if let Ok(Some(b)) = b {
-            let rep = learner.update(&b.items, &b.weights)?;
+            let rep = learner.update(&b.items, &b.keys, &b.weights)?;
             diag.add(&rep);
             let _ = ptx.send((b.keys, rep.priorities));
         }

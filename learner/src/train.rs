@@ -4,7 +4,7 @@
 //! deterministic for any K (actors are stepped in a fixed order on one thread; the ensemble's heads
 //! run in parallel but each head's arithmetic is sequential).
 
-use crate::counts::{CountConfig, TrainCounts};
+use crate::counts::{CountConfig, CountWhat, KeySet, TrainCounts};
 use crate::net::{Ensemble, NetConfig, StepReport, TrainBatch, TrainConfig};
 use crate::rollout::{ModelRef, Worker, WorkerState};
 use crate::ubrl::{ExploreBranch, ExploreParams};
@@ -331,6 +331,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
 pub struct Learner {
     pub net: Ensemble,
     pub counts: TrainCounts,
+    /// `count = "samples"`: the replay keys already counted.
+    pub counted: KeySet,
+    /// Sampled keys too large to be replay keys, not counted (a corrupt reply).
+    pub refused_keys: u64,
     tb: TrainBatch,
     /// N_t(s', ·) of one transition (the bounded target's scratch).
     next_counts: Vec<u32>,
@@ -341,14 +345,24 @@ impl Learner {
         Learner {
             net,
             counts,
+            counted: KeySet::default(),
+            refused_keys: 0,
             tb: TrainBatch::default(),
             next_counts: Vec::new(),
         }
     }
 
-    /// Train on `items` with importance weights `weights`; returns the step's report (new
-    /// priorities, loss, gradient norm, mean weight).
-    pub fn update(&mut self, items: &[Transition], weights: &[f32]) -> Result<StepReport, TrainError> {
+    /// Train on `items` (replay keys `keys`) with importance weights `weights`; returns the step's
+    /// report (new priorities, loss, gradient norm, mean weight).
+    pub fn update(&mut self, items: &[Transition], keys: &[u64], weights: &[f32]) -> Result<StepReport, TrainError> {
+        if keys.len() != items.len() || weights.len() != items.len() {
+            return Err(TrainError::Config(format!(
+                "a batch of {} transitions with {} keys and {} weights",
+                items.len(),
+                keys.len(),
+                weights.len()
+            )));
+        }
         let d = self.net.cfg.obs_dim;
         let tb = &mut self.tb;
         tb.states.clear();
@@ -391,9 +405,21 @@ impl Learner {
             }
         }
         let rep = self.net.step(tb)?;
-        // N_t counts training uses, not storage (counted once the update has succeeded).
-        for t in items {
-            self.counts.record(&t.state[..d], t.action as usize);
+        // N_t counts training uses, or stored samples the first time they are trained (counted once
+        // the update has succeeded).
+        let samples = self.counts.config().count == CountWhat::Samples;
+        for (t, &k) in items.iter().zip(keys) {
+            let new = if samples {
+                self.counted.insert(k).unwrap_or_else(|_| {
+                    self.refused_keys += 1;
+                    false
+                })
+            } else {
+                true
+            };
+            if new {
+                self.counts.record(&t.state[..d], t.action as usize);
+            }
         }
         Ok(rep)
     }
@@ -439,6 +465,9 @@ pub fn write_stage(dir: &Path, learner: &Learner, meta: &StageMeta) -> Result<()
     })?;
     learner.net.save(&dir.join("ensemble.safetensors"))?;
     write_atomic(&dir.join("counts.bin"), &learner.counts.to_bytes())?;
+    if learner.counts.config().count == CountWhat::Samples {
+        write_atomic(&dir.join(COUNTED_FILE), &learner.counted.to_bytes())?;
+    }
     write_atomic(
         &dir.join("meta.json"),
         &serde_json::to_vec_pretty(meta).expect("meta serialises"),
@@ -524,7 +553,7 @@ pub fn train(
                 .collect::<Result<Vec<_>, _>>()
                 .map_err(TrainError::Resume)?;
             tracing::info!("resuming from {} at {frames} frames", last.display());
-            (Learner::new(stage.net, stage.counts), buffer, workers)
+            (stage.into_learner(), buffer, workers)
         }
         (_, None) => (
             Learner::new(
@@ -574,7 +603,7 @@ pub fn train(
         // Learn at the configured replay ratio.
         while updates_done < updates_due(run, frames) {
             buffer.sample_into(run.batch_size, beta_at(run, frames), &mut rng, &mut batch)?;
-            let rep = learner.update(&batch.items, &batch.weights)?;
+            let rep = learner.update(&batch.items, &batch.keys, &batch.weights)?;
             buffer.update_priorities(&batch.keys, &rep.priorities)?;
             diag.add(&rep);
             updates_done += 1;
@@ -672,11 +701,16 @@ fn read(p: &Path) -> Result<Vec<u8>, TrainError> {
     std::fs::read(p).map_err(|e| TrainError::Resume(format!("cannot read {}: {e}", p.display())))
 }
 
+/// `count = "samples"`: the replay keys already counted, next to `counts.bin`.
+pub const COUNTED_FILE: &str = "counted.bin";
+
 /// A stage checkpoint loaded back: the ensemble, the counts and the metadata.
 pub struct Stage {
     pub meta: StageMeta,
     pub net: Ensemble,
     pub counts: TrainCounts,
+    /// The counted replay keys (`count = "samples"`; empty otherwise).
+    pub counted: KeySet,
 }
 
 impl Stage {
@@ -698,8 +732,28 @@ impl Stage {
         let counts = TrainCounts::from_bytes(
             &std::fs::read(&cpath).map_err(|e| format!("cannot read {}: {e}", cpath.display()))?,
         )
-        .map_err(|e| format!("{}: {e}", cpath.display()))?;
-        Ok(Stage { meta, net, counts })
+        .map_err(|e| format!("{}: {e}", cpath.display()))?
+        .with_count(meta.run.counts.count);
+        let counted = if counts.config().count == CountWhat::Samples {
+            let kpath = dir.join(COUNTED_FILE);
+            KeySet::from_bytes(&std::fs::read(&kpath).map_err(|e| format!("cannot read {}: {e}", kpath.display()))?)
+                .map_err(|e| format!("{}: {e}", kpath.display()))?
+        } else {
+            KeySet::default()
+        };
+        Ok(Stage {
+            meta,
+            net,
+            counts,
+            counted,
+        })
+    }
+
+    /// The learner this stage holds (to continue training).
+    pub fn into_learner(self) -> Learner {
+        let mut l = Learner::new(self.net, self.counts);
+        l.counted = self.counted;
+        l
     }
 }
 
@@ -743,16 +797,71 @@ mod tests {
             Learner::new(Ensemble::new(cfg, train, 5).unwrap(), counts)
         };
         let (mut b, mut r) = (learner(TargetMode::Bounded), learner(TargetMode::Baseline));
-        b.update(&items, &[1.0; 8]).unwrap();
-        r.update(&items, &[1.0; 8]).unwrap();
+        let keys: Vec<u64> = (0..8).collect();
+        b.update(&items, &keys, &[1.0; 8]).unwrap();
+        r.update(&items, &keys, &[1.0; 8]).unwrap();
         assert_eq!(b.net.online_to_bytes().unwrap(), r.net.online_to_bytes().unwrap());
         assert_eq!(b.tb.next_allowed, vec![1 << 2; 8]);
         // Train (s1, 5) three times: action 5 becomes a candidate next action at s1.
         for _ in 0..3 {
-            b.update(&[item(5, &s1, &s0)], &[1.0]).unwrap();
+            b.update(&[item(5, &s1, &s0)], &[8], &[1.0]).unwrap();
         }
-        b.update(&items, &[1.0; 8]).unwrap();
+        b.update(&items, &keys, &[1.0; 8]).unwrap();
         assert_eq!(b.tb.next_allowed, vec![1 << 2 | 1 << 5; 8]);
+        assert!(
+            b.update(&items, &keys[..3], &[1.0; 8]).is_err(),
+            "keys must match the batch"
+        );
+
+        // count = "samples": a stored transition counts once, however often it is trained; a key no
+        // buffer could have given is refused, not allocated for.
+        let samples = CountConfig {
+            count: CountWhat::Samples,
+            ..CountConfig::default()
+        };
+        let mut l = Learner::new(
+            Ensemble::new(cfg, TrainConfig::default(), 5).unwrap(),
+            TrainCounts::new(samples, 4).unwrap(),
+        );
+        for _ in 0..3 {
+            l.update(&items, &keys, &[1.0; 8]).unwrap();
+        }
+        assert_eq!(l.counts.total(), 8);
+        assert_eq!(l.counts.count(&s0, 5), 1);
+        l.update(&items[..1], &[u64::MAX], &[1.0]).unwrap();
+        assert_eq!((l.counts.total(), l.refused_keys), (8, 1));
+    }
+
+    /// A samples-counting run writes its counted keys with each stage and resumes with them.
+    #[test]
+    fn counted_keys_travel_with_stages() {
+        let sc = Config::default();
+        let mut run = tiny();
+        run.counts.count = CountWhat::Samples;
+        let (a, b) = (tmp("ka"), tmp("kb"));
+        let full = train(&sc, &run, &a, TrainOptions::default(), |_| {}).unwrap();
+        let st = Stage::load(&full[1]).unwrap();
+        assert_eq!(st.counts.config().count, CountWhat::Samples);
+        assert_eq!(
+            st.counted.len(),
+            st.counts.total(),
+            "one count per distinct trained key"
+        );
+        assert!(st.counts.total() < 250 * 64, "repeated samples are not counted again");
+        let opts = |resume, stop_at| TrainOptions { resume, stop_at };
+        train(&sc, &run, &b, opts(false, Some(300)), |_| {}).unwrap();
+        let rest = train(&sc, &run, &b, opts(true, None), |_| {}).unwrap();
+        for f in ["counts.bin", COUNTED_FILE, "ensemble.safetensors"] {
+            assert_eq!(
+                std::fs::read(full[1].join(f)).unwrap(),
+                std::fs::read(rest[0].join(f)).unwrap(),
+                "{f}"
+            );
+        }
+        std::fs::remove_file(full[1].join(COUNTED_FILE)).unwrap();
+        assert!(Stage::load(&full[1]).err().unwrap().contains("counted.bin"));
+        std::fs::remove_dir_all(a).unwrap();
+        std::fs::remove_dir_all(b).unwrap();
     }
 
     fn tiny() -> RunConfig {
@@ -952,7 +1061,7 @@ pub(crate) fn chain_value_error(run: &RunConfig, len: u32, updates: u64) -> f64 
             buffer
                 .sample_into(run.batch_size, beta_at(run, frames), &mut rng, &mut batch)
                 .unwrap();
-            let rep = learner.update(&batch.items, &batch.weights).unwrap();
+            let rep = learner.update(&batch.items, &batch.keys, &batch.weights).unwrap();
             buffer.update_priorities(&batch.keys, &rep.priorities).unwrap();
             done_updates += 1;
         }

@@ -467,7 +467,7 @@ impl PrioritizedBuffer {
 mod tests {
     use super::*;
     use proptest::prelude::*;
-    use rand::SeedableRng;
+    use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
     fn cfg(capacity: usize) -> BufferConfig {
@@ -615,7 +615,7 @@ mod tests {
                 prop_assert!((w as f64 - want).abs() < 1e-5 * want.max(1.0), "w {} want {}", w, want);
                 prop_assert!(w <= 1.0 + 1e-6);
             }
-            prop_assert!(batch.weights.iter().any(|&w| w == 1.0), "the batch's largest weight is 1");
+            prop_assert!(batch.weights.contains(&1.0), "the batch's largest weight is 1");
         }
 
         #[test]
