@@ -334,6 +334,42 @@ mod tests {
         }
     }
 
+    /// A time limit ends the episode but is not terminal: the flushed records bootstrap (done = 0)
+    /// from the last state, with its baseline action; with `bootstrap_timeouts = false` they do not.
+    #[test]
+    fn a_time_limit_bootstraps_unless_told_otherwise() {
+        let mut cfg = sim::Config::default();
+        cfg.sim.time_limit = 1.0;
+        let sc = Scenario::new(cfg);
+        let last_records = |bootstrap_timeouts: bool| {
+            let run = RunConfig {
+                n_step: 4,
+                bootstrap_timeouts,
+                ..RunConfig::default()
+            };
+            let mut w = Worker::new(&sc, 3, 0, &run);
+            let mut all = Vec::new();
+            loop {
+                let s = w.step(&sc, None, 0, &ExploreParams::default()).unwrap();
+                all.extend(s.transitions);
+                if let Some(o) = s.outcome {
+                    assert_eq!(o, Outcome::Timeout);
+                    return all;
+                }
+            }
+        };
+        let on = last_records(true);
+        assert_eq!(on.len(), 10, "1 s at 10 Hz: every decision starts one record");
+        assert!(on.iter().all(|t| t.done == 0));
+        assert_eq!(
+            on.iter().rev().take(4).map(|t| t.horizon).collect::<Vec<_>>(),
+            vec![1, 2, 3, 4]
+        );
+        let off = last_records(false);
+        assert!(off.iter().rev().take(4).all(|t| t.done == 1));
+        assert!(off.iter().take(6).all(|t| t.done == 0));
+    }
+
     /// `repeat_cases = k`: K workers cycle the run's first k evaluation episodes, each case equally
     /// often over whole cycles, worker `id` starting at case `id mod k`.
     #[test]
