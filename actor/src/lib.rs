@@ -280,10 +280,9 @@ fn act(
             *counters.recent.lock().unwrap() = (recent.iter().filter(|&&x| x).count() as u32, recent.len() as u32);
         }
         if pending.len() >= opts.batch || out.outcome.is_some() {
-            if !deliver(&mut sink, &pending, opts, || stop_reason(0).is_some())? {
+            if !deliver_all(&mut sink, &mut pending, opts, || stop_reason(0).is_some())? {
                 break stop_reason(0).unwrap_or("stopped");
             }
-            pending.clear();
         }
         counters.frames.store(summary.frames, Ordering::Relaxed);
         counters.episodes.store(summary.episodes, Ordering::Relaxed);
@@ -293,11 +292,8 @@ fn act(
     let budget_done = || latest.stop.load(Ordering::Relaxed);
     // The n-step window of the unfinished episode, spanning to its latest decision.
     pending.extend(worker.flush());
-    let mut undelivered = if deliver(&mut sink, &pending, opts, budget_done)? {
-        0
-    } else {
-        pending.len() as u64
-    };
+    deliver_all(&mut sink, &mut pending, opts, budget_done)?;
+    let mut undelivered = pending.len() as u64;
     // What still sits in shared memory: once the budget is reached the service's rate limit no
     // longer takes data, so a short flush reports the remainder rather than hiding it.
     let flush_wait = if budget_done() { 0.5 } else { 5.0 };
@@ -347,6 +343,26 @@ fn connect_sink(opts: &ActorOptions) -> Result<Sink, ActorError> {
             Err(_) => std::thread::sleep(Duration::from_millis(200)),
         }
     }
+}
+
+/// Deliver `pending` in pushes of at most `opts.batch` records (and the publisher's `max_batch`):
+/// an episode's end adds its whole n-step window at once, which can take `pending` past one push.
+/// Delivered records leave `pending`; what is left when `abandon()` turned true was not delivered.
+fn deliver_all(
+    sink: &mut Sink,
+    pending: &mut Vec<Transition>,
+    opts: &ActorOptions,
+    abandon: impl Fn() -> bool,
+) -> Result<bool, ActorError> {
+    let chunk = opts.batch.min(IngestConfig::default().max_batch).max(1);
+    while !pending.is_empty() {
+        let n = pending.len().min(chunk);
+        if !deliver(sink, &pending[..n], opts, &abandon)? {
+            return Ok(false);
+        }
+        pending.drain(..n);
+    }
+    Ok(true)
 }
 
 /// Push with retries for up to `replay_timeout` (the publisher itself waits boundedly): a replay
