@@ -279,10 +279,9 @@ fn act(
             }
             *counters.recent.lock().unwrap() = (recent.iter().filter(|&&x| x).count() as u32, recent.len() as u32);
         }
-        if pending.len() >= opts.batch || out.outcome.is_some() {
-            if !deliver_all(&mut sink, &mut pending, opts, || stop_reason(0).is_some())? {
-                break stop_reason(0).unwrap_or("stopped");
-            }
+        let due = pending.len() >= opts.batch || out.outcome.is_some();
+        if due && !deliver_all(&mut sink, &mut pending, opts, || stop_reason(0).is_some())? {
+            break stop_reason(0).unwrap_or("stopped");
         }
         counters.frames.store(summary.frames, Ordering::Relaxed);
         counters.episodes.store(summary.episodes, Ordering::Relaxed);
