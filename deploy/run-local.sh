@@ -2,37 +2,52 @@
 # Train and evaluate on one machine: replay service, learner and N actor processes, then `eval`
 # over every stage checkpoint. Ctrl-C stops every child and leaves no shared memory behind.
 #
-#   deploy/run-local.sh [N] [--frames F] [--run NAME] [--episodes E] [--stage-every S]
-#                       [--config FILE] [--scenario-config FILE]
+#   deploy/run-local.sh [N] [--preset quick|paper|open] [--frames F] [--run NAME] [--episodes E]
+#                       [--stage-every S] [--config FILE] [--scenario-config FILE]
 #
-# Defaults: N = 2 actors, 20,000 frames (a few minutes on 2 cores), run "local", 300 evaluation
-# episodes per policy and stage. The paper's budget is `--frames 300000 --episodes 1000`.
+# Presets (flags after them override): `quick` (default): the paper's case library at 0.5 s
+# decisions, 20,000 decisions, run "local", every case evaluated at every stage. `paper`: the
+# paper's protocol: the library, 300,000 decisions, a stage every 20,000, run "paper", plus the two
+# held-out evaluations (jittered library, open traffic). `open`: open traffic at 10 Hz, 20,000
+# frames, 300 evaluation episodes, run "open". N = 2 actors.
 # Ports: UBRL_REPLAY_PORT (50051), UBRL_LEARNER_PORT (50052); iceoryx2 service: UBRL_IPC_SERVICE.
 set -euo pipefail
 
 cd "$(dirname "$0")/.."
 N=2
-FRAMES=20000
-RUN=local
-EPISODES=300
+PRESET=quick
+if [[ $# -gt 0 && $1 =~ ^[0-9]+$ ]]; then N=$1; shift; fi
+if [[ $# -gt 1 && $1 == --preset ]]; then PRESET=$2; shift 2; fi
+HELD_OUT=0
+case $PRESET in
+  quick) FRAMES=20000; RUN=local; EPISODES=""; SCENARIO=(--scenario-config deploy/scenario-cases.toml) ;;
+  paper) FRAMES=300000; RUN=paper; EPISODES=""; SCENARIO=(--scenario-config deploy/scenario-cases.toml); HELD_OUT=1 ;;
+  open) FRAMES=20000; RUN=open; EPISODES=300; SCENARIO=() ;;
+  *) echo "run-local.sh: unknown preset $PRESET (quick, paper or open)" >&2; exit 2 ;;
+esac
 STAGE_EVERY=""
 CONFIG=()
-SCENARIO=()
-if [[ $# -gt 0 && $1 =~ ^[0-9]+$ ]]; then N=$1; shift; fi
 while [[ $# -gt 0 ]]; do
   case $1 in
+    --preset) echo "run-local.sh: --preset must come first (after N)" >&2; exit 2 ;;
     --frames) FRAMES=$2; shift 2 ;;
     --run) RUN=$2; shift 2 ;;
     --episodes) EPISODES=$2; shift 2 ;;
     --stage-every) STAGE_EVERY=$2; shift 2 ;;
     --config) CONFIG=(--config "$2"); shift 2 ;;
     --scenario-config) SCENARIO=(--scenario-config "$2"); shift 2 ;;
-    -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,13p' "$0"; exit 0 ;;
     *) echo "run-local.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
 if [[ -z $STAGE_EVERY ]]; then
   STAGE_EVERY=$(( FRAMES >= 200000 ? 20000 : (FRAMES / 4 > 0 ? FRAMES / 4 : FRAMES) ))
+fi
+# Empty: eval's default (every case once in the case world, 1000 episodes in open traffic).
+EP=(); DEV_EP=(--episodes 30); CASES_EP=(--episodes 300)
+if [[ -n $EPISODES ]]; then
+  EP=(--episodes "$EPISODES"); DEV_EP=(--episodes $(( EPISODES / 10 > 10 ? EPISODES / 10 : 10 )))
+  CASES_EP=(--episodes "$EPISODES")
 fi
 REPLAY_PORT=${UBRL_REPLAY_PORT:-50051}
 LEARNER_PORT=${UBRL_LEARNER_PORT:-50052}
@@ -107,7 +122,7 @@ else
       >"$LOGS/actor-$i.log" 2>&1 &
     PIDS+=($!)
   done
-  echo "training $RUN: $N actors, $FRAMES frames, a stage every $STAGE_EVERY (logs in $LOGS)"
+  echo "training $RUN (preset $PRESET): $N actors, $FRAMES frames, a stage every $STAGE_EVERY (logs in $LOGS)"
 
   # One progress line: the learner writes it (frames, frames/s, updates/s, version lag, success).
   last=""
@@ -135,13 +150,18 @@ fi
 
 # The paper's evaluation: every stage on the same seeds, both threshold sweeps at the last stage,
 # Q calibration and the value of one deviation, the uncertainty of example cases, one rendered episode, and REPORT.md with the claims checked.
-"$BIN/eval" stages --run "$RUN_DIR" --episodes "$EPISODES"
-"$BIN/eval" sweep --run "$RUN_DIR" --param p_thres --values 0,0.25,0.5,0.75,0.9,1 --episodes "$EPISODES"
-"$BIN/eval" sweep --run "$RUN_DIR" --param n_thres --values 0,10,40,100,1000 --episodes "$EPISODES"
-"$BIN/eval" calibrate --run "$RUN_DIR" --episodes "$EPISODES"
+"$BIN/eval" stages --run "$RUN_DIR" "${EP[@]}"
+if [[ $HELD_OUT == 1 ]]; then
+  # Beyond the paper: cases the learner never saw (every vehicle moved), and open traffic.
+  "$BIN/eval" stages --run "$RUN_DIR" "${EP[@]}" --world jitter:1
+  "$BIN/eval" stages --run "$RUN_DIR" --world open --episodes "${EPISODES:-1000}"
+fi
+"$BIN/eval" sweep --run "$RUN_DIR" --param p_thres --values 0,0.25,0.5,0.75,0.9,1 "${EP[@]}"
+"$BIN/eval" sweep --run "$RUN_DIR" --param n_thres --values 0,10,40,100,1000 "${EP[@]}"
+"$BIN/eval" calibrate --run "$RUN_DIR" "${EP[@]}"
 # One rollout per action from every 5th state: a tenth of the episodes keeps it under a minute.
-"$BIN/eval" deviations --run "$RUN_DIR" --episodes $(( EPISODES / 10 > 10 ? EPISODES / 10 : 10 ))
-"$BIN/eval" cases --run "$RUN_DIR" --episodes "$EPISODES"
+"$BIN/eval" deviations --run "$RUN_DIR" "${DEV_EP[@]}"
+"$BIN/eval" cases --run "$RUN_DIR" "${CASES_EP[@]}"
 "$BIN/eval" render --run "$RUN_DIR" --seed 1 --policy ubrl --out "$RUN_DIR/episode-seed1-ubrl.svg"
 "$BIN/eval" report --run "$RUN_DIR" > /dev/null
 T2=$(date +%s)

@@ -72,7 +72,7 @@ pub struct Cases {
 pub fn terminal_pairs(sc: &sim::Scenario, base_seed: u64, episodes: usize) -> Vec<Pair> {
     let mut out = Vec::new();
     for i in 0..episodes as u64 {
-        let seed = sim::episode_seed(base_seed, i);
+        let seed = sc.episode_key(base_seed, i);
         let mut ep = sc.episode(seed);
         loop {
             let a_rb = ep.baseline_action();

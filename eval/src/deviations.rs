@@ -13,7 +13,7 @@ use anyhow::{Context, Result};
 use learner::train::Stage;
 use learner::ubrl::mean_var;
 use serde::{Deserialize, Serialize};
-use sim::{episode_seed, Episode, Scenario};
+use sim::{Episode, Scenario};
 use std::path::Path;
 
 /// One sampled state: the heads' mean Q and the sampled return of every action.
@@ -219,7 +219,7 @@ pub fn deviations(
         episodes,
         threads,
         || (),
-        |_, i| sample_episode(&sc, &stage, episode_seed(base_seed, i as u64), every),
+        |_, i| sample_episode(&sc, &stage, sc.episode_key(base_seed, i as u64), every),
         on_done,
     );
     let samples: Vec<StateSample> = per_episode.into_iter().flatten().collect();
@@ -293,7 +293,7 @@ mod tests {
         let sc = Scenario::new(st.meta.scenario.clone());
         let mut states = 0;
         for i in 0..6 {
-            let s = sample_episode(&sc, &st, episode_seed(9, i), 7);
+            let s = sample_episode(&sc, &st, sim::episode_seed(9, i), 7);
             for x in &s {
                 assert_eq!(x.step % 7, 0);
                 // Exactly equal: the copy replays the same actions on the same random stream.

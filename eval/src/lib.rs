@@ -12,9 +12,74 @@ pub mod stats;
 pub mod sweep;
 
 use serde::{Deserialize, Serialize};
-use sim::{episode_seed, run_episode, BatchPolicy, Episode, EpisodeSummary, Outcome, Policy, Scenario};
+use sim::{run_episode, BatchPolicy, Episode, EpisodeSummary, Outcome, Policy, Scenario};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
+
+/// How many episodes one evaluation of `sc` runs: `requested`, or by default 1000 in open traffic
+/// and every case once in the case world (where more than the library would repeat cases).
+pub fn episodes_for(sc: &Scenario, requested: Option<usize>) -> anyhow::Result<usize> {
+    let n = sc.n_cases();
+    match requested {
+        Some(0) => anyhow::bail!("--episodes must be at least 1"),
+        Some(e) if n > 0 && e > n => {
+            anyhow::bail!("--episodes {e} exceeds the case library ({n} cases); one evaluation runs each case once")
+        }
+        Some(e) => Ok(e),
+        None if n > 0 => Ok(n),
+        None => Ok(1000),
+    }
+}
+
+/// The world a run's stages are evaluated in: the one they trained in, or a held-out one.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum World {
+    Trained,
+    /// The trained case library with every vehicle jittered by this seed.
+    Jitter(u64),
+    /// Open traffic with the trained timing, observation and planner.
+    Open,
+}
+
+impl World {
+    /// Parse `trained`, `open` or `jitter:SEED`.
+    pub fn parse(s: &str) -> Result<World, String> {
+        match s {
+            "trained" => Ok(World::Trained),
+            "open" => Ok(World::Open),
+            _ => match s.strip_prefix("jitter:").map(str::parse::<u64>) {
+                Some(Ok(seed)) => Ok(World::Jitter(seed)),
+                _ => Err(format!("unknown world {s:?}: expected trained, open or jitter:SEED")),
+            },
+        }
+    }
+
+    /// Short name for output files (`stages_open.json`) and tables.
+    pub fn suffix(&self) -> String {
+        match self {
+            World::Trained => String::new(),
+            World::Jitter(s) => format!("_jitter{s}"),
+            World::Open => "_open".into(),
+        }
+    }
+
+    /// `trained` applied to a run's recorded scenario config.
+    pub fn apply(&self, cfg: &sim::Config) -> anyhow::Result<sim::Config> {
+        let mut c = cfg.clone();
+        match self {
+            World::Trained => {}
+            World::Jitter(seed) => {
+                if c.scenario.kind != sim::WorldKind::Cases {
+                    anyhow::bail!("--world jitter needs a run trained on the case library");
+                }
+                c.scenario.jitter = Some(*seed);
+            }
+            World::Open => c.scenario.kind = sim::WorldKind::Open,
+        }
+        c.validate()?;
+        Ok(c)
+    }
+}
 
 /// Run `episodes` seeded episodes on `threads` worker threads. `make_policy` builds one policy per
 /// worker; `on_done` is called after every finished episode (progress reporting). Results come back in
@@ -31,7 +96,7 @@ pub fn run_parallel<P: Policy>(
         episodes,
         threads,
         make_policy,
-        |policy, i| run_episode(sc, episode_seed(base_seed, i as u64), policy),
+        |policy, i| run_episode(sc, sc.episode_key(base_seed, i as u64), policy),
         on_done,
     )
 }
@@ -86,7 +151,7 @@ pub fn run_lockstep<P: BatchPolicy>(
 ) -> Vec<EpisodeSummary> {
     let next = AtomicUsize::new(0);
     let out = Mutex::new(vec![None; episodes]);
-    let start = |i: usize| (i < episodes).then(|| (i, sc.episode(episode_seed(base_seed, i as u64))));
+    let start = |i: usize| (i < episodes).then(|| (i, sc.episode(sc.episode_key(base_seed, i as u64))));
     std::thread::scope(|scope| {
         for _ in 0..threads.max(1) {
             scope.spawn(|| {
@@ -201,6 +266,58 @@ pub struct Report {
     /// One letter per episode in seed order (`S` success, `C` collision, `K` stuck, `T` time limit),
     /// so paired comparisons can be recomputed from the JSON alone.
     pub outcomes: String,
+    /// In the case world, the outcomes per case group (vehicle count), smallest first.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub groups: Vec<GroupRate>,
+}
+
+/// One case group's outcomes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GroupRate {
+    /// Vehicles per case in this group.
+    pub vehicles: usize,
+    pub episodes: usize,
+    pub success: usize,
+    pub collision: usize,
+    pub stuck: usize,
+}
+
+impl GroupRate {
+    pub fn success_rate(&self) -> f64 {
+        self.success as f64 / self.episodes.max(1) as f64
+    }
+}
+
+/// Outcomes of `results` per case group of `sc` (empty in open traffic).
+pub fn by_group(sc: &Scenario, results: &[EpisodeSummary]) -> Vec<GroupRate> {
+    let mut out: Vec<GroupRate> = Vec::new();
+    for r in results {
+        let Some(g) = sc.case_group(r.seed) else {
+            return Vec::new();
+        };
+        let i = match out.iter().position(|x| x.vehicles == g) {
+            Some(i) => i,
+            None => {
+                out.push(GroupRate {
+                    vehicles: g,
+                    episodes: 0,
+                    success: 0,
+                    collision: 0,
+                    stuck: 0,
+                });
+                out.len() - 1
+            }
+        };
+        let x = &mut out[i];
+        x.episodes += 1;
+        match r.outcome {
+            Outcome::Success => x.success += 1,
+            Outcome::Collision => x.collision += 1,
+            _ => x.stuck += 1,
+        }
+    }
+    out.sort_by_key(|x| x.vehicles);
+    out
 }
 
 impl Report {
@@ -230,7 +347,14 @@ impl Report {
             mean_success_time_s: succ_times.iter().sum::<f64>() / succ_times.len().max(1) as f64,
             wall_time_s,
             outcomes: results.iter().map(|r| outcome_letter(r.outcome)).collect(),
+            groups: Vec::new(),
         }
+    }
+
+    /// The same report with its per-group breakdown in `sc` (a no-op in open traffic).
+    pub fn grouped(mut self, sc: &Scenario, results: &[EpisodeSummary]) -> Report {
+        self.groups = by_group(sc, results);
+        self
     }
 
     /// Per-episode successes in seed order.
@@ -261,6 +385,17 @@ impl Report {
             "  ({} of the stuck hit the time limit; mean {:.1} decisions per episode, successes take {:.1} s; {:.1} s wall)\n",
             self.timeouts, self.mean_steps, self.mean_success_time_s, self.wall_time_s
         );
+        for g in &self.groups {
+            s += &format!(
+                "  {} vehicle{:<2} {:>6.1}% success, {} collision, {} stuck of {}\n",
+                g.vehicles,
+                if g.vehicles == 1 { "" } else { "s" },
+                100.0 * g.success_rate(),
+                g.collision,
+                g.stuck,
+                g.episodes
+            );
+        }
         s
     }
 }
@@ -371,7 +506,7 @@ pub fn bench_decisions(sc: &Scenario, seconds: f64) -> Bench {
     let t0 = std::time::Instant::now();
     let (mut decisions, mut episodes) = (0u64, 0u64);
     while t0.elapsed().as_secs_f64() < seconds {
-        let r = run_episode(sc, episode_seed(0xbe9c, episodes), &mut sim::Baseline);
+        let r = run_episode(sc, sc.episode_key(0xbe9c, episodes), &mut sim::Baseline);
         decisions += r.steps as u64;
         episodes += 1;
     }

@@ -37,8 +37,10 @@ enum RulePolicy {
 /// Seeds and threads of a paired evaluation (every policy runs the same episodes).
 #[derive(clap::Args)]
 struct PairedArgs {
-    #[arg(long, default_value_t = 1000)]
-    episodes: usize,
+    /// Episodes (default: 1000 in open traffic; every case once in the case world, whose first N
+    /// follow an interleaved order covering every group).
+    #[arg(long)]
+    episodes: Option<usize>,
     /// Base seed; episode i uses a seed derived from it and i.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -48,16 +50,14 @@ struct PairedArgs {
 }
 
 impl PairedArgs {
-    /// (episodes, base seed, threads), refusing an empty evaluation.
-    fn checked(&self) -> Result<(usize, u64, usize)> {
-        if self.episodes == 0 {
-            bail!("--episodes must be at least 1");
-        }
+    /// (episodes, base seed, threads) for scenario `sc`, refusing an empty evaluation.
+    fn checked(&self, sc: &sim::Scenario) -> Result<(usize, u64, usize)> {
+        let episodes = eval::episodes_for(sc, self.episodes)?;
         let threads = self
             .threads
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
             .max(1);
-        Ok((self.episodes, self.seed, threads))
+        Ok((episodes, self.seed, threads))
     }
 }
 
@@ -113,9 +113,13 @@ enum Cmd {
         paired: PairedArgs,
         #[command(flatten)]
         ubrl: UbrlArgs,
-        /// Also write the table as JSON here (default: <run>/stages.json).
+        /// Also write the table as JSON here (default: <run>/stages.json, or stages_<world>.json).
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Where to evaluate: `trained` (the run's own world), `open` (open traffic, same timing and
+        /// observation) or `jitter:SEED` (the case library with every vehicle moved ±2 m, ±1 m/s).
+        #[arg(long, default_value = "trained")]
+        world: String,
     },
     /// UBRL success and DRL activation over a range of p_thres or n_thres values, or of count-cell
     /// widths over other vehicles (vehicle_step, the stage's table re-binned), at one or more stages.
@@ -195,6 +199,11 @@ enum Cmd {
         #[arg(long)]
         run: PathBuf,
     },
+    /// Write the config's case library (jitter applied) as a library file, to edit or to pin.
+    Library {
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Single-thread baseline decisions per second, planning and physics included.
     Bench {
         #[arg(long, default_value_t = 5.0)]
@@ -210,6 +219,20 @@ fn load_scenario(path: Option<&Path>) -> Result<sim::Scenario> {
         None => sim::Config::default(),
     };
     Ok(sim::Scenario::new(cfg))
+}
+
+/// The scenario a run's stages were trained in (from the first stage whose meta.json loads), in
+/// `world`.
+fn run_scenario(run: &Path, world: eval::World) -> Result<sim::Scenario> {
+    for dir in eval::stages::stage_dirs(run)? {
+        if let Ok(meta) = learner::train::Stage::load_meta(&dir) {
+            return Ok(sim::Scenario::new(world.apply(&meta.scenario)?));
+        }
+    }
+    bail!(
+        "no stage under {} has a readable meta.json",
+        run.join("stages").display()
+    )
 }
 
 fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
@@ -248,7 +271,7 @@ fn main() -> Result<()> {
     let sc = load_scenario(cli.config.as_deref())?;
     match cli.cmd {
         Cmd::Baseline { paired, policy, json } => {
-            let (episodes, seed, threads) = paired.checked()?;
+            let (episodes, seed, threads) = paired.checked(&sc)?;
             let name = match policy {
                 RulePolicy::Baseline => "baseline",
                 RulePolicy::Oracle => "oracle",
@@ -262,7 +285,7 @@ fn main() -> Result<()> {
                 RulePolicy::Gap => run_parallel(&sc, seed, episodes, threads, sim::GapRule::default, || pb.inc(1)),
             };
             pb.finish_and_clear();
-            let report = Report::new(name, seed, &results, t0.elapsed().as_secs_f64());
+            let report = Report::new(name, seed, &results, t0.elapsed().as_secs_f64()).grouped(&sc, &results);
             print!("{}", report.render());
             if let Some(p) = json {
                 write_json(&p, &report)?;
@@ -286,12 +309,16 @@ fn main() -> Result<()> {
             paired,
             ubrl,
             json,
+            world,
         } => {
-            let (episodes, seed, threads) = paired.checked()?;
+            let world = eval::World::parse(&world).map_err(anyhow::Error::msg)?;
+            let (episodes, seed, threads) = paired.checked(&run_scenario(&run, world)?)?;
             let params = ubrl.params();
-            let rows = eval::stages::evaluate(&run, episodes, seed, threads, params, |what| progress(episodes, what))?;
+            let rows = eval::stages::evaluate(&run, world, episodes, seed, threads, params, |what| {
+                progress(episodes, what)
+            })?;
             print!("{}", eval::stages::render(&rows));
-            let out = json.unwrap_or_else(|| run.join("stages.json"));
+            let out = json.unwrap_or_else(|| run.join(format!("stages{}.json", world.suffix())));
             write_json(&out, &rows)?;
             let csv = out.with_extension("csv");
             eval::write_atomic(&csv, eval::stages::csv(&rows).as_bytes())?;
@@ -316,7 +343,7 @@ fn main() -> Result<()> {
             paired,
             ubrl,
         } => {
-            let (episodes, seed, threads) = paired.checked()?;
+            let (episodes, seed, threads) = paired.checked(&run_scenario(&run, eval::World::Trained)?)?;
             let values = if values.is_empty() {
                 match param {
                     eval::sweep::Param::PThres => (0..=10).map(|i| i as f64 / 10.0).collect(),
@@ -341,7 +368,7 @@ fn main() -> Result<()> {
             println!("wrote {}.{{json,csv,png}} and {}", base.display(), act.display());
         }
         Cmd::Calibrate { run, paired } => {
-            let (episodes, seed, threads) = paired.checked()?;
+            let (episodes, seed, threads) = paired.checked(&run_scenario(&run, eval::World::Trained)?)?;
             let rows = eval::calibrate::calibrate(&run, episodes, seed, threads, |w| progress(episodes, w))?;
             print!("{}", eval::calibrate::render(&rows));
             write_json(&run.join("calibrate.json"), &rows)?;
@@ -355,7 +382,7 @@ fn main() -> Result<()> {
             every,
             paired,
         } => {
-            let (episodes, seed, threads) = paired.checked()?;
+            let (episodes, seed, threads) = paired.checked(&run_scenario(&run, eval::World::Trained)?)?;
             let dir = eval::sweep::resolve_stages(&run, &[stage])?.remove(0);
             let pb = progress(episodes, "deviations");
             let d = eval::deviations::deviations(&dir, episodes, seed, every, threads, || pb.inc(1))?;
@@ -424,6 +451,13 @@ fn main() -> Result<()> {
                     .join("\n")
             );
             println!("\nwrote {}", p.display());
+        }
+        Cmd::Library { out } => {
+            let Some(lib) = &sc.library else {
+                bail!("the scenario is open traffic; set [scenario] kind = \"cases\" in --config");
+            };
+            eval::write_atomic(&out, lib.to_toml().as_bytes())?;
+            println!("{} cases ({}); wrote {}", lib.cases.len(), lib.name, out.display());
         }
         Cmd::Bench { seconds, json } => {
             if !(seconds.is_finite() && seconds > 0.0) {

@@ -55,8 +55,10 @@ pub fn stage_dirs(run: &Path) -> Result<Vec<PathBuf>> {
     Ok(v)
 }
 
+#[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     run: &Path,
+    world: crate::World,
     episodes: usize,
     seed: u64,
     threads: usize,
@@ -94,7 +96,10 @@ pub fn evaluate(
                 continue;
             }
         };
-        let sc = sim::Scenario::new(stage.meta.scenario.clone());
+        let sc = match world.apply(&stage.meta.scenario) {
+            Ok(c) => sim::Scenario::new(c),
+            Err(e) => bail!("stage {name}: {e}"),
+        };
         let base = match &baseline {
             Some(b) => b.clone(),
             None => {
@@ -102,7 +107,7 @@ pub fn evaluate(
                 let t = std::time::Instant::now();
                 let r = run_parallel(&sc, seed, episodes, threads, || sim::Baseline, || pb.inc(1));
                 pb.finish_and_clear();
-                let rep = Report::new("baseline", seed, &r, t.elapsed().as_secs_f64());
+                let rep = Report::new("baseline", seed, &r, t.elapsed().as_secs_f64()).grouped(&sc, &r);
                 baseline = Some(rep.clone());
                 rep
             }
@@ -120,11 +125,11 @@ pub fn evaluate(
             || pb.inc(1),
         );
         pb.finish_and_clear();
-        let drl = Report::new("drl", seed, &r, t.elapsed().as_secs_f64());
+        let drl = Report::new("drl", seed, &r, t.elapsed().as_secs_f64()).grouped(&sc, &r);
         let pb = bar(&format!("{name} ubrl"));
         let t = std::time::Instant::now();
         let (r, stats) = run_ubrl(&sc, &stage, params, seed, episodes, threads, &pb);
-        let ubrl = Report::new("ubrl", seed, &r, t.elapsed().as_secs_f64());
+        let ubrl = Report::new("ubrl", seed, &r, t.elapsed().as_secs_f64()).grouped(&sc, &r);
         let eval_seconds = t_stage.elapsed().as_secs_f64();
         let base_succ = base.successes();
         rows.push(StageRow {
@@ -180,7 +185,7 @@ pub fn run_ubrl(
 fn count_queries_per_s(sc: &sim::Scenario, counts: &learner::counts::TrainCounts) -> f64 {
     let mut states = Vec::new();
     for i in 0..5 {
-        let mut ep = sc.episode(sim::episode_seed(0xc0, i));
+        let mut ep = sc.episode(sc.episode_key(0xc0, i));
         loop {
             let mut o = Vec::new();
             ep.observation(&mut o);

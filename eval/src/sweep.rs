@@ -154,7 +154,10 @@ pub fn sweep(
             let r = run_parallel(&sc, seed, episodes, threads, || sim::Baseline, || pb.inc(1));
             pb.finish_and_clear();
             let hashes = r.iter().map(|e| e.hash).collect();
-            baseline = Some((Report::new("baseline", seed, &r, t.elapsed().as_secs_f64()), hashes));
+            baseline = Some((
+                Report::new("baseline", seed, &r, t.elapsed().as_secs_f64()).grouped(&sc, &r),
+                hashes,
+            ));
         }
         let (base, base_hashes) = baseline.as_ref().unwrap();
         let base_succ = base.successes();
@@ -168,7 +171,7 @@ pub fn sweep(
             let t = std::time::Instant::now();
             let (r, stats) = crate::stages::run_ubrl(&sc, &stage, p, seed, episodes, threads, &pb);
             let identical = r.iter().zip(base_hashes).all(|(e, &h)| e.hash == h);
-            let ubrl = Report::new("ubrl", seed, &r, t.elapsed().as_secs_f64());
+            let ubrl = Report::new("ubrl", seed, &r, t.elapsed().as_secs_f64()).grouped(&sc, &r);
             rows.push(SweepRow {
                 stage: name.clone(),
                 frames: stage.meta.frames,

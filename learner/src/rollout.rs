@@ -51,7 +51,8 @@ pub struct StepOut {
 pub struct Worker {
     pub id: u32,
     base: u64,
-    /// `repeat_cases`: episodes cycle `episode_seed(run seed, 0..k)` (base, k).
+    /// Cycled episodes: `Scenario::episode_key(run seed, 0..k)` (base, k): the first k of
+    /// `repeat_cases`, or the whole case library.
     cases: Option<(u64, u64)>,
     /// A time limit ends the episode without making its last state terminal.
     bootstrap_timeouts: bool,
@@ -90,12 +91,17 @@ pub struct WorkerState {
 impl Worker {
     /// Actor `id` of `run`, its own draws seeded `seed`: its episodes and draws depend on nothing
     /// else. With `run.repeat_cases = k` it cycles the run's first k evaluation episodes
-    /// (`episode_seed(run.seed, i)`), starting at case `id mod k`.
+    /// (`sc.episode_key(run.seed, i)`), starting at case `id mod k`; in the case world, without
+    /// `repeat_cases`, it cycles the whole library the same way.
     pub fn new(sc: &Scenario, seed: u64, id: u32, run: &RunConfig) -> Worker {
         let base = seed.wrapping_mul(1_000_003).wrapping_add(id as u64);
         let mut rng = ChaCha8Rng::seed_from_u64(base ^ 0xac70);
-        let cases = (run.repeat_cases > 0).then_some((run.seed, run.repeat_cases));
-        let first = case_seed(base, cases, id, 0);
+        let cases = match (run.repeat_cases, sc.n_cases() as u64) {
+            (0, 0) => None,
+            (0, n) => Some((run.seed, n)),
+            (k, _) => Some((run.seed, k)),
+        };
+        let first = case_seed(sc, base, cases, id, 0);
         Worker {
             id,
             base,
@@ -137,9 +143,9 @@ impl Worker {
         out
     }
 
-    /// Seed of this worker's `i`-th episode.
-    fn episode_seed(&self, i: u64) -> u64 {
-        case_seed(self.base, self.cases, self.id, i)
+    /// Key of this worker's `i`-th episode.
+    fn episode_key(&self, sc: &Scenario, i: u64) -> u64 {
+        case_seed(sc, self.base, self.cases, self.id, i)
     }
 
     /// Rebuild a worker from [`state`](Self::state): the episode is re-simulated from its seed with
@@ -159,7 +165,7 @@ impl Worker {
             return Err(format!("{} pending records for n = {}", pending.len(), run.n_step));
         }
         w.nstep.restore(pending);
-        w.ep = sc.episode(w.episode_seed(w.episodes));
+        w.ep = sc.episode(w.episode_key(sc, w.episodes));
         for &a in &st.actions {
             w.ep.step(a as usize).expect("recorded actions are valid");
         }
@@ -214,7 +220,7 @@ impl Worker {
             self.actions.clear();
             self.held = None;
             self.episodes += 1;
-            self.ep = sc.episode(self.episode_seed(self.episodes));
+            self.ep = sc.episode(self.episode_key(sc, self.episodes));
             self.head = self.rng.gen_range(0..self.heads);
         }
         Ok(StepOut {
@@ -225,10 +231,10 @@ impl Worker {
     }
 }
 
-/// Seed of episode `i` of worker `id` (own stream `base`, or case `(id + i) mod k` of `cases`).
-fn case_seed(base: u64, cases: Option<(u64, u64)>, id: u32, i: u64) -> u64 {
+/// Key of episode `i` of worker `id` (own stream `base`, or case `(id + i) mod k` of `cases`).
+fn case_seed(sc: &Scenario, base: u64, cases: Option<(u64, u64)>, id: u32, i: u64) -> u64 {
     match cases {
-        Some((seed, k)) => episode_seed(seed, (id as u64 % k + i % k) % k),
+        Some((seed, k)) => sc.episode_key(seed, (id as u64 % k + i % k) % k),
         None => episode_seed(base, i),
     }
 }

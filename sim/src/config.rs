@@ -35,11 +35,71 @@ impl Range {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Config {
+    pub scenario: ScenarioConfig,
     pub sim: SimConfig,
     pub ego: EgoConfig,
     pub traffic: TrafficConfig,
     pub planner: PlannerConfig,
     pub obs: ObsConfig,
+}
+
+/// Which world episodes come from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WorldKind {
+    /// Open traffic: random, interactive drivers spawned continuously; an episode is a seed.
+    #[default]
+    Open,
+    /// The case library: fixed deterministic cases; an episode is a case index.
+    Cases,
+}
+
+/// The world and, for `cases`, the library.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ScenarioConfig {
+    pub kind: WorldKind,
+    /// `paper` (built in: the authors' 1,320 cases) or a library file, relative to the config file.
+    pub library: String,
+    /// Jitter every case vehicle's position (±2 m) and speed (±1 m/s) with this seed: a held-out
+    /// library the learner never trained on.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub jitter: Option<u64>,
+    /// The ego starts at rest this far (m) before the near lane's centre line.
+    pub ego_start: f64,
+    /// A library file's contents, read by [`Config::load`] (so a config travels whole to actors and
+    /// into stage checkpoints); empty for the built-in library.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cases: Option<crate::cases::CaseLibrary>,
+}
+
+impl Default for ScenarioConfig {
+    fn default() -> Self {
+        ScenarioConfig {
+            kind: WorldKind::Open,
+            library: "paper".into(),
+            jitter: None,
+            ego_start: 8.2,
+            cases: None,
+        }
+    }
+}
+
+impl ScenarioConfig {
+    /// The case library this config names (jitter applied), or `None` in open traffic.
+    pub fn library(&self) -> Option<crate::cases::CaseLibrary> {
+        if self.kind != WorldKind::Cases {
+            return None;
+        }
+        let lib = match &self.cases {
+            Some(l) => l.clone(),
+            None => crate::cases::CaseLibrary::paper(),
+        };
+        Some(match self.jitter {
+            Some(seed) => lib.jittered(seed, 2.0, 1.0),
+            None => lib,
+        })
+    }
 }
 
 /// Episode timing and termination.
@@ -292,12 +352,24 @@ impl Config {
         Ok(cfg)
     }
 
+    /// Read, parse and validate a config file; a library file it names is read too (relative to it).
     pub fn load(path: &FsPath) -> Result<Config, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            path: path.display().to_string(),
-            source,
-        })?;
-        Config::from_toml(&text)
+        let read = |p: &FsPath| {
+            std::fs::read_to_string(p).map_err(|source| ConfigError::Read {
+                path: p.display().to_string(),
+                source,
+            })
+        };
+        let mut cfg: Config = toml::from_str(&read(path)?)?;
+        let sc = &mut cfg.scenario;
+        if sc.kind == WorldKind::Cases && sc.library != "paper" && sc.cases.is_none() {
+            let p = path.parent().unwrap_or(FsPath::new("")).join(&sc.library);
+            let lib = crate::cases::CaseLibrary::from_toml(&read(&p)?)
+                .map_err(|e| ConfigError::Invalid(format!("case library {}: {e}", p.display())))?;
+            sc.cases = Some(lib);
+        }
+        cfg.validate()?;
+        Ok(cfg)
     }
 
     /// Number of discrete actions: every lattice candidate plus the brake trajectory.
@@ -311,6 +383,7 @@ impl Config {
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {
+        self.validate_scenario()?;
         let s = &self.sim;
         positive("sim.decision_dt", s.decision_dt)?;
         if s.substeps == 0 {
@@ -465,6 +538,31 @@ impl Config {
             )));
         }
         Ok(())
+    }
+}
+
+impl Config {
+    fn validate_scenario(&self) -> Result<(), ConfigError> {
+        let sc = &self.scenario;
+        if !(sc.ego_start.is_finite() && (2.0..=60.0).contains(&sc.ego_start)) {
+            return Err(ConfigError::Invalid(format!(
+                "scenario.ego_start must lie in [2, 60] m, got {}",
+                sc.ego_start
+            )));
+        }
+        if sc.kind != WorldKind::Cases {
+            return Ok(());
+        }
+        if sc.library != "paper" && sc.cases.is_none() {
+            return Err(ConfigError::Invalid(format!(
+                "scenario.library {:?} is a file: load the config from its file so the library is read",
+                sc.library
+            )));
+        }
+        let reach = self.traffic.road_half_length - 10.0;
+        let lib = sc.library().expect("kind is cases");
+        lib.validate(reach)
+            .map_err(|e| ConfigError::Invalid(format!("case library {:?}: {e}", sc.library)))
     }
 }
 

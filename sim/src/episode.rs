@@ -1,6 +1,7 @@
 //! One episode of the unprotected left turn: planning with state continuity, stepping, termination,
 //! reward, and the two rule-based policies (the lattice baseline and the privileged oracle).
 
+use crate::cases::CaseLibrary;
 use crate::config::Config;
 use crate::map::Map;
 use crate::obs::observe;
@@ -54,12 +55,15 @@ impl StepInfo {
     }
 }
 
-/// Shared, immutable per-config data: the validated config, the map and the planner.
+/// Shared, immutable per-config data: the validated config, the map, the planner and, in the case
+/// world, the library with its evaluation order.
 #[derive(Clone, Debug)]
 pub struct Scenario {
     pub cfg: Arc<Config>,
     pub map: Arc<Map>,
     pub planner: Arc<Planner>,
+    pub library: Option<Arc<CaseLibrary>>,
+    order: Arc<Vec<u32>>,
 }
 
 impl Scenario {
@@ -67,15 +71,42 @@ impl Scenario {
     pub fn new(cfg: Config) -> Scenario {
         let map = Arc::new(Map::new(&cfg));
         let planner = Arc::new(Planner::new(&cfg));
+        let library = cfg.scenario.library().map(Arc::new);
+        let order = Arc::new(library.as_ref().map_or_else(Vec::new, |l| l.order()));
         Scenario {
             cfg: Arc::new(cfg),
             map,
             planner,
+            library,
+            order,
         }
     }
 
-    pub fn episode(&self, seed: u64) -> Episode {
-        Episode::new(self, seed)
+    /// Episode `key`: a seed in open traffic, a case index (modulo the library) in the case world.
+    pub fn episode(&self, key: u64) -> Episode {
+        Episode::new(self, key)
+    }
+
+    /// The key of episode `i` of an evaluation or a training cycle with base seed `base`: a derived
+    /// seed in open traffic ([`episode_seed`]); in the case world the `i`-th case of the library's
+    /// interleaved order, cycling (the base seed plays no part: the cases are the experiment).
+    pub fn episode_key(&self, base: u64, i: u64) -> u64 {
+        if self.order.is_empty() {
+            episode_seed(base, i)
+        } else {
+            self.order[(i % self.order.len() as u64) as usize] as u64
+        }
+    }
+
+    /// Number of cases in the library (0 in open traffic): one evaluation covers each once.
+    pub fn n_cases(&self) -> usize {
+        self.order.len()
+    }
+
+    /// Group (vehicle count) of episode `key` in the case world.
+    pub fn case_group(&self, key: u64) -> Option<usize> {
+        let lib = self.library.as_ref()?;
+        Some(lib.group((key % lib.cases.len() as u64) as usize))
     }
 }
 
@@ -95,7 +126,13 @@ pub struct Episode {
 
 impl Episode {
     pub fn new(sc: &Scenario, seed: u64) -> Episode {
-        let world = World::new(sc.cfg.clone(), sc.map.clone(), seed);
+        let world = match &sc.library {
+            Some(lib) => {
+                let case = (seed % lib.cases.len() as u64) as usize;
+                World::from_case(sc.cfg.clone(), sc.map.clone(), lib, case)
+            }
+            None => World::new(sc.cfg.clone(), sc.map.clone(), seed),
+        };
         let mut hash = 0xcbf29ce484222325;
         world.hash_into(&mut hash);
         Episode {

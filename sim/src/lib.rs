@@ -4,6 +4,7 @@
 //! **Invariant**: nothing in this crate does IO. An episode is a pure function of (config, seed,
 //! actions).
 
+pub mod cases;
 pub mod config;
 pub mod control;
 pub mod episode;
@@ -15,7 +16,8 @@ pub mod planner;
 pub mod poly;
 pub mod world;
 
-pub use config::{Config, ConfigError};
+pub use cases::{Case, CaseLibrary, Side};
+pub use config::{Config, ConfigError, WorldKind};
 pub use episode::{
     episode_seed, run_episode, Baseline, BatchPolicy, Episode, EpisodeError, EpisodeSummary, GapRule, Oracle, Outcome,
     Policy, Scenario, StepInfo,

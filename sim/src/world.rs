@@ -25,6 +25,9 @@ pub struct Driver {
     /// Drawn from `traffic.ignore_ego_prob`; `ignores_ego` was decided with it at spawn.
     pub ignore_prob: f64,
     pub ignores_ego: bool,
+    /// Forward corridor it reacts to: `lookahead_time` s of travel, at least `min_lookahead` m.
+    pub lookahead_time: f64,
+    pub min_lookahead: f64,
 }
 
 /// A surrounding vehicle.
@@ -104,18 +107,29 @@ fn uniform(rng: &mut ChaCha8Rng, r: crate::config::Range) -> f64 {
 impl World {
     /// A fresh episode: the ego somewhere on the stem, traffic already flowing on both approaches.
     pub fn new(cfg: Arc<Config>, map: Arc<Map>, seed: u64) -> World {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let start_s = map.ego_s_entry - uniform(&mut rng, cfg.ego.start_distance);
-        let v0 = uniform(&mut rng, cfg.ego.start_speed);
-        let p = map.ego_path.pose(start_s);
+        let mut w = World::new_empty(cfg, map, seed);
+        let start_s = w.map.ego_s_entry - uniform(&mut w.rng, w.cfg.ego.start_distance);
+        let v0 = uniform(&mut w.rng, w.cfg.ego.start_speed);
+        let p = w.map.ego_path.pose(start_s);
+        (w.ego.x, w.ego.y, w.ego.yaw, w.ego.v, w.ego.s) = (p.x, p.y, p.yaw, v0, start_s);
+        w.next_spawn = [0.0; 2];
+        w.populate(Approach::FromLeft);
+        w.populate(Approach::FromRight);
+        w
+    }
+
+    /// The ego at the stem's start, no traffic, no spawning.
+    fn new_empty(cfg: Arc<Config>, map: Arc<Map>, seed: u64) -> World {
+        let rng = ChaCha8Rng::seed_from_u64(seed);
+        let p = map.ego_path.pose(0.0);
         let ego = Ego {
             x: p.x,
             y: p.y,
             yaw: p.yaw,
-            v: v0,
+            v: 0.0,
             acc: 0.0,
             steer: 0.0,
-            s: start_s,
+            s: 0.0,
             d: 0.0,
             pid: SpeedPid::new(cfg.ego.pid_kp, cfg.ego.pid_ki, cfg.ego.pid_kd),
         };
@@ -126,7 +140,7 @@ impl World {
             max_steer: cfg.ego.max_steer,
             max_steer_rate: cfg.ego.max_steer_rate,
         };
-        let mut w = World {
+        World {
             limits,
             cfg,
             map,
@@ -134,11 +148,60 @@ impl World {
             time: 0.0,
             ego,
             npcs: Vec::new(),
-            next_spawn: [0.0; 2],
+            next_spawn: [f64::INFINITY; 2],
             next_id: 0,
-        };
-        w.populate(Approach::FromLeft);
-        w.populate(Approach::FromRight);
+        }
+    }
+
+    /// A case-library episode: the ego at rest `ego_start` m before the near lane's centre, the
+    /// case's vehicles where the case puts them, each with the library's fixed driver, no spawning.
+    pub fn from_case(cfg: Arc<Config>, map: Arc<Map>, lib: &crate::cases::CaseLibrary, case: usize) -> World {
+        let mut w = World::new_empty(cfg, map, case as u64);
+        let wd = w.map.lane_width;
+        let start_s = w.map.ego_s_entry + wd / 2.0 - w.cfg.scenario.ego_start;
+        let p = w.map.ego_path.pose(start_s);
+        (w.ego.x, w.ego.y, w.ego.yaw, w.ego.v, w.ego.s) = (p.x, p.y, p.yaw, 0.0, start_s);
+        let d = &lib.driver;
+        let r_main = w.cfg.traffic.road_half_length;
+        for v in &lib.cases[case].vehicles {
+            let (route, s) = match v.side {
+                crate::cases::Side::Left => (
+                    if v.turn { EAST_RIGHT } else { EAST_STRAIGHT },
+                    r_main + wd / 2.0 - v.offset,
+                ),
+                crate::cases::Side::Right => (
+                    if v.turn { WEST_LEFT } else { WEST_STRAIGHT },
+                    r_main - wd / 2.0 - v.offset,
+                ),
+            };
+            let driver = Driver {
+                desired_speed: v.desired_speed.unwrap_or(d.desired_speed),
+                time_headway: d.time_headway,
+                min_gap: d.min_gap,
+                accel: d.accel,
+                comfort_brake: d.comfort_brake,
+                ignore_prob: 0.0,
+                ignores_ego: false,
+                lookahead_time: d.lookahead_time,
+                min_lookahead: d.min_lookahead,
+            };
+            let mut npc = Npc {
+                id: w.next_id,
+                route,
+                s,
+                v: v.speed,
+                acc: 0.0,
+                x: 0.0,
+                y: 0.0,
+                yaw: 0.0,
+                length: d.vehicle_length,
+                width: w.cfg.traffic.vehicle_width,
+                driver,
+            };
+            w.next_id += 1;
+            w.update_pose(&mut npc);
+            w.npcs.push(npc);
+        }
         w
     }
 
@@ -198,6 +261,8 @@ impl World {
             comfort_brake: uniform(&mut self.rng, tc.comfort_brake),
             ignore_prob,
             ignores_ego: self.rng.gen::<f64>() < ignore_prob,
+            lookahead_time: tc.lookahead_time,
+            min_lookahead: tc.min_lookahead,
         };
         let length = uniform(&mut self.rng, tc.vehicle_length);
         let id = self.next_id;
@@ -250,9 +315,8 @@ impl World {
     /// Nearest obstacle in `n`'s forward corridor: (gap in metres, its speed along the route).
     fn leader(&self, i: usize) -> Option<(f64, f64)> {
         let n = &self.npcs[i];
-        let tc = &self.cfg.traffic;
         let path = &self.map.routes[n.route].path;
-        let look = tc.min_lookahead.max(n.v * tc.lookahead_time);
+        let look = n.driver.min_lookahead.max(n.v * n.driver.lookahead_time);
         let mut best: Option<(f64, f64)> = None;
         let mut consider = |px: f64, py: f64, yaw: f64, v: f64, len: f64, wid: f64, any_heading: bool| {
             let (dx, dy) = (px - n.x, py - n.y);
@@ -503,6 +567,8 @@ mod tests {
             comfort_brake: 2.0,
             ignore_prob: 0.0,
             ignores_ego: false,
+            lookahead_time: 4.0,
+            min_lookahead: 25.0,
         }
     }
 
