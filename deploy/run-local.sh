@@ -10,7 +10,8 @@
 # paper's protocol: the library, 300,000 decisions, a stage every 20,000, run "paper", plus the two
 # held-out evaluations (jittered library, open traffic). `open`: open traffic at 10 Hz, 20,000
 # frames, 300 evaluation episodes, run "open". N = 2 actors.
-# Ports: UBRL_REPLAY_PORT (50051), UBRL_LEARNER_PORT (50052); iceoryx2 service: UBRL_IPC_SERVICE.
+# Ports: UBRL_REPLAY_PORT (50051), UBRL_LEARNER_PORT (50052); iceoryx2 service: UBRL_IPC_SERVICE;
+# output under UBRL_RUNS_DIR (runs); UBRL_BIN_DIR runs prebuilt binaries instead of building.
 set -euo pipefail
 
 cd "$(dirname "$0")/.."
@@ -36,7 +37,7 @@ while [[ $# -gt 0 ]]; do
     --stage-every) STAGE_EVERY=$2; shift 2 ;;
     --config) CONFIG=(--config "$2"); shift 2 ;;
     --scenario-config) SCENARIO=(--scenario-config "$2"); shift 2 ;;
-    -h|--help) sed -n '2,13p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,14p' "$0"; exit 0 ;;
     *) echo "run-local.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -52,12 +53,17 @@ fi
 REPLAY_PORT=${UBRL_REPLAY_PORT:-50051}
 LEARNER_PORT=${UBRL_LEARNER_PORT:-50052}
 IPC=${UBRL_IPC_SERVICE:-ubrl/replay/transitions/v1}
-RUN_DIR=runs/$RUN
+RUNS_DIR=${UBRL_RUNS_DIR:-runs}
+RUN_DIR=$RUNS_DIR/$RUN
 LOGS=$RUN_DIR/logs
 
-echo "building (release)..."
-cargo build --release -q -p replay -p learner -p actor -p eval
-BIN=target/release
+if [[ -n ${UBRL_BIN_DIR:-} ]]; then
+  BIN=$UBRL_BIN_DIR
+else
+  echo "building (release)..."
+  cargo build --release -q -p replay -p learner -p actor -p eval
+  BIN=target/release
+fi
 mkdir -p "$LOGS"
 
 PIDS=()
@@ -104,13 +110,13 @@ else
   # The replay service holds the run's buffer; its capacity, alpha and samples-per-insert limit come
   # from the run config (so actors cannot outrun the learner).
   RCFG=$LOGS/replay.toml
-  "$BIN/learner" replay-config --run "$RUN" --frames "$FRAMES" "${CONFIG[@]}" "${SCENARIO[@]}" >"$RCFG"
+  "$BIN/learner" replay-config --run "$RUN" --runs-dir "$RUNS_DIR" --frames "$FRAMES" "${CONFIG[@]}" "${SCENARIO[@]}" >"$RCFG"
   "$BIN/replay" serve --config "$RCFG" --grpc-addr "127.0.0.1:$REPLAY_PORT" --ipc-service "$IPC" \
     >"$LOGS/replay.log" 2>&1 &
   PIDS+=($!)
   wait_for "$LOGS/replay.log" "replay ready" 30 "${PIDS[0]}" "$LOGS/replay.log"
 
-  "$BIN/learner" serve --run "$RUN" --frames "$FRAMES" --stage-every "$STAGE_EVERY" \
+  "$BIN/learner" serve --run "$RUN" --runs-dir "$RUNS_DIR" --frames "$FRAMES" --stage-every "$STAGE_EVERY" \
     --replay "127.0.0.1:$REPLAY_PORT" --listen "127.0.0.1:$LEARNER_PORT" "${CONFIG[@]}" "${SCENARIO[@]}" \
     >"$LOGS/learner.log" 2>"$LOGS/learner.err" &
   LEARNER=$!

@@ -343,8 +343,9 @@ impl Report {
             collision,
             stuck,
             timeouts: count(&|o| o == Outcome::Timeout),
-            mean_steps: results.iter().map(|r| r.steps as f64).sum::<f64>() / n.max(1) as f64,
-            mean_success_time_s: succ_times.iter().sum::<f64>() / succ_times.len().max(1) as f64,
+            // `+ 0.0`: an empty float sum is −0.0, which would print as "-0.0 s".
+            mean_steps: results.iter().map(|r| r.steps as f64).sum::<f64>() / n.max(1) as f64 + 0.0,
+            mean_success_time_s: succ_times.iter().sum::<f64>() / succ_times.len().max(1) as f64 + 0.0,
             wall_time_s,
             outcomes: results.iter().map(|r| outcome_letter(r.outcome)).collect(),
             groups: Vec::new(),
@@ -525,6 +526,20 @@ mod tests {
     use learner::counts::{CountConfig, TrainCounts};
     use learner::net::{Ensemble, NetConfig, TrainConfig};
     use learner::policy::{Drl, Ubrl};
+
+    #[test]
+    fn a_report_without_successes_prints_no_negative_zero() {
+        let r = EpisodeSummary {
+            seed: 1,
+            outcome: Outcome::Collision,
+            steps: 3,
+            sim_time: 1.5,
+            hash: 0,
+        };
+        let rep = Report::new("x", 0, &[r], 0.0);
+        assert_eq!(rep.mean_success_time_s.to_bits(), 0f64.to_bits());
+        assert!(!rep.render().contains("-0.0"), "{}", rep.render());
+    }
     use learner::ubrl::UbrlParams;
 
     /// Lockstep evaluation must give every episode exactly the result it has alone, whatever else

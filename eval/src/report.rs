@@ -281,6 +281,80 @@ pub fn claims(stages: Option<&[StageRow]>, p: Option<&Sweep>, n: Option<&Sweep>,
 }
 
 /// Write `REPORT.md` (and `claims.json`) into `run`; returns the report's path.
+/// The last evaluated stage's success per case group (empty outside the case world).
+fn groups_section(rows: &[StageRow]) -> String {
+    let Some(l) = rows.iter().rev().find(|r| r.error.is_none()) else {
+        return String::new();
+    };
+    let (Some(d), Some(u)) = (&l.drl, &l.ubrl) else {
+        return String::new();
+    };
+    if l.baseline.groups.is_empty() {
+        return String::new();
+    }
+    let mut s = format!(
+        "\n## Per case group (stage {}, {} frames)\n\n| vehicles | cases | baseline | DRL | UBRL |\n|---|---|---|---|---|\n",
+        l.stage, l.frames
+    );
+    for ((b, dr), ub) in l.baseline.groups.iter().zip(&d.groups).zip(&u.groups) {
+        s += &format!(
+            "| {} | {} | {} | {} | {} |\n",
+            b.vehicles,
+            b.episodes,
+            pct(b.success_rate()),
+            pct(dr.success_rate()),
+            pct(ub.success_rate())
+        );
+    }
+    s
+}
+
+/// The held-out evaluations (`eval stages --world ...`, files `stages_<world>.json`) at their last
+/// stage, with the same paired statistics.
+fn held_out_section(run: &Path) -> Result<String> {
+    let mut files: Vec<_> = std::fs::read_dir(run)?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            let n = p.file_name().unwrap_or_default().to_string_lossy();
+            n.starts_with("stages_") && n.ends_with(".json")
+        })
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Ok(String::new());
+    }
+    let mut s = "\n## Held-out worlds (never trained on)\n\n| world | stage | episodes | baseline | DRL | UBRL | UBRL − baseline (one-sided 95% lower bound) | p (UBRL worse) |\n|---|---|---|---|---|---|---|---|\n".to_string();
+    for f in files {
+        let world = f
+            .file_stem()
+            .unwrap()
+            .to_string_lossy()
+            .trim_start_matches("stages_")
+            .to_string();
+        let Some(rows) = read::<Vec<StageRow>>(&f)? else {
+            continue;
+        };
+        let Some(l) = rows.iter().rev().find(|r| r.error.is_none()) else {
+            continue;
+        };
+        if let (Some(d), Some(u), Some(pd)) = (&l.drl, &l.ubrl, l.ubrl_vs_baseline) {
+            s += &format!(
+                "| {world} | {} | {} | {} | {} | {} | {:+.1} pp ({:+.1}) | {:.3} |\n",
+                l.frames,
+                l.baseline.episodes,
+                pct(l.baseline.success.rate),
+                pct(d.success.rate),
+                pct(u.success.rate),
+                100.0 * pd.diff,
+                100.0 * pd.lo95_one_sided,
+                pd.p_worse
+            );
+        }
+    }
+    Ok(s)
+}
+
 pub fn write(run: &Path) -> Result<std::path::PathBuf> {
     let stages: Option<Vec<StageRow>> = read(&run.join("stages.json"))?;
     let p: Option<Sweep> = read(&run.join("sweep_p_thres.json"))?;
@@ -356,6 +430,10 @@ pub fn write(run: &Path) -> Result<std::path::PathBuf> {
             }
         }
     }
+    if let Some(rows) = &stages {
+        s += &groups_section(rows);
+    }
+    s += &held_out_section(run)?;
     for (sw, name) in [(&p, "p_thres"), (&n, "n_thres")] {
         if let Some(sw) = sw {
             s += &format!(

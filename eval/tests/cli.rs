@@ -158,7 +158,10 @@ fn bad_input_gives_clear_errors() {
     let out = eval(&["--config", cfg.to_str().unwrap(), "baseline", "--episodes", "1"]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("invalid config: planner.n must be at least 1"), "{err}");
+    assert!(
+        err.contains("invalid config: planner.n must lie in [1, 32], got 0"),
+        "{err}"
+    );
 
     std::fs::write(&cfg, "[planner]\nspeed = 3\n").unwrap();
     let out = eval(&["--config", cfg.to_str().unwrap(), "baseline", "--episodes", "1"]);
@@ -473,5 +476,86 @@ fn sweep_and_render_refuse_bad_input() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let claims = read_json(&d.join("claims.json"));
     assert!(claims.as_array().unwrap().iter().all(|c| c["verdict"] == "not_checked"));
+    std::fs::remove_dir_all(d).unwrap();
+}
+
+/// The case world through eval: every case once by default (refusing more), per-group results,
+/// p_thres = 1 reproducing the baseline case for case, and the two held-out worlds.
+#[test]
+fn the_case_library_is_evaluated_per_group_and_on_held_out_worlds() {
+    let d = tmpdir("library");
+    let run_dir = d.join("run");
+    let _ = std::fs::remove_dir_all(&run_dir);
+    let cfg_path = d.join("cases.toml");
+    std::fs::write(
+        &cfg_path,
+        "[scenario]\nkind = \"cases\"\n[sim]\ndecision_dt = 0.5\nsubsteps = 5\n",
+    )
+    .unwrap();
+    let c = cfg_path.to_str().unwrap();
+    let out = eval(&["--config", c, "baseline", "--episodes", "2000"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("exceeds the case library (1320 cases)"));
+    let out = eval(&["--config", c, "library", "--out", d.join("lib.toml").to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let lib = sim::CaseLibrary::from_toml(&std::fs::read_to_string(d.join("lib.toml")).unwrap()).unwrap();
+    assert_eq!(lib, sim::CaseLibrary::paper());
+
+    let run = learner::train::RunConfig {
+        frames: 600,
+        stage_every: 300,
+        learning_starts: 100,
+        capacity: 10_000,
+        hidden: 16,
+        ..Default::default()
+    };
+    let scfg = sim::Config::load(&cfg_path).unwrap();
+    learner::train::train(&scfg, &run, &run_dir, learner::train::TrainOptions::default(), |_| {}).unwrap();
+    let r = run_dir.to_str().unwrap();
+    let ok = |args: &[&str]| {
+        let out = eval(args);
+        assert!(
+            out.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).to_string()
+    };
+    ok(&["stages", "--run", r, "--episodes", "40", "--threads", "2"]);
+    let rows = read_json(&run_dir.join("stages.json"));
+    let row = &rows.as_array().unwrap()[1];
+    for k in ["baseline", "drl", "ubrl"] {
+        let groups = row[k]["groups"].as_array().unwrap();
+        let sizes: Vec<u64> = groups.iter().map(|g| g["vehicles"].as_u64().unwrap()).collect();
+        assert_eq!(sizes, vec![1, 2, 3, 5], "{k}: every group in the first 40 cases");
+        let n: u64 = groups.iter().map(|g| g["episodes"].as_u64().unwrap()).sum();
+        assert_eq!(n, 40);
+    }
+    ok(&[
+        "sweep",
+        "--run",
+        r,
+        "--param",
+        "p_thres",
+        "--values",
+        "1",
+        "--episodes",
+        "40",
+    ]);
+    let sw = read_json(&run_dir.join("sweep_p_thres.json"));
+    let one = &sw["rows"].as_array().unwrap()[0];
+    assert_eq!(one["identical_to_baseline"], true, "{one}");
+    assert_eq!(one["ubrl"]["outcomes"], sw["baseline"]["outcomes"]);
+    ok(&["stages", "--run", r, "--episodes", "20", "--world", "jitter:3"]);
+    let j = read_json(&run_dir.join("stages_jitter3.json"));
+    assert_eq!(j.as_array().unwrap()[0]["baseline"]["episodes"].as_u64(), Some(20));
+    ok(&["stages", "--run", r, "--episodes", "6", "--world", "open"]);
+    let o = read_json(&run_dir.join("stages_open.json"));
+    assert!(
+        o.as_array().unwrap()[0]["baseline"]["groups"].is_null(),
+        "open traffic has no groups"
+    );
+    let out = eval(&["stages", "--run", r, "--world", "maze"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown world"));
     std::fs::remove_dir_all(d).unwrap();
 }

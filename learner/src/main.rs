@@ -35,8 +35,9 @@ struct RunArgs {
     /// Updates per collected frame (overrides the run config).
     #[arg(long)]
     replay_ratio: Option<f64>,
-    /// Diagnostic: every actor cycles the first K evaluation episodes of --seed
-    /// (`eval ... --episodes K --seed S` evaluates exactly the training set); 0 = ordinary training.
+    /// Diagnostic: every actor cycles the first K evaluation episodes of --seed (in the case world
+    /// the first K cases of the evaluation order), so `eval ... --episodes K --seed S` evaluates
+    /// exactly the training set; 0 = ordinary training (the case world cycles its whole library).
     #[arg(long, value_name = "K")]
     repeat_cases: Option<u64>,
     /// Training config (TOML, fields of RunConfig); default: the latest stage's, else built in.

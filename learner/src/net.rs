@@ -954,6 +954,13 @@ impl Ensemble {
                         )));
                     }
                     let flat = t.flatten_all()?.to_vec1::<f32>()?;
+                    // A NaN or infinite weight would act silently (argmax over NaN is arbitrary).
+                    if let Some(k) = flat.iter().position(|v| !v.is_finite()) {
+                        return Err(bad(format!(
+                            "tensor {name} holds a non-finite value ({}) at index {k}",
+                            flat[k]
+                        )));
+                    }
                     let per = flat.len() / e;
                     for (h, chunk) in net.heads.iter_mut().zip(flat.chunks_exact(per)) {
                         let hp = match which {
@@ -993,6 +1000,29 @@ impl Ensemble {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Checkpoints, weight broadcasts and resumes all load through `from_bytes`: a non-finite value
+    /// anywhere is refused, naming the tensor.
+    #[test]
+    fn a_non_finite_weight_is_refused_by_name() {
+        for (bad, name) in [(f32::NAN, "online.fc4.bias"), (f32::INFINITY, "online.fc2.weight")] {
+            let mut net = Ensemble::new(cfg(), TrainConfig::default(), 5).unwrap();
+            if name.ends_with("bias") {
+                net.heads[0].online.b[3][1] = bad;
+            } else {
+                net.heads[9].online.w[1][7] = bad;
+            }
+            let bytes = net.online_to_bytes().unwrap();
+            let Err(e) = Ensemble::from_bytes(cfg(), TrainConfig::default(), 0, &bytes, Parts::Online) else {
+                panic!("a non-finite {name} was accepted");
+            };
+            let e = e.to_string();
+            assert!(e.contains(name) && e.contains("non-finite"), "{e}");
+        }
+        let net = Ensemble::new(cfg(), TrainConfig::default(), 5).unwrap();
+        let bytes = net.online_to_bytes().unwrap();
+        Ensemble::from_bytes(cfg(), TrainConfig::default(), 0, &bytes, Parts::Online).unwrap();
+    }
 
     fn cfg() -> NetConfig {
         NetConfig {

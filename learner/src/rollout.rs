@@ -376,6 +376,46 @@ mod tests {
         assert!(off.iter().take(6).all(|t| t.done == 0));
     }
 
+    /// The case world: K workers cycle the whole library (no `repeat_cases`), each case index
+    /// equally often over whole cycles, worker `id` starting at the order's case `id`.
+    #[test]
+    fn the_case_library_is_cycled_equally_by_every_actor() {
+        let mut cfg = sim::Config::default();
+        cfg.scenario.kind = sim::WorldKind::Cases;
+        let lib = sim::CaseLibrary::from_toml(
+            "[[case]]\n[[case.vehicle]]\nside = \"left\"\noffset = 30.0\n[[case]]\n[[case.vehicle]]\nside = \"right\"\noffset = 20.0\n[[case]]\n[[case.vehicle]]\nside = \"left\"\noffset = 10.0\n[[case.vehicle]]\nside = \"right\"\noffset = 40.0\n",
+        )
+        .unwrap();
+        cfg.scenario.cases = Some(lib);
+        cfg.scenario.library = "three.toml".into();
+        cfg.validate().unwrap();
+        let sc = Scenario::new(cfg);
+        let (k, actors, cycles) = (3u64, 2u32, 2u64);
+        let run = RunConfig {
+            n_step: 1,
+            ..RunConfig::default()
+        };
+        let mut visits = vec![0u64; k as usize];
+        for id in 0..actors {
+            let mut w = Worker::new(&sc, 99, id, &run);
+            for e in 0..k * cycles {
+                assert_eq!(
+                    w.ep.seed,
+                    sc.episode_key(0, (id as u64 + e) % k),
+                    "actor {id}, episode {e}"
+                );
+                visits[w.ep.seed as usize] += 1;
+                while w
+                    .step(&sc, None, 0, &ExploreParams::default())
+                    .unwrap()
+                    .outcome
+                    .is_none()
+                {}
+            }
+        }
+        assert_eq!(visits, vec![actors as u64 * cycles; k as usize]);
+    }
+
     /// `repeat_cases = k`: K workers cycle the run's first k evaluation episodes, each case equally
     /// often over whole cycles, worker `id` starting at case `id mod k`.
     #[test]

@@ -81,7 +81,8 @@ pub struct RunConfig {
     /// state (the observation holds no clock, so a terminal timeout is a value the state cannot tell).
     pub bootstrap_timeouts: bool,
     /// Diagnostic, not the default (0 = off): every actor cycles the first k evaluation episodes
-    /// `episode_seed(seed, 0..k)`, which `eval ... --episodes k --seed <seed>` evaluates exactly.
+    /// `Scenario::episode_key(seed, 0..k)`, which `eval ... --episodes k --seed <seed>` evaluates
+    /// exactly (in the case world, the first k cases of the evaluation order).
     pub repeat_cases: u64,
     /// Probability that a head trains on a transition (Bernoulli bootstrap mask).
     pub bootstrap_p: f64,

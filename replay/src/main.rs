@@ -30,7 +30,7 @@ enum Cmd {
         #[arg(long, default_value = "127.0.0.1:50051")]
         addr: String,
         /// Bearer token, if the service requires one.
-        #[arg(long, env = "UBRL_TOKEN")]
+        #[arg(long, env = "UBRL_TOKEN", hide_env_values = true)]
         token: Option<String>,
     },
     /// Buffer, ingest and gRPC benchmarks.
@@ -89,7 +89,7 @@ struct ServeArgs {
     #[arg(long)]
     grpc_addr: Option<std::net::SocketAddr>,
     /// Bearer token required on every gRPC call (required for a non-loopback address).
-    #[arg(long, env = "UBRL_TOKEN")]
+    #[arg(long, env = "UBRL_TOKEN", hide_env_values = true)]
     token: Option<String>,
     /// iceoryx2 service name of the transition stream.
     #[arg(long)]

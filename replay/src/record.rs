@@ -120,6 +120,10 @@ pub enum Reject {
     NegativePriority(f32),
     #[error("reserved byte or padding entries are not zero")]
     Reserved,
+    /// A sequence number no live actor can send: `u64::MAX`, or a jump of more than
+    /// `service::MAX_SEQ_GAP` past the next expected one (it would count that many as lost).
+    #[error("sequence number {got} is implausible (next expected {expected})")]
+    ImplausibleSeq { got: u64, expected: u64 },
 }
 
 impl Reject {
@@ -134,10 +138,11 @@ impl Reject {
             Reject::BadDone(_) => "bad_done",
             Reject::NegativePriority(_) => "negative_priority",
             Reject::Reserved => "reserved_not_zero",
+            Reject::ImplausibleSeq { .. } => "implausible_seq",
         }
     }
 
-    pub const LABELS: [&'static str; 8] = [
+    pub const LABELS: [&'static str; 9] = [
         "wrong_obs_dim",
         "non_finite",
         "action_out_of_range",
@@ -146,6 +151,7 @@ impl Reject {
         "bad_done",
         "negative_priority",
         "reserved_not_zero",
+        "implausible_seq",
     ];
 }
 

@@ -207,6 +207,10 @@ pub struct ServiceStats {
     pub dead_nodes_cleaned: u64,
 }
 
+/// Largest forward jump in one actor's sequence numbers counted as loss (2^24 transitions, far
+/// beyond what an actor holds unacknowledged); a larger one is refused as `implausible_seq`.
+pub const MAX_SEQ_GAP: u64 = 1 << 24;
+
 /// The buffer plus everything guarded by the same lock.
 pub struct State {
     pub buffer: PrioritizedBuffer,
@@ -279,8 +283,18 @@ impl State {
                 self.stats.duplicates += 1;
                 continue;
             }
-            if t.seq > *expected {
-                self.stats.lost += t.seq - *expected;
+            // `t.seq >= expected`, so the gap cannot wrap; a hostile number moves nothing.
+            let gap = t.seq - *expected;
+            if gap > MAX_SEQ_GAP || t.seq == u64::MAX {
+                let r = Reject::ImplausibleSeq {
+                    got: t.seq,
+                    expected: *expected,
+                };
+                self.count_reject(&mut out, t, &r);
+                continue;
+            }
+            if gap > 0 {
+                self.stats.lost += gap;
                 tracing::warn!(
                     actor = t.actor_id,
                     expected = *expected,
@@ -291,19 +305,7 @@ impl State {
             *expected = t.seq + 1;
             self.dirty_acks.insert(t.actor_id);
             if let Err(r) = t.validate(&self.shape) {
-                let k = Reject::LABELS.iter().position(|l| *l == r.label()).unwrap();
-                out.rejected[k] += 1;
-                self.stats.rejected[k] += 1;
-                let n = self.stats.rejected[k];
-                if n <= 5 || n.is_power_of_two() {
-                    tracing::warn!(
-                        actor = t.actor_id,
-                        seq = t.seq,
-                        reason = r.label(),
-                        count = n,
-                        "rejected transition: {r}"
-                    );
-                }
+                self.count_reject(&mut out, t, &r);
                 continue;
             }
             self.valid.push(*t);
@@ -316,6 +318,23 @@ impl State {
             out.accepted = n;
         }
         out
+    }
+
+    /// Count (and log the first few and every power of two of) one refused record.
+    fn count_reject(&mut self, out: &mut IngestOutcome, t: &Transition, r: &Reject) {
+        let k = Reject::LABELS.iter().position(|l| *l == r.label()).unwrap();
+        out.rejected[k] += 1;
+        self.stats.rejected[k] += 1;
+        let n = self.stats.rejected[k];
+        if n <= 5 || n.is_power_of_two() {
+            tracing::warn!(
+                actor = t.actor_id,
+                seq = t.seq,
+                reason = r.label(),
+                count = n,
+                "rejected transition: {r}"
+            );
+        }
     }
 
     /// Sample under the rate limiter; `None` when it (or the minimum size) says wait.
@@ -755,5 +774,90 @@ impl Running {
             snapshot(&self.shared, &p)?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn state() -> State {
+        let cfg = ServeConfig {
+            capacity: 10_000,
+            ..ServeConfig::default()
+        };
+        let buf = PrioritizedBuffer::new(cfg.buffer_config()).unwrap();
+        State::new(&cfg, buf, false).unwrap()
+    }
+
+    fn rec(actor: u32, incarnation: u32, seq: u64) -> Transition {
+        let s = vec![0.5f32; ServeConfig::default().obs_dim];
+        let mut t = Transition::from_parts(&s, &s);
+        (t.actor_id, t.incarnation, t.seq) = (actor, incarnation, seq);
+        t
+    }
+
+    fn implausible(st: &State) -> u64 {
+        st.stats.rejected[Reject::LABELS.iter().position(|l| *l == "implausible_seq").unwrap()]
+    }
+
+    #[test]
+    fn hostile_sequence_numbers_are_refused_and_move_nothing() {
+        let mut st = state();
+        assert_eq!(st.ingest(&[rec(0, 1, 0), rec(0, 1, 1)], Source::Grpc).accepted, 2);
+        for seq in [1_000_000_000_000, u64::MAX, 2 + MAX_SEQ_GAP + 1] {
+            assert_eq!(st.ingest(&[rec(0, 1, seq)], Source::Grpc).accepted, 0, "seq {seq}");
+        }
+        assert_eq!((st.stats.lost, implausible(&st)), (0, 3));
+        // The stream goes on where it was: the next number is taken, a replay of 0 is a duplicate.
+        assert_eq!(st.ingest(&[rec(0, 1, 2)], Source::Grpc).accepted, 1);
+        assert_eq!(st.ingest(&[rec(0, 1, 0)], Source::Grpc).accepted, 0);
+        assert_eq!(st.stats.duplicates, 1);
+        // A real gap within the bound is loss.
+        assert_eq!(st.ingest(&[rec(0, 1, 10)], Source::Grpc).accepted, 1);
+        assert_eq!(st.stats.lost, 7);
+    }
+
+    /// A restarted actor (new incarnation, sequence numbers from 0 again) is a new stream, not a
+    /// retry of the old one, on either front end.
+    #[test]
+    fn a_new_incarnation_starts_again_at_zero() {
+        let mut st = state();
+        let first: Vec<Transition> = (0..50).map(|i| rec(3, 7, i)).collect();
+        assert_eq!(st.ingest(&first, Source::Grpc).accepted, 50);
+        let again: Vec<Transition> = (0..20).map(|i| rec(3, 8, i)).collect();
+        assert_eq!(st.ingest(&again, Source::Grpc).accepted, 20);
+        assert_eq!((st.stats.duplicates, st.stats.lost, st.buffer.len()), (0, 0, 70));
+        // Through the gRPC columns too: the incarnation travels.
+        let back = wire::from_columns(&wire::to_columns(&again)).unwrap();
+        assert!(back.iter().all(|t| t.incarnation == 8));
+    }
+
+    proptest! {
+        /// Any stream of (actor, incarnation, seq), hostile numbers included: every record is
+        /// counted exactly once as accepted, duplicate or refused; `lost` never decreases and stays
+        /// within what the bound allows; nothing panics or wraps.
+        #[test]
+        fn accounting_stays_consistent_for_any_stream(
+            ops in prop::collection::vec(
+                (0u32..3, 0u32..3, prop_oneof![0u64..40, any::<u64>(), Just(u64::MAX)]),
+                1..150,
+            )
+        ) {
+            let mut st = state();
+            let (mut accepted, mut rejected, mut lost) = (0u64, 0u64, 0u64);
+            for &(a, inc, seq) in &ops {
+                let o = st.ingest(&[rec(a, inc, seq)], Source::Ipc);
+                accepted += o.accepted;
+                rejected += o.rejected.iter().sum::<u64>();
+                prop_assert!(st.stats.lost >= lost);
+                prop_assert!(st.stats.lost - lost <= MAX_SEQ_GAP);
+                lost = st.stats.lost;
+            }
+            prop_assert_eq!(accepted + rejected + st.stats.duplicates, ops.len() as u64);
+            prop_assert_eq!(st.buffer.len() as u64, accepted);
+            prop_assert_eq!(st.stats.received_ipc, ops.len() as u64);
+        }
     }
 }

@@ -45,6 +45,7 @@ pub fn to_columns(ts: &[Transition]) -> Transitions {
         c.policy_versions.push(t.policy_version);
         c.seqs.push(t.seq);
         c.horizons.push(t.horizon as u32);
+        c.incarnations.push(t.incarnation);
     }
     c
 }
@@ -80,6 +81,10 @@ pub fn from_columns(c: &Transitions) -> Result<Vec<Transition>, WireError> {
     if !c.horizons.is_empty() {
         check("horizons", c.horizons.len(), n)?;
     }
+    // An empty column is a sender from before incarnations travelled over gRPC.
+    if !c.incarnations.is_empty() {
+        check("incarnations", c.incarnations.len(), n)?;
+    }
     let fit = |column: &'static str, index: usize, value: u32, max: u32| {
         if value <= max {
             Ok(())
@@ -111,6 +116,7 @@ pub fn from_columns(c: &Transitions) -> Result<Vec<Transition>, WireError> {
         t.policy_version = c.policy_versions[i];
         t.seq = c.seqs[i];
         t.horizon = horizon as u8;
+        t.incarnation = c.incarnations.get(i).copied().unwrap_or(0);
         out.push(t);
     }
     Ok(out)

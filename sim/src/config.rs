@@ -328,19 +328,26 @@ impl Default for ObsConfig {
     }
 }
 
-fn positive(name: &str, v: f64) -> Result<(), ConfigError> {
-    if v.is_finite() && v > 0.0 {
+/// `v` finite and within its physical range `[lo, hi]` (a value outside it would make an episode
+/// meaningless or never end).
+fn within(name: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
+    if v.is_finite() && (lo..=hi).contains(&v) {
         Ok(())
     } else {
-        Err(ConfigError::Invalid(format!("{name} must be positive, got {v}")))
+        Err(ConfigError::Invalid(format!(
+            "{name} must lie in [{lo}, {hi}], got {v}"
+        )))
     }
 }
 
-fn probability(name: &str, v: f64) -> Result<(), ConfigError> {
-    if (0.0..=1.0).contains(&v) {
+/// A count within `[lo, hi]`.
+fn count(name: &str, v: usize, lo: usize, hi: usize) -> Result<(), ConfigError> {
+    if (lo..=hi).contains(&v) {
         Ok(())
     } else {
-        Err(ConfigError::Invalid(format!("{name} must lie in [0, 1], got {v}")))
+        Err(ConfigError::Invalid(format!(
+            "{name} must lie in [{lo}, {hi}], got {v}"
+        )))
     }
 }
 
@@ -383,37 +390,45 @@ impl Config {
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {
+        // Traffic first: the goal and the case library are checked against its road length.
+        self.validate_traffic()?;
         self.validate_scenario()?;
+        self.validate_sim()?;
+        self.validate_ego()?;
+        self.validate_planner()?;
+        self.validate_obs()
+    }
+
+    fn validate_sim(&self) -> Result<(), ConfigError> {
         let s = &self.sim;
-        positive("sim.decision_dt", s.decision_dt)?;
-        if s.substeps == 0 {
-            return Err(ConfigError::Invalid("sim.substeps must be at least 1".into()));
-        }
-        positive("sim.time_limit", s.time_limit)?;
-        positive("sim.stuck_time", s.stuck_time)?;
-        positive("sim.stuck_speed", s.stuck_speed)?;
-        if !(s.moving_speed.is_finite() && s.moving_speed >= s.stuck_speed) {
+        within("sim.decision_dt", s.decision_dt, 0.01, 2.0)?;
+        count("sim.substeps", s.substeps as usize, 1, 100)?;
+        within("sim.time_limit", s.time_limit, 1.0, 600.0)?;
+        within("sim.stuck_time", s.stuck_time, 0.1, 600.0)?;
+        within("sim.stuck_speed", s.stuck_speed, 0.001, 5.0)?;
+        within("sim.moving_speed", s.moving_speed, 0.001, 10.0)?;
+        if s.moving_speed < s.stuck_speed {
             return Err(ConfigError::Invalid(format!(
                 "sim.moving_speed must be at least sim.stuck_speed ({}), got {}",
                 s.stuck_speed, s.moving_speed
             )));
         }
-        positive("sim.goal_distance", s.goal_distance)?;
-        positive("sim.lane_width", s.lane_width)?;
+        within("sim.lane_width", s.lane_width, 2.0, 6.0)?;
+        // The goal lies on the exit lane, which is road_half_length − lane_width long.
+        let exit = self.traffic.road_half_length - s.lane_width - 5.0;
+        within("sim.goal_distance", s.goal_distance, 1.0, exit.max(1.0))
+    }
 
+    fn validate_ego(&self) -> Result<(), ConfigError> {
         let e = &self.ego;
-        for (n, v) in [
-            ("ego.wheelbase", e.wheelbase),
-            ("ego.length", e.length),
-            ("ego.width", e.width),
-            ("ego.max_accel", e.max_accel),
-            ("ego.max_brake", e.max_brake),
-            ("ego.max_steer", e.max_steer),
-            ("ego.max_steer_rate", e.max_steer_rate),
-            ("ego.min_lookahead", e.min_lookahead),
-        ] {
-            positive(n, v)?;
-        }
+        within("ego.wheelbase", e.wheelbase, 1.0, 6.0)?;
+        within("ego.length", e.length, 2.0, 12.0)?;
+        within("ego.width", e.width, 1.0, 3.5)?;
+        within("ego.max_accel", e.max_accel, 0.1, 10.0)?;
+        within("ego.max_brake", e.max_brake, 0.1, 12.0)?;
+        within("ego.max_steer", e.max_steer, 0.05, 1.2)?;
+        within("ego.max_steer_rate", e.max_steer_rate, 0.05, 10.0)?;
+        within("ego.min_lookahead", e.min_lookahead, 0.5, 30.0)?;
         if e.wheelbase >= e.length {
             return Err(ConfigError::Invalid(
                 "ego.wheelbase must be shorter than ego.length".into(),
@@ -421,24 +436,15 @@ impl Config {
         }
         e.start_distance.check("ego.start_distance", 0.0, 80.0)?;
         e.start_speed.check("ego.start_speed", 0.0, 15.0)?;
-        for (n, v) in [
-            ("ego.pid_kp", e.pid_kp),
-            ("ego.pid_ki", e.pid_ki),
-            ("ego.pid_kd", e.pid_kd),
-            ("ego.lookahead_gain", e.lookahead_gain),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(ConfigError::Invalid(format!("{n} must be non-negative, got {v}")));
-            }
-        }
+        within("ego.pid_kp", e.pid_kp, 0.0, 20.0)?;
+        within("ego.pid_ki", e.pid_ki, 0.0, 20.0)?;
+        within("ego.pid_kd", e.pid_kd, 0.0, 20.0)?;
+        within("ego.lookahead_gain", e.lookahead_gain, 0.0, 5.0)
+    }
 
+    fn validate_traffic(&self) -> Result<(), ConfigError> {
         let t = &self.traffic;
-        positive("traffic.road_half_length", t.road_half_length)?;
-        if t.road_half_length < 30.0 {
-            return Err(ConfigError::Invalid(
-                "traffic.road_half_length must be at least 30 m".into(),
-            ));
-        }
+        within("traffic.road_half_length", t.road_half_length, 30.0, 2000.0)?;
         t.spawn_headway.check("traffic.spawn_headway", 0.5, 1e6)?;
         t.desired_speed.check("traffic.desired_speed", 0.5, 40.0)?;
         t.time_headway.check("traffic.time_headway", 0.1, 10.0)?;
@@ -447,27 +453,20 @@ impl Config {
         t.comfort_brake.check("traffic.comfort_brake", 0.1, 10.0)?;
         t.ignore_ego_prob.check("traffic.ignore_ego_prob", 0.0, 1.0)?;
         t.vehicle_length.check("traffic.vehicle_length", 2.0, 20.0)?;
-        positive("traffic.max_brake", t.max_brake)?;
-        positive("traffic.vehicle_width", t.vehicle_width)?;
-        positive("traffic.turn_lat_accel", t.turn_lat_accel)?;
-        positive("traffic.lookahead_time", t.lookahead_time)?;
-        positive("traffic.min_lookahead", t.min_lookahead)?;
-        probability("traffic.turn_prob_eastbound", t.turn_prob_eastbound)?;
-        probability("traffic.turn_prob_westbound", t.turn_prob_westbound)?;
+        within("traffic.max_brake", t.max_brake, 0.1, 15.0)?;
+        within("traffic.vehicle_width", t.vehicle_width, 1.0, 3.5)?;
+        within("traffic.turn_lat_accel", t.turn_lat_accel, 0.1, 10.0)?;
+        within("traffic.lookahead_time", t.lookahead_time, 0.1, 20.0)?;
+        within("traffic.min_lookahead", t.min_lookahead, 1.0, 200.0)?;
+        within("traffic.turn_prob_eastbound", t.turn_prob_eastbound, 0.0, 1.0)?;
+        within("traffic.turn_prob_westbound", t.turn_prob_westbound, 0.0, 1.0)
+    }
 
+    fn validate_planner(&self) -> Result<(), ConfigError> {
         let p = &self.planner;
-        if p.n == 0 {
-            return Err(ConfigError::Invalid("planner.n must be at least 1 candidate".into()));
-        }
-        if p.lateral_offsets.is_empty() {
-            return Err(ConfigError::Invalid("planner.lateral_offsets must not be empty".into()));
-        }
-        if !(p.max_width.is_finite() && p.max_width >= 0.0) {
-            return Err(ConfigError::Invalid(format!(
-                "planner.max_width must be non-negative, got {}",
-                p.max_width
-            )));
-        }
+        count("planner.n", p.n, 1, 32)?;
+        count("planner.lateral_offsets (entries)", p.lateral_offsets.len(), 1, 8)?;
+        within("planner.max_width", p.max_width, 0.0, 5.0)?;
         for &d in &p.lateral_offsets {
             if !(d.is_finite() && d.abs() <= p.max_width) {
                 return Err(ConfigError::Invalid(format!(
@@ -476,11 +475,8 @@ impl Config {
                 )));
             }
         }
-        if !(p.min_speed_kmh.is_finite() && p.max_speed_kmh.is_finite()) || p.min_speed_kmh < 0.0 {
-            return Err(ConfigError::Invalid(
-                "planner speeds must be finite and non-negative".into(),
-            ));
-        }
+        within("planner.min_speed_kmh", p.min_speed_kmh, 0.0, 150.0)?;
+        within("planner.max_speed_kmh", p.max_speed_kmh, 0.0, 150.0)?;
         if p.min_speed_kmh > p.max_speed_kmh {
             return Err(ConfigError::Invalid(format!(
                 "planner.min_speed_kmh ({}) exceeds planner.max_speed_kmh ({})",
@@ -492,28 +488,21 @@ impl Config {
                 "planner.n > 1 needs min_speed_kmh < max_speed_kmh, or the candidates coincide".into(),
             ));
         }
-        positive("planner.t_end", p.t_end)?;
-        positive("planner.sample_dt", p.sample_dt)?;
+        within("planner.t_end", p.t_end, 0.5, 20.0)?;
+        within("planner.sample_dt", p.sample_dt, 0.01, 1.0)?;
         if p.sample_dt > p.t_end {
             return Err(ConfigError::Invalid(
                 "planner.sample_dt must not exceed planner.t_end".into(),
             ));
         }
-        if (p.t_end / p.sample_dt) > 10_000.0 {
-            return Err(ConfigError::Invalid(
-                "planner.t_end / sample_dt exceeds 10000 samples".into(),
-            ));
-        }
-        for (n, v) in [("planner.k_j", p.k_j), ("planner.k_t", p.k_t), ("planner.k_p", p.k_p)] {
-            positive(n, v)?;
-        }
-        if !(p.collision_margin.is_finite() && p.collision_margin >= 0.0) {
-            return Err(ConfigError::Invalid(
-                "planner.collision_margin must be non-negative".into(),
-            ));
-        }
-        positive("planner.replan_tolerance", p.replan_tolerance)?;
+        within("planner.k_j", p.k_j, 1e-6, 1e6)?;
+        within("planner.k_t", p.k_t, 1e-6, 1e6)?;
+        within("planner.k_p", p.k_p, 1e-6, 1e6)?;
+        within("planner.collision_margin", p.collision_margin, 0.0, 5.0)?;
+        within("planner.replan_tolerance", p.replan_tolerance, 0.01, 100.0)
+    }
 
+    fn validate_obs(&self) -> Result<(), ConfigError> {
         let o = &self.obs;
         for (n, r) in [
             ("obs.x_range", o.x_range),
@@ -521,9 +510,9 @@ impl Config {
             ("obs.v_range", o.v_range),
             ("obs.a_range", o.a_range),
         ] {
-            if !(r.0.is_finite() && r.1.is_finite() && r.0 < r.1) {
+            if !(r.0.is_finite() && r.1.is_finite() && r.0 < r.1 && r.0 >= -1e4 && r.1 <= 1e4) {
                 return Err(ConfigError::Invalid(format!(
-                    "{n} must satisfy lo < hi, got [{}, {}]",
+                    "{n} must satisfy -10000 <= lo < hi <= 10000, got [{}, {}]",
                     r.0, r.1
                 )));
             }
@@ -592,8 +581,8 @@ mod tests {
 
     #[test]
     fn bad_configs_are_refused_clearly() {
-        assert!(err("[planner]\nn = 0").contains("planner.n must be at least 1"));
-        assert!(err("[planner]\nt_end = -1.0").contains("planner.t_end must be positive"));
+        assert!(err("[planner]\nn = 0").contains("planner.n must lie in [1, 32], got 0"));
+        assert!(err("[planner]\nt_end = -1.0").contains("planner.t_end must lie in [0.5, 20], got -1"));
         assert!(err("[planner]\nmin_speed_kmh = 40.0").contains("exceeds planner.max_speed_kmh"));
         let e = err("[planner]\nwobble = 3");
         assert!(e.contains("unknown field") && e.contains("wobble"), "{e}");
@@ -603,5 +592,105 @@ mod tests {
         assert!(err("[planner]\nlateral_offsets = [3.0]").contains("outside +-max_width"));
         assert!(err("colour = 1").contains("unknown field"));
         assert!(err("[sim\n").starts_with("malformed config"));
+    }
+
+    #[test]
+    fn a_case_library_file_is_read_relative_to_the_config_and_checked() {
+        let dir = std::env::temp_dir().join(format!("ubrl-cfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let lib = "[[case]]\n[[case.vehicle]]\nside = \"left\"\noffset = 20.0\n\n[[case]]\n[[case.vehicle]]\nside = \"right\"\noffset = 5.0\nspeed = 3.0\n";
+        std::fs::write(dir.join("two.toml"), lib).unwrap();
+        std::fs::write(
+            dir.join("c.toml"),
+            "[scenario]\nkind = \"cases\"\nlibrary = \"two.toml\"\n",
+        )
+        .unwrap();
+        let c = Config::load(&dir.join("c.toml")).unwrap();
+        assert_eq!(c.scenario.library().unwrap().cases.len(), 2);
+        // The config travels whole (to actors and into checkpoints): its library comes along.
+        let back: Config = serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
+        back.validate().unwrap();
+        // A vehicle off the road is refused, naming the case.
+        std::fs::write(dir.join("two.toml"), lib.replace("offset = 5.0", "offset = 500.0")).unwrap();
+        let e = Config::load(&dir.join("c.toml")).unwrap_err().to_string();
+        assert!(e.contains("case 1: vehicle 0 is off the road"), "{e}");
+        std::fs::write(dir.join("two.toml"), "").unwrap();
+        let e = Config::load(&dir.join("c.toml")).unwrap_err().to_string();
+        assert!(e.contains("case library is empty"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+        // Without a file to read it from, a library path is refused.
+        let e = err("[scenario]\nkind = \"cases\"\nlibrary = \"two.toml\"");
+        assert!(e.contains("load the config from its file"), "{e}");
+        assert!(err("[scenario]\nkind = \"maze\"").contains("unknown variant"));
+        assert!(err("[scenario]\nego_start = 1e6").contains("scenario.ego_start"));
+    }
+
+    /// Every scalar setting outside its physical range is refused, naming the field and the range
+    /// (values just outside both ends, NaN and infinities).
+    #[test]
+    fn every_number_outside_its_range_is_refused_by_name() {
+        let fields: &[(&str, &str, f64, f64)] = &[
+            ("sim", "decision_dt", 0.01, 2.0),
+            ("sim", "time_limit", 1.0, 600.0),
+            ("sim", "stuck_time", 0.1, 600.0),
+            ("sim", "stuck_speed", 0.001, 5.0),
+            ("sim", "lane_width", 2.0, 6.0),
+            ("sim", "goal_distance", 1.0, 81.5),
+            ("ego", "wheelbase", 1.0, 6.0),
+            ("ego", "length", 2.0, 12.0),
+            ("ego", "width", 1.0, 3.5),
+            ("ego", "max_accel", 0.1, 10.0),
+            ("ego", "max_brake", 0.1, 12.0),
+            ("ego", "max_steer", 0.05, 1.2),
+            ("ego", "max_steer_rate", 0.05, 10.0),
+            ("ego", "min_lookahead", 0.5, 30.0),
+            ("ego", "pid_kp", 0.0, 20.0),
+            ("ego", "pid_ki", 0.0, 20.0),
+            ("ego", "pid_kd", 0.0, 20.0),
+            ("ego", "lookahead_gain", 0.0, 5.0),
+            ("traffic", "road_half_length", 30.0, 2000.0),
+            ("traffic", "max_brake", 0.1, 15.0),
+            ("traffic", "vehicle_width", 1.0, 3.5),
+            ("traffic", "turn_lat_accel", 0.1, 10.0),
+            ("traffic", "lookahead_time", 0.1, 20.0),
+            ("traffic", "min_lookahead", 1.0, 200.0),
+            ("traffic", "turn_prob_eastbound", 0.0, 1.0),
+            ("traffic", "turn_prob_westbound", 0.0, 1.0),
+            ("planner", "max_width", 0.0, 5.0),
+            ("planner", "t_end", 0.5, 20.0),
+            ("planner", "sample_dt", 0.01, 1.0),
+            ("planner", "k_j", 1e-6, 1e6),
+            ("planner", "k_t", 1e-6, 1e6),
+            ("planner", "k_p", 1e-6, 1e6),
+            ("planner", "collision_margin", 0.0, 5.0),
+            ("planner", "replan_tolerance", 0.01, 100.0),
+        ];
+        for &(section, field, lo, hi) in fields {
+            let want = format!("{section}.{field} must lie in [{lo}, {hi}]");
+            let below = if lo > 0.0 { lo * 0.5 } else { -1.0 };
+            for v in [below, hi * 2.0 + 1.0] {
+                let e = err(&format!("[{section}]\n{field} = {v:?}"));
+                assert!(e.contains(&want), "{section}.{field} = {v}: {e}");
+            }
+            for v in ["nan", "inf", "-inf"] {
+                let e = err(&format!("[{section}]\n{field} = {v}"));
+                assert!(e.contains(&want), "{section}.{field} = {v}: {e}");
+            }
+            // Both ends are accepted on their own (other checks aside).
+            for v in [lo, hi] {
+                let text = format!("[{section}]\n{field} = {v:?}");
+                if let Err(e) = Config::from_toml(&text) {
+                    assert!(
+                        !e.to_string().contains(&want),
+                        "{section}.{field} = {v} is in range: {e}"
+                    );
+                }
+            }
+        }
+        // The values that used to hang an evaluation.
+        assert!(err("[sim]\nlane_width = 1e6").contains("sim.lane_width must lie in [2, 6]"));
+        assert!(err("[sim]\ndecision_dt = 1e-9").contains("sim.decision_dt must lie in [0.01, 2]"));
+        assert!(err("[sim]\nsubsteps = 100000").contains("sim.substeps must lie in [1, 100]"));
     }
 }

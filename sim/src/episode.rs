@@ -614,4 +614,78 @@ mod tests {
         let (b, g) = (succ(&mut Baseline), succ(&mut GapRule::default()));
         assert!(g > b, "gap rule {g} vs baseline {b} of 100");
     }
+
+    fn cases_sc() -> Scenario {
+        let mut cfg = Config::default();
+        cfg.scenario.kind = crate::WorldKind::Cases;
+        cfg.sim.decision_dt = 0.5;
+        cfg.sim.substeps = 5;
+        cfg.validate().unwrap();
+        Scenario::new(cfg)
+    }
+
+    /// Same library, case index and actions: the same episode, bit for bit, from two scenarios.
+    #[test]
+    fn a_case_episode_is_a_pure_function_of_library_index_and_actions() {
+        let (a, b) = (cases_sc(), cases_sc());
+        assert_eq!(a.n_cases(), 1320);
+        let drive = |sc: &Scenario, key: u64| {
+            let mut ep = sc.episode(key);
+            let mut k = 0usize;
+            loop {
+                // A fixed, non-trivial action sequence: the baseline, every third decision a lattice
+                // candidate by index.
+                let act = if k % 3 == 2 {
+                    k % ep.n_actions()
+                } else {
+                    ep.baseline_action()
+                };
+                k += 1;
+                if let Some(o) = ep.step(act).unwrap().outcome {
+                    return (o, ep.steps, ep.hash());
+                }
+            }
+        };
+        let keys = [0u64, 15, 120, 777, 1319];
+        for key in keys {
+            assert_eq!(drive(&a, key), drive(&b, key), "case {key}");
+            assert_eq!(run_episode(&a, key, &mut Baseline), run_episode(&b, key, &mut Baseline));
+        }
+        let hashes: std::collections::BTreeSet<u64> = keys.iter().map(|&k| drive(&a, k).2).collect();
+        assert_eq!(hashes.len(), keys.len(), "different cases are different episodes");
+        // The key cycles the interleaved order; the base seed plays no part.
+        assert_eq!(a.episode_key(0, 3), a.episode_key(99, 3 + 1320));
+    }
+
+    /// The ego starts at rest `ego_start` m before the near lane's centre; each case vehicle stands
+    /// where its offset puts it, in its lane, at its speed; nothing spawns.
+    #[test]
+    fn a_case_starts_where_the_library_says() {
+        let sc = cases_sc();
+        let w = sc.cfg.sim.lane_width;
+        let ep = sc.episode(0);
+        let e = &ep.world.ego;
+        assert_eq!(e.v, 0.0);
+        // (The reference path is a resampled spline: its arc length is the geometry's to ~1 cm.)
+        assert!(
+            (e.x - w / 2.0).abs() < 1e-3 && (e.y - (-w / 2.0 - 8.2)).abs() < 0.05,
+            "{e:?}"
+        );
+        // Case 0: one car from the left, 45 m upstream; case 10: one from the right, 10 m past.
+        let n = &ep.world.npcs;
+        assert_eq!(n.len(), 1);
+        assert!((n[0].x - (w / 2.0 - 45.0)).abs() < 0.05 && (n[0].y + w / 2.0).abs() < 0.05 && n[0].v == 0.0);
+        let ep = sc.episode(10);
+        let n = &ep.world.npcs[0];
+        assert!((n.x - (w / 2.0 - 10.0)).abs() < 0.05 && (n.y - w / 2.0).abs() < 0.05);
+        // A five-vehicle case keeps its five vehicles and spawns none while the ego waits.
+        let mut ep = sc.episode(1319);
+        assert_eq!(ep.world.npcs.len(), 5);
+        let brake = ep.plan().candidates.last().unwrap().traj.clone();
+        for _ in 0..8 {
+            ep.world.advance(&brake, 10.0);
+        }
+        assert!(ep.world.npcs.len() <= 5 && ep.world.npcs.iter().all(|v| v.id < 5));
+        assert!(ep.world.npcs.iter().all(|v| !v.driver.ignores_ego));
+    }
 }
