@@ -192,8 +192,11 @@ fn four_publishers_lose_nothing_and_samples_match() {
             assert!(r.weights.iter().all(|w| *w > 0.0 && *w <= 1.0));
             let got = replay::wire::from_columns(r.batch.as_ref().unwrap()).unwrap();
             for t in got {
-                // Exactly what the publisher sent for (actor, seq).
-                let want = replay::synth::transition(t.actor_id, t.seq, obs_dim());
+                // Exactly what the publisher sent for (actor, seq), with the incarnation the
+                // publisher stamped (it travels over gRPC too).
+                let mut want = replay::synth::transition(t.actor_id, t.seq, obs_dim());
+                assert_ne!(t.incarnation, 0);
+                want.incarnation = t.incarnation;
                 assert_eq!(t, want);
             }
         }
