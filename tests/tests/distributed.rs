@@ -278,6 +278,39 @@ fn killed_actor_and_learner_recover() {
     std::fs::remove_dir_all(&c.dir).unwrap();
 }
 
+/// An actor on the gRPC `Push` path, SIGKILLed and restarted with the same id: its new incarnation
+/// starts again at sequence 0 and is a new stream, not a retry of the old one (before the
+/// incarnation travelled over gRPC, every record of the restarted actor counted as a duplicate and
+/// none was inserted).
+#[test]
+fn a_restarted_grpc_actor_is_a_new_stream_not_a_retry() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
+    let mut c = Cluster::new("grpc-restart", 3000);
+    let replay = c.replay(&[]);
+    let learner = c.learner(&[]);
+    let grpc = ["--replay-grpc", &c.replay_addr.clone()].map(str::to_string);
+    let grpc: Vec<&str> = grpc.iter().map(String::as_str).collect();
+    let a = c.actor(0, &grpc);
+    c.wait_frames(600, Duration::from_secs(120));
+    a.signal(libc::SIGKILL);
+    let _ = a.wait(Duration::from_secs(10));
+    let f = c.stats().inserted;
+    let a = c.actor(0, &grpc);
+    c.wait_frames(f + 400, Duration::from_secs(120));
+    let s = c.stats();
+    assert_eq!(s.duplicates, 0, "{s:?}");
+    assert!(s.received_grpc >= s.inserted && s.received_ipc == 0, "{s:?}");
+    let (st, log) = learner.wait(Duration::from_secs(300));
+    assert!(st.success(), "learner: {log}");
+    let (st, log) = a.wait(Duration::from_secs(30));
+    assert!(st.success(), "actor: {log}");
+    let log = stop_replay(replay);
+    assert_eq!(lost_in(&log), 0, "{log}");
+    assert_no_leftovers(&before);
+    std::fs::remove_dir_all(&c.dir).unwrap();
+}
+
 #[test]
 fn a_killed_replay_service_restarts_from_its_snapshot() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
