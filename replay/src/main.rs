@@ -270,5 +270,6 @@ pub fn stats_json(s: &proto::replay::StatsReply) -> serde_json::Value {
         "received_grpc": s.received_grpc, "actors_seen": s.actors_seen,
         "snapshots_written": s.snapshots_written, "total_priority": s.total_priority,
         "dead_nodes_cleaned": s.dead_nodes_cleaned, "duplicates": s.duplicates,
+        "refused_calls": s.refused_calls,
     })
 }

@@ -205,6 +205,26 @@ pub struct ServiceStats {
     pub duplicates: u64,
     pub snapshots_written: u64,
     pub dead_nodes_cleaned: u64,
+    /// Refused calls by [`Refusal`] (authentication failures are counted by [`Auth`] itself).
+    pub refused_calls: [u64; Refusal::LABELS.len()],
+}
+
+/// Why a gRPC call was refused as a whole, for the `refused_calls` counters an operator watches.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Refusal {
+    Unauthenticated,
+    InvalidSampleRequest,
+    InvalidPriorityUpdate,
+    BrokenPushStream,
+}
+
+impl Refusal {
+    pub const LABELS: [&'static str; 4] = [
+        "unauthenticated",
+        "invalid_sample_request",
+        "invalid_priority_update",
+        "broken_push_stream",
+    ];
 }
 
 /// Largest forward jump in one actor's sequence numbers counted as loss (2^24 transitions, far
@@ -224,6 +244,8 @@ pub struct State {
     dirty_acks: std::collections::BTreeSet<u32>,
     /// After a restore, the first sequence number seen from an actor sets its baseline.
     restored: bool,
+    /// Calls the [`Auth`] interceptor refused (it runs outside the lock).
+    pub auth_refused: Arc<std::sync::atomic::AtomicU64>,
     since_snapshot: u64,
     valid: Vec<Transition>,
     batch: Batch,
@@ -251,6 +273,7 @@ impl State {
             actors: HashMap::new(),
             dirty_acks: Default::default(),
             restored,
+            auth_refused: Default::default(),
             since_snapshot: 0,
             valid: Vec::new(),
             batch: Batch::default(),
@@ -406,7 +429,24 @@ impl State {
             total_priority: self.buffer.total_priority(),
             dead_nodes_cleaned: self.stats.dead_nodes_cleaned,
             duplicates: self.stats.duplicates,
+            refused_calls: Refusal::LABELS
+                .iter()
+                .zip(self.refused_calls())
+                .map(|(l, n)| (l.to_string(), n))
+                .collect(),
         }
+    }
+
+    /// Refused calls by [`Refusal::LABELS`], authentication failures included.
+    pub fn refused_calls(&self) -> [u64; Refusal::LABELS.len()] {
+        let mut r = self.stats.refused_calls;
+        r[Refusal::Unauthenticated as usize] += self.auth_refused.load(Ordering::Relaxed);
+        r
+    }
+
+    /// Count one refused call.
+    pub fn refuse(&mut self, why: Refusal) {
+        self.stats.refused_calls[why as usize] += 1;
     }
 }
 
@@ -492,17 +532,15 @@ impl Replay for ReplayGrpc {
     async fn sample(&self, req: Request<SampleRequest>) -> Result<Response<SampleReply>, Status> {
         let r = req.into_inner();
         let n = r.batch_size as usize;
+        let bad = |m: String| {
+            self.shared.lock().unwrap().refuse(Refusal::InvalidSampleRequest);
+            Err(Status::invalid_argument(m))
+        };
         if n == 0 || n > self.max_batch {
-            return Err(Status::invalid_argument(format!(
-                "batch_size must be in 1..={}, got {n}",
-                self.max_batch
-            )));
+            return bad(format!("batch_size must be in 1..={}, got {n}", self.max_batch));
         }
         if !(r.beta.is_finite() && (0.0..=1.0).contains(&r.beta)) {
-            return Err(Status::invalid_argument(format!(
-                "beta must lie in [0, 1], got {}",
-                r.beta
-            )));
+            return bad(format!("beta must lie in [0, 1], got {}", r.beta));
         }
         let deadline = Instant::now() + Duration::from_millis(r.wait_ms.min(60_000) as u64);
         loop {
@@ -527,11 +565,13 @@ impl Replay for ReplayGrpc {
     ) -> Result<Response<UpdatePrioritiesReply>, Status> {
         let r = req.into_inner();
         let mut st = self.shared.lock().unwrap();
-        let (applied, stale) = st
-            .buffer
-            .update_priorities(&r.keys, &r.priorities)
-            .map_err(|e| Status::invalid_argument(e.to_string()))?;
-        Ok(Response::new(UpdatePrioritiesReply { applied, stale }))
+        match st.buffer.update_priorities(&r.keys, &r.priorities) {
+            Ok((applied, stale)) => Ok(Response::new(UpdatePrioritiesReply { applied, stale })),
+            Err(e) => {
+                st.refuse(Refusal::InvalidPriorityUpdate);
+                Err(Status::invalid_argument(e.to_string()))
+            }
+        }
     }
 
     async fn stats(&self, _req: Request<StatsRequest>) -> Result<Response<StatsReply>, Status> {
@@ -542,7 +582,17 @@ impl Replay for ReplayGrpc {
         let mut stream = req.into_inner();
         let mut reply = PushReply::default();
         let mut rejected = [0u64; Reject::LABELS.len()];
-        while let Some(msg) = stream.message().await? {
+        loop {
+            let msg = match stream.message().await {
+                Ok(Some(m)) => m,
+                Ok(None) => break,
+                Err(e) => {
+                    // Oversized, truncated or not protobuf: what arrived before it stays ingested.
+                    self.shared.lock().unwrap().refuse(Refusal::BrokenPushStream);
+                    tracing::warn!("refused a push stream: {e}");
+                    return Err(e);
+                }
+            };
             let cols = msg.batch.unwrap_or_default();
             let ts = match wire::from_columns(&cols) {
                 Ok(ts) => ts,
@@ -581,29 +631,52 @@ impl Replay for ReplayGrpc {
     }
 }
 
-/// Checks `authorization: Bearer <token>` on every call when a token is configured.
+/// Checks `authorization: Bearer <token>` on every call when a token is configured, and counts
+/// the calls it refuses.
 #[derive(Clone)]
-pub struct Auth(Option<Arc<str>>);
+pub struct Auth {
+    token: Option<Arc<str>>,
+    refused: Arc<std::sync::atomic::AtomicU64>,
+}
 
 impl Auth {
     /// Check `authorization: Bearer <token>` on every call when `token` is set (the learner's
     /// service uses the same check).
     pub fn new(token: Option<&str>) -> Auth {
-        Auth(token.map(Arc::from))
+        Auth {
+            token: token.map(Arc::from),
+            refused: Default::default(),
+        }
+    }
+
+    /// The same check, counting refusals into `refused`.
+    pub fn counting(token: Option<&str>, refused: Arc<std::sync::atomic::AtomicU64>) -> Auth {
+        Auth {
+            token: token.map(Arc::from),
+            refused,
+        }
+    }
+
+    /// Calls refused so far.
+    pub fn refused(&self) -> u64 {
+        self.refused.load(Ordering::Relaxed)
     }
 }
 
 impl tonic::service::Interceptor for Auth {
     fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
-        let Some(token) = &self.0 else { return Ok(req) };
+        let Some(token) = &self.token else { return Ok(req) };
         let got = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
-        match got.and_then(|v| v.strip_prefix("Bearer ")) {
-            Some(t) if constant_time_eq(t.as_bytes(), token.as_bytes()) => Ok(req),
-            Some(_) => Err(Status::unauthenticated("wrong bearer token")),
-            None => Err(Status::unauthenticated(
-                "missing bearer token (authorization: Bearer <token>)",
-            )),
+        let why = match got.and_then(|v| v.strip_prefix("Bearer ")) {
+            Some(t) if constant_time_eq(t.as_bytes(), token.as_bytes()) => return Ok(req),
+            Some(_) => "wrong bearer token",
+            None => "missing bearer token (authorization: Bearer <token>)",
+        };
+        let n = self.refused.fetch_add(1, Ordering::Relaxed) + 1;
+        if n <= 5 || n.is_power_of_two() {
+            tracing::warn!(count = n, "refused a call: {why}");
         }
+        Err(Status::unauthenticated(why))
     }
 }
 
@@ -710,7 +783,8 @@ pub async fn start(cfg: ServeConfig, restore_from: Option<&Path>) -> Result<Runn
     })
     .max_decoding_message_size(MAX_MESSAGE)
     .max_encoding_message_size(MAX_MESSAGE);
-    let svc = tonic::service::interceptor::InterceptedService::new(server, Auth(cfg.token.as_deref().map(Arc::from)));
+    let auth = Auth::counting(cfg.token.as_deref(), shared.lock().unwrap().auth_refused.clone());
+    let svc = tonic::service::interceptor::InterceptedService::new(server, auth);
     let (shutdown_tx, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(
         tonic::transport::Server::builder()

@@ -373,6 +373,44 @@ fn garbage_is_rejected_counted_and_survived() {
         assert_eq!(s.inserted, 901);
         assert_eq!(s.rejected["malformed_batch"], 1);
         assert_eq!(s.received_grpc, 3);
+
+        // Refused calls are counted by reason: the two unauthenticated ones above, a bad sample
+        // request, a bad priority update, and a push message larger than the service reads.
+        let e = c
+            .sample(SampleRequest {
+                batch_size: 0,
+                beta: 0.4,
+                wait_ms: 0,
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        let e = c
+            .update_priorities(UpdatePrioritiesRequest {
+                keys: vec![0, 1],
+                priorities: vec![1.0],
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        let mut huge = replay::wire::to_columns(&[replay::synth::transition(9, 3, obs_dim())]);
+        huge.states = vec![0.5; (replay::service::MAX_MESSAGE / 4) + 16];
+        // (The service refuses it with OUT_OF_RANGE while the client is still sending, so the
+        // client may see the stream reset instead.)
+        let e = c
+            .push(tokio_stream::iter(vec![PushRequest { batch: Some(huge) }]))
+            .await
+            .unwrap_err();
+        assert!(
+            matches!(e.code(), tonic::Code::OutOfRange | tonic::Code::Internal),
+            "{e}"
+        );
+        let s = c.stats(StatsRequest {}).await.unwrap().into_inner();
+        assert_eq!(s.refused_calls["unauthenticated"], 2, "{s:?}");
+        assert_eq!(s.refused_calls["invalid_sample_request"], 1, "{s:?}");
+        assert_eq!(s.refused_calls["invalid_priority_update"], 1, "{s:?}");
+        assert_eq!(s.refused_calls["broken_push_stream"], 1, "{s:?}");
+        assert_eq!(s.inserted, 901, "nothing of the refused calls went in");
     });
     // An actor on another machine pushes over gRPC with the blocking pusher.
     let mut pusher = client::GrpcPusher::connect(&addr, Some("s3cret"), 11).unwrap();
