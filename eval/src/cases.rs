@@ -141,7 +141,10 @@ pub fn cases(run: &Path, episodes: usize, base_seed: u64, n_thres: u32) -> Resul
         .collect::<Result<_>>()?;
     // Cases: the most-trained pair, the least-trained pair that was trained at all, and the first
     // never-trained pair (in seed order, so the choice is reproducible and not tuned).
-    let high = (0..pairs.len()).max_by_key(|&i| (last_at[i].count, std::cmp::Reverse(i)));
+    // (A pair never trained is not "high", even when no pair was trained: an empty table.)
+    let high = (0..pairs.len())
+        .filter(|&i| last_at[i].count > 0)
+        .max_by_key(|&i| (last_at[i].count, std::cmp::Reverse(i)));
     let low = (0..pairs.len())
         .filter(|&i| last_at[i].count > 0)
         .min_by_key(|&i| (last_at[i].count, i));
@@ -171,12 +174,14 @@ pub fn cases(run: &Path, episodes: usize, base_seed: u64, n_thres: u32) -> Resul
         Group {
             name: name.to_string(),
             pairs: idx.len(),
-            mean_variance: idx.iter().map(|&i| last_at[i].variance as f64).sum::<f64>() / n,
+            // `+ 0.0`: an empty group's float sum is −0.0, which would print as "-0.00000".
+            mean_variance: idx.iter().map(|&i| last_at[i].variance as f64).sum::<f64>() / n + 0.0,
             mean_abs_error: idx
                 .iter()
                 .map(|&i| (last_at[i].mean - pairs[i].true_value).abs() as f64)
                 .sum::<f64>()
-                / n,
+                / n
+                + 0.0,
         }
     };
     let groups = vec![

@@ -5,6 +5,7 @@ pub mod calibrate;
 pub mod cases;
 pub mod deviations;
 pub mod plot;
+pub mod q;
 pub mod render;
 pub mod report;
 pub mod stages;

@@ -194,6 +194,20 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The ten heads' Q-values, their mean and variance, and N_t for every action at one
+    /// observation (the stage's normalised layout, comma-separated), at one stage.
+    Q {
+        #[arg(long)]
+        run: PathBuf,
+        /// Stage folder name, frame count or `last`.
+        #[arg(long, default_value = "last")]
+        stage: String,
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true, required = true)]
+        obs: Vec<f32>,
+        /// Also write the values as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Write REPORT.md in the run folder: tables, plots and the paper's claims checked.
     Report {
         #[arg(long)]
@@ -439,6 +453,15 @@ fn main() -> Result<()> {
                 out.display(),
                 json.display()
             );
+        }
+        Cmd::Q { run, stage, obs, json } => {
+            let dir = eval::sweep::resolve_stages(&run, &[stage])?.remove(0);
+            let d = eval::q::q_at(&dir, &obs)?;
+            print!("{}", d.render());
+            if let Some(p) = json {
+                write_json(&p, &d)?;
+                println!("wrote {}", p.display());
+            }
         }
         Cmd::Report { run } => {
             let p = eval::report::write(&run)?;

@@ -557,5 +557,55 @@ fn the_case_library_is_evaluated_per_group_and_on_held_out_worlds() {
     );
     let out = eval(&["stages", "--run", r, "--world", "maze"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown world"));
+    // `eval q`: the heads at a hand-given observation, and a wrong length refused by name.
+    let obs = vec!["0.5"; 19].join(",");
+    let qj = d.join("q.json");
+    ok(&["q", "--run", r, "--obs", &obs, "--json", qj.to_str().unwrap()]);
+    let q = read_json(&qj);
+    let heads = q["heads"].as_array().unwrap();
+    assert_eq!(heads.len(), 10);
+    assert!(heads.iter().all(|h| h.as_array().unwrap().len() == 8));
+    assert!(q["greedy"].as_u64().unwrap() < 8 && q["n_t"].as_array().unwrap().len() == 8);
+    let out = eval(&["q", "--run", r, "--obs", "0.5,0.5"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--obs has 2 numbers; this stage's observation has 19"));
+    std::fs::remove_dir_all(d).unwrap();
+}
+
+/// A stage whose count table is empty (no update yet): `eval cases` labels no pair "high" and no
+/// empty group prints a negative zero.
+#[test]
+fn cases_on_an_empty_count_table_has_no_high_pair() {
+    let d = tmpdir("empty-counts");
+    let run_dir = d.join("run");
+    let _ = std::fs::remove_dir_all(&run_dir);
+    let run = learner::train::RunConfig {
+        frames: 200,
+        stage_every: 200,
+        learning_starts: 1000,
+        capacity: 10_000,
+        hidden: 16,
+        ..Default::default()
+    };
+    learner::train::train(
+        &sim::Config::default(),
+        &run,
+        &run_dir,
+        learner::train::TrainOptions::default(),
+        |_| {},
+    )
+    .unwrap();
+    let out = eval(&["cases", "--run", run_dir.to_str().unwrap(), "--episodes", "5"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(!text.contains("-0.0"), "{text}");
+    let c = read_json(&run_dir.join("cases.json"));
+    let names: Vec<&str> = c["cases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|k| k["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, vec!["zero"], "{c}");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no terminal pair with a high count"));
     std::fs::remove_dir_all(d).unwrap();
 }

@@ -242,7 +242,6 @@ fn main() -> Result<()> {
             replay_timeout,
         } => {
             init_tracing();
-            let (dir, rc, sc) = cfg.load(true)?;
             let opts = learner::serve::ServeOptions {
                 replay,
                 replay_token: token.clone(),
@@ -252,6 +251,9 @@ fn main() -> Result<()> {
                 replay_timeout: Duration::from_secs_f64(replay_timeout),
                 ..Default::default()
             };
+            // Refuse bad options before anything is created on disk.
+            opts.validate()?;
+            let (dir, rc, sc) = cfg.load(true)?;
             let stop = Arc::new(AtomicBool::new(false));
             for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
                 signal_hook::flag::register(sig, stop.clone()).context("installing signal handlers")?;

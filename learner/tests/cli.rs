@@ -66,5 +66,6 @@ fn bad_configs_and_options_are_refused_clearly() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("requires a token"), "{err}");
+    assert!(!d.join("x").exists(), "a refused serve created its run folder");
     std::fs::remove_dir_all(d).unwrap();
 }
