@@ -5,7 +5,11 @@
 //! boundary, resumes from the latest stage after a restart, and stops at the frame budget.
 //!
 //! A stage at `F` frames holds the weights after exactly `updates_due(F)` updates, as in
-//! single-process training; the replay's accepted-transition count is the run's frame count.
+//! single-process training; the replay's accepted-transition count is the run's frame count. A
+//! learner restarted from a stage cannot redo the batches its dead predecessor drew after that
+//! stage (the replay counted them as sampled, and its samples-per-insert limit holds the pace): a
+//! stage it cannot bring to `updates_due(F)` once the budget is collected is written with what it
+//! has, and the shortfall goes into the stage's `meta.json` (`update_shortfall`) and the log.
 
 use crate::counts::TrainCounts;
 use crate::net::Ensemble;
@@ -492,11 +496,22 @@ pub fn serve(
             break Ok(());
         }
         let f = frames.load(Ordering::Relaxed);
-        // Stage F is written once F frames are in; the final one also waits for the budget's
-        // updates (sampled by the replay's count, and nothing left in the prefetch queue).
-        let is_final = next_stage >= run.frames;
-        let caught_up = sampled_batches.load(Ordering::Relaxed) >= updates_due(run, run.frames) && brx.is_empty();
-        if f >= next_stage && (!is_final || caught_up) {
+        // Stage F is written once F frames are in and the learner has made `updates_due(F)`
+        // updates; or, once the budget is collected, when the sampler has drawn everything the
+        // replay's count allows and nothing is left in the prefetch queue (a restarted learner's
+        // shortfall, recorded in the stage).
+        let due = updates_due(run, next_stage);
+        let starved = f >= run.frames
+            && sampled_batches.load(Ordering::Relaxed) >= updates_due(run, run.frames)
+            && brx.is_empty();
+        if f >= next_stage && (learner.net.updates >= due || starved) {
+            if learner.net.updates < due {
+                tracing::warn!(
+                    "stage {next_stage}: {} updates of the {due} due (restarted learner: {} batches the previous one drew were never applied)",
+                    learner.net.updates,
+                    due - learner.net.updates
+                );
+            }
             let dir = stage_dir(run_dir, next_stage);
             let reports: Vec<ActorReport> = shared.actors.lock().unwrap().values().cloned().collect();
             let episodes = reports.iter().map(|a| a.episodes).sum::<u64>();

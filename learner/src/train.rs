@@ -213,6 +213,11 @@ pub struct StageMeta {
     pub recent_success_rate: f64,
     pub count_cells: usize,
     pub count_memory_bytes: usize,
+    /// Updates this stage is short of `updates_due(frames)` (the distributed learner after a
+    /// restart: batches the dead learner drew were never applied); 0 when exact. Absent in older
+    /// checkpoints.
+    #[serde(default)]
+    pub update_shortfall: u64,
 }
 
 impl StageMeta {
@@ -237,6 +242,7 @@ impl StageMeta {
             recent_success_rate,
             count_cells: learner.counts.cells(),
             count_memory_bytes: learner.counts.memory_bytes(),
+            update_shortfall: updates_due(run, frames).saturating_sub(learner.net.updates),
         }
     }
 }

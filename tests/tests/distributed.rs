@@ -211,13 +211,12 @@ fn a_small_run_trains_end_to_end_and_cleans_up() {
     assert_eq!(stages.len(), 3, "{stages:?}");
     let last = learner::train::Stage::load(stages.last().unwrap()).unwrap();
     assert_eq!(last.meta.frames, 3000);
-    // The updates match the replay ratio (0.5 per frame after learning_starts).
-    let due = learner::train::updates_due(&last.meta.run, 3000);
-    assert!(
-        last.meta.updates >= due && last.meta.updates <= due + 2,
-        "{} vs {due}",
-        last.meta.updates
-    );
+    // Every stage holds exactly the updates due at its frames (0.5 per frame after learning_starts).
+    for dir in &stages {
+        let m = learner::train::Stage::load_meta(dir).unwrap();
+        let due = learner::train::updates_due(&m.run, m.frames);
+        assert_eq!((m.updates, m.update_shortfall), (due, 0), "stage {}", m.frames);
+    }
     assert!(last.counts.total() > 0);
     let log = stop_replay(replay);
     assert_eq!(lost_in(&log), 0, "{log}");
@@ -272,6 +271,20 @@ fn killed_actor_and_learner_recover() {
         assert!(log.contains("learner reached its budget"), "{log}");
     }
     assert_eq!(c.stages().last().unwrap().file_name().unwrap(), "00005000");
+    // Batches the killed learner drew after its last stage are not redone: whatever the final
+    // stage lacks is recorded in its meta.json and said in the log, never silent.
+    let m = learner::train::Stage::load_meta(c.stages().last().unwrap()).unwrap();
+    let due = learner::train::updates_due(&m.run, 5000);
+    assert_eq!(
+        m.updates + m.update_shortfall,
+        due,
+        "{} + {} vs {due}",
+        m.updates,
+        m.update_shortfall
+    );
+    if m.update_shortfall > 0 {
+        assert!(log.contains("never applied"), "{log}");
+    }
     let log = stop_replay(replay);
     assert_eq!(lost_in(&log), 0, "{log}");
     assert_no_leftovers(&before);
@@ -516,4 +529,139 @@ fn actors_in_another_network_namespace_train_over_grpc() {
     drop(ns);
     assert_no_leftovers(&before);
     std::fs::remove_dir_all(&c.dir).unwrap();
+}
+
+/// One row of the fault matrix: what the replay service received and kept, and what the final
+/// stage holds against what was due.
+struct FaultRow {
+    fault: &'static str,
+    received: u64,
+    inserted: u64,
+    lost: u64,
+    duplicates: u64,
+    updates_due: u64,
+    updates: u64,
+    shortfall: u64,
+}
+
+/// Run a 3,000-frame job with two actors (over gRPC with `grpc`), apply `fault` once 600 frames
+/// are in, let the run finish, and report the row.
+fn fault_row(
+    fault: &'static str,
+    grpc: bool,
+    apply: impl FnOnce(&mut Cluster, &mut Proc, &mut Vec<Proc>, &[&str]),
+) -> FaultRow {
+    let mut c = Cluster::new(&format!("fault-{}", fault.replace(' ', "-")), 3000);
+    let replay = c.replay(&[]);
+    let mut learner = c.learner(&[]);
+    let extra: Vec<String> = if grpc {
+        vec!["--replay-grpc".into(), c.replay_addr.clone()]
+    } else {
+        Vec::new()
+    };
+    let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
+    let mut actors: Vec<Proc> = (0..2).map(|i| c.actor(i, &extra)).collect();
+    c.wait_frames(600, Duration::from_secs(120));
+    apply(&mut c, &mut learner, &mut actors, &extra);
+    let (st, log) = learner.wait(Duration::from_secs(300));
+    assert!(st.success(), "{fault}: learner: {log}");
+    for a in actors {
+        let (st, log) = a.wait(Duration::from_secs(60));
+        assert!(st.success(), "{fault}: actor: {log}");
+    }
+    let s = c.stats();
+    let m = learner::train::Stage::load_meta(c.stages().last().unwrap()).unwrap();
+    let log = stop_replay(replay);
+    let row = FaultRow {
+        fault,
+        received: s.received_ipc + s.received_grpc,
+        inserted: s.inserted,
+        lost: lost_in(&log),
+        duplicates: s.duplicates,
+        updates_due: learner::train::updates_due(&m.run, m.frames),
+        updates: m.updates,
+        shortfall: m.update_shortfall,
+    };
+    std::fs::remove_dir_all(&c.dir).unwrap();
+    row
+}
+
+fn kill_and_restart_actor(c: &mut Cluster, actors: &mut [Proc], extra: &[&str]) {
+    actors[1].signal(libc::SIGKILL);
+    std::thread::sleep(Duration::from_millis(300));
+    actors[1] = c.actor(1, extra);
+}
+
+fn kill_and_restart_learner(c: &mut Cluster, learner: &mut Proc) {
+    learner.signal(libc::SIGKILL);
+    std::thread::sleep(Duration::from_millis(500));
+    *learner = c.learner(&[]);
+}
+
+fn wait_first_stage(c: &Cluster) {
+    let t0 = Instant::now();
+    while c.stages().is_empty() {
+        assert!(t0.elapsed() < Duration::from_secs(120), "no stage written");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The fault matrix: each fault on its own run, one table. Targets: nothing lost from live actors,
+/// no duplicate inserted (retries are counted, never stored twice), and the final stage's updates
+/// equal to what was due or the shortfall recorded in its meta.json. (A SIGKILLed replay service
+/// restored from its snapshot is `a_killed_replay_service_restarts_from_its_snapshot`.)
+#[test]
+fn fault_matrix() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
+    let rows = vec![
+        fault_row("none", false, |_, _, _, _| {}),
+        fault_row("iceoryx2 actor killed", false, |c, _, a, x| {
+            kill_and_restart_actor(c, a, x)
+        }),
+        fault_row("grpc actor killed", true, |c, _, a, x| kill_and_restart_actor(c, a, x)),
+        fault_row("learner killed before stage 1", false, |c, l, _, _| {
+            kill_and_restart_learner(c, l)
+        }),
+        fault_row("learner killed after stage 1", false, |c, l, _, _| {
+            wait_first_stage(c);
+            kill_and_restart_learner(c, l)
+        }),
+        fault_row("actor and learner killed", false, |c, l, a, x| {
+            wait_first_stage(c);
+            actors_and_learner(c, l, a, x)
+        }),
+        fault_row("actor stopped 3 s", false, |_, _, a, _| {
+            a[1].signal(libc::SIGSTOP);
+            std::thread::sleep(Duration::from_secs(3));
+            a[1].signal(libc::SIGCONT);
+        }),
+    ];
+    let mut table =
+        "fault                          received  inserted  lost  dups  updates due / done / shortfall\n".to_string();
+    for r in &rows {
+        table += &format!(
+            "{:<30} {:>8} {:>9} {:>5} {:>5}  {} / {} / {}\n",
+            r.fault, r.received, r.inserted, r.lost, r.duplicates, r.updates_due, r.updates, r.shortfall
+        );
+    }
+    println!("{table}");
+    for r in &rows {
+        assert_eq!(r.lost, 0, "{}\n{table}", r.fault);
+        assert!(r.inserted + r.duplicates <= r.received, "{}\n{table}", r.fault);
+        assert_eq!(r.updates + r.shortfall, r.updates_due, "{}\n{table}", r.fault);
+        assert!(r.inserted >= 3000, "{}\n{table}", r.fault);
+    }
+    for r in &rows[..3] {
+        assert_eq!((r.duplicates, r.shortfall), (0, 0), "{}\n{table}", r.fault);
+    }
+    assert_no_leftovers(&before);
+}
+
+fn actors_and_learner(c: &mut Cluster, learner: &mut Proc, actors: &mut [Proc], extra: &[&str]) {
+    actors[1].signal(libc::SIGKILL);
+    learner.signal(libc::SIGKILL);
+    std::thread::sleep(Duration::from_millis(500));
+    *learner = c.learner(&[]);
+    actors[1] = c.actor(1, extra);
 }
