@@ -21,6 +21,30 @@ fn read_json(p: &PathBuf) -> Value {
     serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
 }
 
+/// Train a tiny run (16 hidden units) into `run_dir`; returns its stage folders.
+fn train_tiny(
+    scenario: &sim::Config,
+    run_dir: &std::path::Path,
+    frames: u64,
+    stage_every: u64,
+    learning_starts: u64,
+) -> Vec<PathBuf> {
+    let run = learner::train::RunConfig {
+        frames,
+        stage_every,
+        learning_starts,
+        capacity: 10_000,
+        hidden: 16,
+        ..Default::default()
+    };
+    learner::train::train(scenario, &run, run_dir, learner::train::TrainOptions::default(), |_| {}).unwrap()
+}
+
+/// The run folder every test here trains into.
+fn run_dir_of(d: &std::path::Path) -> PathBuf {
+    d.join("run")
+}
+
 #[test]
 fn baseline_report_json_and_determinism() {
     let d = tmpdir("baseline");
@@ -191,22 +215,7 @@ fn bad_input_gives_clear_errors() {
 fn stages_reports_every_stage_with_the_count_table_and_survives_a_corrupt_one() {
     let d = tmpdir("stages");
     let _ = std::fs::remove_dir_all(d.join("run"));
-    let run = learner::train::RunConfig {
-        frames: 600,
-        stage_every: 300,
-        learning_starts: 100,
-        capacity: 10_000,
-        hidden: 16,
-        ..Default::default()
-    };
-    let stages = learner::train::train(
-        &sim::Config::default(),
-        &run,
-        &d.join("run"),
-        learner::train::TrainOptions::default(),
-        |_| {},
-    )
-    .unwrap();
+    let stages = train_tiny(&sim::Config::default(), &run_dir_of(&d), 600, 300, 100);
     assert_eq!(stages.len(), 2);
     // Truncate the first stage's tensors: it is reported, the second still evaluates.
     let f = stages[0].join("ensemble.safetensors");
@@ -248,22 +257,7 @@ fn reproduction_pipeline_writes_tables_plots_and_checked_claims() {
     let d = tmpdir("pipeline");
     let run_dir = d.join("run");
     let _ = std::fs::remove_dir_all(&run_dir);
-    let run = learner::train::RunConfig {
-        frames: 900,
-        stage_every: 300,
-        learning_starts: 100,
-        capacity: 10_000,
-        hidden: 16,
-        ..Default::default()
-    };
-    learner::train::train(
-        &sim::Config::default(),
-        &run,
-        &run_dir,
-        learner::train::TrainOptions::default(),
-        |_| {},
-    )
-    .unwrap();
+    train_tiny(&sim::Config::default(), &run_dir_of(&d), 900, 300, 100);
     let r = run_dir.to_str().unwrap();
     let ok = |args: &[&str]| {
         let out = eval(args);
@@ -501,16 +495,7 @@ fn the_case_library_is_evaluated_per_group_and_on_held_out_worlds() {
     let lib = sim::CaseLibrary::from_toml(&std::fs::read_to_string(d.join("lib.toml")).unwrap()).unwrap();
     assert_eq!(lib, sim::CaseLibrary::paper());
 
-    let run = learner::train::RunConfig {
-        frames: 600,
-        stage_every: 300,
-        learning_starts: 100,
-        capacity: 10_000,
-        hidden: 16,
-        ..Default::default()
-    };
-    let scfg = sim::Config::load(&cfg_path).unwrap();
-    learner::train::train(&scfg, &run, &run_dir, learner::train::TrainOptions::default(), |_| {}).unwrap();
+    train_tiny(&sim::Config::load(&cfg_path).unwrap(), &run_dir, 600, 300, 100);
     let r = run_dir.to_str().unwrap();
     let ok = |args: &[&str]| {
         let out = eval(args);
@@ -578,22 +563,7 @@ fn cases_on_an_empty_count_table_has_no_high_pair() {
     let d = tmpdir("empty-counts");
     let run_dir = d.join("run");
     let _ = std::fs::remove_dir_all(&run_dir);
-    let run = learner::train::RunConfig {
-        frames: 200,
-        stage_every: 200,
-        learning_starts: 1000,
-        capacity: 10_000,
-        hidden: 16,
-        ..Default::default()
-    };
-    learner::train::train(
-        &sim::Config::default(),
-        &run,
-        &run_dir,
-        learner::train::TrainOptions::default(),
-        |_| {},
-    )
-    .unwrap();
+    train_tiny(&sim::Config::default(), &run_dir_of(&d), 200, 200, 1000);
     let out = eval(&["cases", "--run", run_dir.to_str().unwrap(), "--episodes", "5"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);

@@ -148,33 +148,29 @@ impl CaseLibrary {
                 cases.push(one(vec![car(Side::Right, r), car(Side::Left, l)]));
             }
         }
+        // The two larger groups share one grid: right at 125 + 3i, left at 92 + 5j, spacing k.
         let ks = [8.0, 10.0, 12.0, 14.0, 16.0, 18.0];
-        for i in 0..10 {
-            for j in 0..10 {
-                for k in ks {
-                    let (r, l) = (125.0 + 3.0 * i as f64, 92.0 + 5.0 * j as f64);
-                    cases.push(one(vec![
-                        car(Side::Right, r),
-                        car(Side::Right, r + k),
-                        car(Side::Left, l),
-                    ]));
+        let grid = |cases: &mut Vec<Case>, make: &dyn Fn(f64, f64, f64) -> Vec<CaseVehicle>| {
+            for i in 0..10 {
+                for j in 0..10 {
+                    for k in ks {
+                        cases.push(one(make(125.0 + 3.0 * i as f64, 92.0 + 5.0 * j as f64, k)));
+                    }
                 }
             }
-        }
-        for i in 0..10 {
-            for j in 0..10 {
-                for k in ks {
-                    let (r, l) = (125.0 + 3.0 * i as f64, 92.0 + 5.0 * j as f64);
-                    cases.push(one(vec![
-                        car(Side::Right, r),
-                        car(Side::Right, r + k),
-                        car(Side::Right, r + k + 40.0),
-                        car(Side::Left, l),
-                        car(Side::Left, l + k + 20.0),
-                    ]));
-                }
-            }
-        }
+        };
+        grid(&mut cases, &|r, l, k| {
+            vec![car(Side::Right, r), car(Side::Right, r + k), car(Side::Left, l)]
+        });
+        grid(&mut cases, &|r, l, k| {
+            vec![
+                car(Side::Right, r),
+                car(Side::Right, r + k),
+                car(Side::Right, r + k + 40.0),
+                car(Side::Left, l),
+                car(Side::Left, l + k + 20.0),
+            ]
+        });
         CaseLibrary {
             name: "paper".into(),
             driver: CaseDriver::default(),
