@@ -40,6 +40,17 @@ fn train_tiny(
     learner::train::train(scenario, &run, run_dir, learner::train::TrainOptions::default(), |_| {}).unwrap()
 }
 
+/// Run eval, insisting that it succeeds; its stdout.
+fn eval_ok(args: &[&str]) -> String {
+    let out = eval(args);
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).to_string()
+}
+
 /// The run folder every test here trains into.
 fn run_dir_of(d: &std::path::Path) -> PathBuf {
     d.join("run")
@@ -259,15 +270,7 @@ fn reproduction_pipeline_writes_tables_plots_and_checked_claims() {
     let _ = std::fs::remove_dir_all(&run_dir);
     train_tiny(&sim::Config::default(), &run_dir_of(&d), 900, 300, 100);
     let r = run_dir.to_str().unwrap();
-    let ok = |args: &[&str]| {
-        let out = eval(args);
-        assert!(
-            out.status.success(),
-            "{args:?}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8_lossy(&out.stdout).to_string()
-    };
+    let ok = eval_ok;
     ok(&["stages", "--run", r, "--episodes", "16", "--threads", "2"]);
     let rows = read_json(&run_dir.join("stages.json"));
     let rows = rows.as_array().unwrap();
@@ -497,15 +500,7 @@ fn the_case_library_is_evaluated_per_group_and_on_held_out_worlds() {
 
     train_tiny(&sim::Config::load(&cfg_path).unwrap(), &run_dir, 600, 300, 100);
     let r = run_dir.to_str().unwrap();
-    let ok = |args: &[&str]| {
-        let out = eval(args);
-        assert!(
-            out.status.success(),
-            "{args:?}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8_lossy(&out.stdout).to_string()
-    };
+    let ok = eval_ok;
     ok(&["stages", "--run", r, "--episodes", "40", "--threads", "2"]);
     let rows = read_json(&run_dir.join("stages.json"));
     let row = &rows.as_array().unwrap()[1];

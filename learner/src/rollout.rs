@@ -376,6 +376,16 @@ mod tests {
         assert!(off.iter().take(6).all(|t| t.done == 0));
     }
 
+    /// Step `w` with the baseline (no model) to the end of its episode.
+    fn finish_episode(w: &mut Worker, sc: &Scenario) {
+        while w
+            .step(sc, None, 0, &ExploreParams::default())
+            .unwrap()
+            .outcome
+            .is_none()
+        {}
+    }
+
     /// The case world: K workers cycle the whole library (no `repeat_cases`), each case index
     /// equally often over whole cycles, worker `id` starting at the order's case `id`.
     #[test]
@@ -405,12 +415,7 @@ mod tests {
                     "actor {id}, episode {e}"
                 );
                 visits[w.ep.seed as usize] += 1;
-                while w
-                    .step(&sc, None, 0, &ExploreParams::default())
-                    .unwrap()
-                    .outcome
-                    .is_none()
-                {}
+                finish_episode(&mut w, &sc);
             }
         }
         assert_eq!(visits, vec![actors as u64 * cycles; k as usize]);
@@ -436,12 +441,7 @@ mod tests {
                 let case = cases.iter().position(|&c| c == w.ep.seed).expect("a training case");
                 assert_eq!(case as u64, (id as u64 + e) % k, "actor {id}, episode {e}");
                 visits[case] += 1;
-                while w
-                    .step(&sc, None, 0, &ExploreParams::default())
-                    .unwrap()
-                    .outcome
-                    .is_none()
-                {}
+                finish_episode(&mut w, &sc);
             }
         }
         assert_eq!(visits, vec![actors as u64 * cycles; k as usize]);
