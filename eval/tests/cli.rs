@@ -51,9 +51,19 @@ fn eval_ok(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).to_string()
 }
 
-/// The run folder every test here trains into.
-fn run_dir_of(d: &std::path::Path) -> PathBuf {
-    d.join("run")
+/// A fresh temporary folder `tag` holding a tiny run trained in `run/`: (folder, run folder).
+fn tiny_run(
+    tag: &str,
+    scenario: &sim::Config,
+    frames: u64,
+    stage_every: u64,
+    learning_starts: u64,
+) -> (PathBuf, PathBuf) {
+    let d = tmpdir(tag);
+    let run_dir = d.join("run");
+    let _ = std::fs::remove_dir_all(&run_dir);
+    train_tiny(scenario, &run_dir, frames, stage_every, learning_starts);
+    (d, run_dir)
 }
 
 #[test]
@@ -224,9 +234,8 @@ fn bad_input_gives_clear_errors() {
 
 #[test]
 fn stages_reports_every_stage_with_the_count_table_and_survives_a_corrupt_one() {
-    let d = tmpdir("stages");
-    let _ = std::fs::remove_dir_all(d.join("run"));
-    let stages = train_tiny(&sim::Config::default(), &run_dir_of(&d), 600, 300, 100);
+    let (d, run_dir) = tiny_run("stages", &sim::Config::default(), 600, 300, 100);
+    let stages = learner::train::stage_dirs(&run_dir);
     assert_eq!(stages.len(), 2);
     // Truncate the first stage's tensors: it is reported, the second still evaluates.
     let f = stages[0].join("ensemble.safetensors");
@@ -265,10 +274,7 @@ fn stages_reports_every_stage_with_the_count_table_and_survives_a_corrupt_one() 
 /// The whole reproduction pipeline on a tiny run: stages, both sweeps, cases, render and report.
 #[test]
 fn reproduction_pipeline_writes_tables_plots_and_checked_claims() {
-    let d = tmpdir("pipeline");
-    let run_dir = d.join("run");
-    let _ = std::fs::remove_dir_all(&run_dir);
-    train_tiny(&sim::Config::default(), &run_dir_of(&d), 900, 300, 100);
+    let (d, run_dir) = tiny_run("pipeline", &sim::Config::default(), 900, 300, 100);
     let r = run_dir.to_str().unwrap();
     let ok = eval_ok;
     ok(&["stages", "--run", r, "--episodes", "16", "--threads", "2"]);
@@ -555,10 +561,7 @@ fn the_case_library_is_evaluated_per_group_and_on_held_out_worlds() {
 /// empty group prints a negative zero.
 #[test]
 fn cases_on_an_empty_count_table_has_no_high_pair() {
-    let d = tmpdir("empty-counts");
-    let run_dir = d.join("run");
-    let _ = std::fs::remove_dir_all(&run_dir);
-    train_tiny(&sim::Config::default(), &run_dir_of(&d), 200, 200, 1000);
+    let (d, run_dir) = tiny_run("empty-counts", &sim::Config::default(), 200, 200, 1000);
     let out = eval(&["cases", "--run", run_dir.to_str().unwrap(), "--episodes", "5"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
