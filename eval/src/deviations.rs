@@ -9,7 +9,7 @@
 //! tests check it. Grouping by whether the baseline brakes separates the states where deviating means
 //! going on against the planner's collision check.
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use learner::train::Stage;
 use learner::ubrl::mean_var;
 use serde::{Deserialize, Serialize};
@@ -208,12 +208,7 @@ pub fn deviations(
     if every == 0 {
         anyhow::bail!("--every must be at least 1 decision");
     }
-    let name = dir
-        .file_name()
-        .map_or_else(String::new, |n| n.to_string_lossy().to_string());
-    let stage = Stage::load(dir)
-        .map_err(anyhow::Error::msg)
-        .with_context(|| format!("loading stage {name}"))?;
+    let (name, stage) = crate::load_stage(dir)?;
     let sc = Scenario::new(stage.meta.scenario.clone());
     let per_episode = crate::par_indexed(
         episodes,

@@ -17,6 +17,18 @@ use sim::{run_episode, BatchPolicy, Episode, EpisodeSummary, Outcome, Policy, Sc
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
+/// A stage folder's name and the stage it holds; the error names the stage.
+pub fn load_stage(dir: &std::path::Path) -> anyhow::Result<(String, learner::train::Stage)> {
+    use anyhow::Context;
+    let name = dir
+        .file_name()
+        .map_or_else(String::new, |n| n.to_string_lossy().to_string());
+    let stage = learner::train::Stage::load(dir)
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("loading stage {name}"))?;
+    Ok((name, stage))
+}
+
 /// How many episodes one evaluation of `sc` runs: `requested`, or by default 1000 in open traffic
 /// and every case once in the case world (where more than the library would repeat cases).
 pub fn episodes_for(sc: &Scenario, requested: Option<usize>) -> anyhow::Result<usize> {

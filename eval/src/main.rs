@@ -436,10 +436,7 @@ fn main() -> Result<()> {
             out,
         } => {
             let dir = eval::sweep::resolve_stages(&run, &[stage])?.remove(0);
-            let name = dir.file_name().unwrap().to_string_lossy().to_string();
-            let st = learner::train::Stage::load(&dir)
-                .map_err(anyhow::Error::msg)
-                .with_context(|| format!("loading stage {}", dir.display()))?;
+            let (name, st) = eval::load_stage(&dir)?;
             let rec = eval::render::record(&st, &name, seed, policy, ubrl.params())?;
             let sc = sim::Scenario::new(st.meta.scenario.clone());
             eval::write_atomic(&out, eval::render::svg(&rec, &sc.map).as_bytes())?;

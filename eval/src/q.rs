@@ -1,8 +1,7 @@
 //! `eval q`: one stage's ten heads' Q-values, their mean and variance, and N_t for every action at
 //! one observation given by hand (debugging a policy without writing code).
 
-use anyhow::{bail, Context, Result};
-use learner::train::Stage;
+use anyhow::{bail, Result};
 use serde::Serialize;
 use std::path::Path;
 
@@ -24,12 +23,7 @@ pub struct QDump {
 
 /// The heads at `obs` for the stage in `dir`; `obs` must have the stage's observation length.
 pub fn q_at(dir: &Path, obs: &[f32]) -> Result<QDump> {
-    let name = dir
-        .file_name()
-        .map_or_else(String::new, |n| n.to_string_lossy().to_string());
-    let st = Stage::load(dir)
-        .map_err(anyhow::Error::msg)
-        .with_context(|| format!("loading stage {name}"))?;
+    let (name, st) = crate::load_stage(dir)?;
     let want = st.meta.scenario.obs_dim();
     if obs.len() != want {
         bail!("--obs has {} numbers; this stage's observation has {want}", obs.len());

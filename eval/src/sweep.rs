@@ -8,7 +8,6 @@ use crate::stats::{paired, PairedDiff};
 use crate::{run_parallel, Report};
 use anyhow::{bail, Context, Result};
 use indicatif::ProgressBar;
-use learner::train::Stage;
 use learner::ubrl::UbrlParams;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -142,10 +141,7 @@ pub fn sweep(
     let mut baseline: Option<(Report, Vec<u64>)> = None;
     let mut rows = Vec::new();
     for dir in dirs {
-        let name = dir.file_name().unwrap().to_string_lossy().to_string();
-        let mut stage = Stage::load(&dir)
-            .map_err(anyhow::Error::msg)
-            .with_context(|| format!("loading stage {name}"))?;
+        let (name, mut stage) = crate::load_stage(&dir)?;
         let trained_counts = stage.counts.clone();
         let sc = sim::Scenario::new(stage.meta.scenario.clone());
         if baseline.is_none() {

@@ -110,12 +110,17 @@ impl World {
         let mut w = World::new_empty(cfg, map, seed);
         let start_s = w.map.ego_s_entry - uniform(&mut w.rng, w.cfg.ego.start_distance);
         let v0 = uniform(&mut w.rng, w.cfg.ego.start_speed);
-        let p = w.map.ego_path.pose(start_s);
-        (w.ego.x, w.ego.y, w.ego.yaw, w.ego.v, w.ego.s) = (p.x, p.y, p.yaw, v0, start_s);
+        w.place_ego(start_s, v0);
         w.next_spawn = [0.0; 2];
         w.populate(Approach::FromLeft);
         w.populate(Approach::FromRight);
         w
+    }
+
+    /// Put the ego on its reference path at arc length `s`, heading along it, at speed `v`.
+    fn place_ego(&mut self, s: f64, v: f64) {
+        let p = self.map.ego_path.pose(s);
+        (self.ego.x, self.ego.y, self.ego.yaw, self.ego.v, self.ego.s) = (p.x, p.y, p.yaw, v, s);
     }
 
     /// The ego at the stem's start, no traffic, no spawning.
@@ -158,9 +163,7 @@ impl World {
     pub fn from_case(cfg: Arc<Config>, map: Arc<Map>, lib: &crate::cases::CaseLibrary, case: usize) -> World {
         let mut w = World::new_empty(cfg, map, case as u64);
         let wd = w.map.lane_width;
-        let start_s = w.map.ego_s_entry + wd / 2.0 - w.cfg.scenario.ego_start;
-        let p = w.map.ego_path.pose(start_s);
-        (w.ego.x, w.ego.y, w.ego.yaw, w.ego.v, w.ego.s) = (p.x, p.y, p.yaw, 0.0, start_s);
+        w.place_ego(w.map.ego_s_entry + wd / 2.0 - w.cfg.scenario.ego_start, 0.0);
         let d = &lib.driver;
         let r_main = w.cfg.traffic.road_half_length;
         for v in &lib.cases[case].vehicles {
