@@ -101,7 +101,7 @@ impl Worker {
             (0, n) => Some((run.seed, n)),
             (k, _) => Some((run.seed, k)),
         };
-        let first = case_seed(sc, base, cases, id, 0);
+        let first = cycle_key(sc, base, cases, id, 0);
         Worker {
             id,
             base,
@@ -145,7 +145,7 @@ impl Worker {
 
     /// Key of this worker's `i`-th episode.
     fn episode_key(&self, sc: &Scenario, i: u64) -> u64 {
-        case_seed(sc, self.base, self.cases, self.id, i)
+        cycle_key(sc, self.base, self.cases, self.id, i)
     }
 
     /// Rebuild a worker from [`state`](Self::state): the episode is re-simulated from its seed with
@@ -232,7 +232,7 @@ impl Worker {
 }
 
 /// Key of episode `i` of worker `id` (own stream `base`, or case `(id + i) mod k` of `cases`).
-fn case_seed(sc: &Scenario, base: u64, cases: Option<(u64, u64)>, id: u32, i: u64) -> u64 {
+fn cycle_key(sc: &Scenario, base: u64, cases: Option<(u64, u64)>, id: u32, i: u64) -> u64 {
     match cases {
         Some((seed, k)) => sc.episode_key(seed, (id as u64 % k + i % k) % k),
         None => episode_seed(base, i),
