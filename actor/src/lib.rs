@@ -510,11 +510,14 @@ async fn report_loop(
         tokio::time::sleep(Duration::from_secs(1)).await;
         let frames = c.frames.load(Ordering::Relaxed);
         let (rs, rn) = *c.recent.lock().unwrap();
+        // Two separate counters: read so the report can never claim more successes than episodes
+        // (the learner refuses such a report).
+        let successes = c.successes.load(Ordering::Relaxed);
         let r = ActorReport {
             actor_id: id,
             frames,
-            episodes: c.episodes.load(Ordering::Relaxed),
-            successes: c.successes.load(Ordering::Relaxed),
+            episodes: c.episodes.load(Ordering::Relaxed).max(successes),
+            successes,
             recent_successes: rs,
             recent_episodes: rn,
             version: c.version.load(Ordering::Relaxed),

@@ -125,6 +125,8 @@ struct Shared {
     status: Mutex<StatusReply>,
     actors: Mutex<BTreeMap<u32, ActorReport>>,
     subscribers: Arc<AtomicU64>,
+    /// Calls refused, by gRPC code (counted at the server's edge).
+    refusals: proto::rpc::Refusals,
 }
 
 struct Rpc(Arc<Shared>);
@@ -161,14 +163,40 @@ impl LearnerRpc for Rpc {
         let mut s = self.0.status.lock().unwrap().clone();
         s.subscribers = self.0.subscribers.load(Ordering::Relaxed);
         s.actors = self.0.actors.lock().unwrap().values().cloned().collect();
+        s.refused_by_code = self.0.refusals.by_code().into_iter().collect();
         Ok(Response::new(s))
     }
 
     async fn report(&self, req: Request<ActorReport>) -> Result<Response<ReportReply>, Status> {
         let r = req.into_inner();
-        self.0.actors.lock().unwrap().insert(r.actor_id, r);
+        check_report(&r).map_err(Status::invalid_argument)?;
+        let mut actors = self.0.actors.lock().unwrap();
+        if actors.len() >= MAX_ACTORS && !actors.contains_key(&r.actor_id) {
+            return Err(Status::resource_exhausted(format!(
+                "already {MAX_ACTORS} actors reporting; actor {} is not tracked",
+                r.actor_id
+            )));
+        }
+        actors.insert(r.actor_id, r);
         Ok(Response::new(ReportReply {}))
     }
+}
+
+/// Most actors the learner keeps progress reports of (a hostile client cannot grow the table).
+pub const MAX_ACTORS: usize = 4096;
+
+/// A report's numbers must be possible: counts consistent, a finite non-negative rate.
+fn check_report(r: &ActorReport) -> Result<(), String> {
+    if r.successes > r.episodes || r.recent_successes > r.recent_episodes || r.recent_episodes > 100 {
+        return Err(format!(
+            "inconsistent report from actor {}: {} of {} episodes, {} of the last {}",
+            r.actor_id, r.successes, r.episodes, r.recent_successes, r.recent_episodes
+        ));
+    }
+    if !(r.frames_per_s.is_finite() && r.frames_per_s >= 0.0) {
+        return Err(format!("frames_per_s must be finite and >= 0, got {}", r.frames_per_s));
+    }
+    Ok(())
 }
 
 /// The configs actors receive with every weight message.
@@ -352,6 +380,7 @@ pub fn serve(
         }),
         actors: Mutex::new(BTreeMap::new()),
         subscribers: Arc::new(AtomicU64::new(0)),
+        refusals: Default::default(),
     });
     let listener = rt
         .block_on(tokio::net::TcpListener::bind(opts.listen))
@@ -372,6 +401,7 @@ pub fn serve(
             svc,
             replay::service::Auth::new(opts.token.as_deref()),
         );
+        let svc = proto::rpc::CountRefusals::new(svc, shared.refusals.clone());
         let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
         rt.spawn(
             tonic::transport::Server::builder()

@@ -13,3 +13,5 @@ pub mod replay {
 pub mod learner {
     tonic::include_proto!("ubrl.learner.v1");
 }
+
+pub mod rpc;

@@ -6,6 +6,9 @@
 //! `block_timeout`; a service that died is detected (its node is cleaned up) and reported as an error
 //! within `connect_timeout` instead of hanging. A publisher never sends before the service's
 //! subscriber exists (the handshake): a send that reached nobody is retried, never counted.
+//! Until the service acknowledges a transition as durable (in a snapshot written since), the
+//! publisher keeps a copy; when the service restarts (a new subscriber appears) it sends those
+//! copies again before anything new, so a service restored from its snapshot loses nothing.
 //!
 //! **API boundary**: this module and `ipc` are the only ones that touch iceoryx2.
 
@@ -13,7 +16,12 @@ use crate::record::{Ack, Transition};
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::port::BackpressureAction;
 use iceoryx2::prelude::*;
+use std::collections::VecDeque;
 use std::time::{Duration, Instant};
+
+/// Most transitions a publisher keeps for resending after a service restart (~40 MB); beyond it
+/// the oldest are dropped and counted in [`Publisher::unretained`].
+pub const MAX_RETAINED: usize = 1 << 17;
 
 /// Where and how to publish.
 #[derive(Clone, Debug, PartialEq)]
@@ -95,6 +103,14 @@ pub struct Publisher {
     next_seq: u64,
     /// Highest `next_seq` the service has acknowledged for this incarnation.
     acked: u64,
+    /// Highest `durable_seq` acknowledged: below it, a restarted service restores what it had.
+    durable: u64,
+    /// Copies of the transitions from `durable` to `next_seq`, stamped, oldest first.
+    retained: VecDeque<Transition>,
+    /// The service's subscriber ports seen so far; a new one means the service restarted.
+    subscribers: Vec<u128>,
+    /// A restarted service was seen: resend `retained` before anything new.
+    resend_due: bool,
     ports: Option<Ports>,
     node: Node<ipc::Service>,
     last_notify: Instant,
@@ -102,6 +118,11 @@ pub struct Publisher {
     pub retries: u64,
     /// Dead iceoryx2 nodes this publisher removed.
     pub dead_nodes_cleaned: u64,
+    /// Transitions sent again to a restarted service.
+    pub resent: u64,
+    /// Transitions dropped from the resend copy because it was full (lost if the service restarts
+    /// before the next snapshot).
+    pub unretained: u64,
 }
 
 /// Keep iceoryx2's own console logger to real problems (it warns about running on its built-in
@@ -244,11 +265,17 @@ impl Publisher {
             incarnation: new_incarnation(),
             next_seq: 0,
             acked: 0,
+            durable: 0,
+            retained: VecDeque::new(),
+            subscribers: Vec::new(),
+            resend_due: false,
             ports: None,
             node,
             last_notify: Instant::now(),
             retries: 0,
             dead_nodes_cleaned: 0,
+            resent: 0,
+            unretained: 0,
         };
         p.ensure_connected()?;
         Ok(p)
@@ -318,20 +345,15 @@ impl Publisher {
         loop {
             if self.ports.is_none() {
                 self.ports = self.open_ports()?;
-                if self.ports.is_some() && self.acked < self.next_seq {
-                    // A new service: what the old one held unacknowledged died with it; waiting for
-                    // those acknowledgements would wait forever.
-                    tracing::warn!(
-                        actor = self.actor_id,
-                        "{} transitions were unacknowledged when the replay service went away",
-                        self.next_seq - self.acked
-                    );
-                    self.acked = self.next_seq;
+                if self.ports.is_some() && self.next_seq > 0 {
+                    // Reopened after a service went away: what it had not made durable died with it.
+                    self.resend_due = true;
                 }
             }
             if let Some(p) = &self.ports {
                 if p.service.dynamic_config().number_of_subscribers() > 0 {
                     p.publisher.update_connections().map_err(ipc)?;
+                    self.watch_subscribers();
                     return Ok(());
                 }
             }
@@ -364,24 +386,78 @@ impl Publisher {
                 max: self.cfg.max_batch,
             });
         }
+        self.ensure_connected()?;
+        self.take_acks();
+        self.resend_if_due()?;
+        let (seq0, actor, incarnation) = (self.next_seq, self.actor_id, self.incarnation);
+        let stamped: Vec<Transition> = ts
+            .iter()
+            .enumerate()
+            .map(|(i, t)| Transition {
+                actor_id: actor,
+                incarnation,
+                seq: seq0 + i as u64,
+                ..*t
+            })
+            .collect();
+        self.send(&stamped)?;
+        self.next_seq += ts.len() as u64;
+        self.retain(&stamped);
+        Ok(())
+    }
+
+    /// Keep copies until the service says they are durable.
+    fn retain(&mut self, ts: &[Transition]) {
+        self.retained.extend(ts.iter().copied());
+        while self.retained.len() > MAX_RETAINED {
+            self.retained.pop_front();
+            if self.unretained == 0 {
+                tracing::warn!(
+                    actor = self.actor_id,
+                    "{MAX_RETAINED} transitions await a snapshot: older ones are no longer kept for a service restart"
+                );
+            }
+            self.unretained += 1;
+        }
+    }
+
+    /// After a service restart, send every retained copy again (in order, before anything new;
+    /// the service counts those it restored as duplicates and stores the rest).
+    fn resend_if_due(&mut self) -> Result<(), IngestError> {
+        while self.resend_due {
+            self.resend_due = false;
+            let copies: Vec<Transition> = self.retained.iter().copied().collect();
+            if let Some(first) = copies.first() {
+                tracing::warn!(
+                    actor = self.actor_id,
+                    from = first.seq,
+                    "the replay service restarted: sending {} transitions it may not have kept again",
+                    copies.len()
+                );
+                self.acked = self.acked.min(first.seq);
+            }
+            for chunk in copies.chunks(self.cfg.max_batch) {
+                if let Err(e) = self.send(chunk) {
+                    self.resend_due = true;
+                    return Err(e);
+                }
+                self.resent += chunk.len() as u64;
+            }
+        }
+        Ok(())
+    }
+
+    /// One shared-memory sample of already stamped transitions, retried until a subscriber took it.
+    fn send(&mut self, ts: &[Transition]) -> Result<(), IngestError> {
         let deadline = Instant::now() + self.cfg.block_timeout + self.cfg.connect_timeout;
         loop {
             self.ensure_connected()?;
             let ports = self.ports.as_ref().unwrap();
             let sample = ports.publisher.loan_slice_uninit(ts.len()).map_err(ipc)?;
-            let seq0 = self.next_seq;
-            let (actor, incarnation) = (self.actor_id, self.incarnation);
-            let sample = sample.write_from_fn(|i| {
-                let mut t = ts[i];
-                t.actor_id = actor;
-                t.incarnation = incarnation;
-                t.seq = seq0 + i as u64;
-                t
-            });
+            let sample = sample.write_from_fn(|i| ts[i]);
             let outcome = sample.send();
             if let Ok(n) = outcome {
                 if n > 0 {
-                    self.next_seq += ts.len() as u64;
                     self.wake();
                     return Ok(());
                 }
@@ -396,12 +472,52 @@ impl Publisher {
                 self.ports = None;
             }
             if Instant::now() >= deadline {
-                tracing::warn!(actor = self.actor_id, seq = seq0, "giving up on a batch: {outcome:?}");
+                tracing::warn!(
+                    actor = self.actor_id,
+                    seq = ts[0].seq,
+                    "giving up on a batch: {outcome:?}"
+                );
                 return Err(IngestError::Timeout(self.cfg.block_timeout));
             }
             if outcome.is_ok() {
                 std::thread::sleep(Duration::from_millis(1));
             }
+        }
+    }
+
+    /// Note the service's subscriber ports; one never seen before (after others were) is a
+    /// restarted service, which holds nothing of ours beyond its snapshot.
+    fn watch_subscribers(&mut self) {
+        let Some(p) = &self.ports else { return };
+        let mut now = Vec::new();
+        p.service.dynamic_config().list_subscribers(|d| {
+            now.push(d.subscriber_id.value());
+            CallbackProgression::Continue
+        });
+        for id in now {
+            if !self.subscribers.contains(&id) {
+                if !self.subscribers.is_empty() && self.next_seq > 0 {
+                    self.resend_due = true;
+                }
+                self.subscribers.push(id);
+            }
+        }
+    }
+
+    /// Read every acknowledgement waiting for this incarnation.
+    fn take_acks(&mut self) {
+        if let Some(p) = &self.ports {
+            while let Ok(Some(sample)) = p.acks.receive() {
+                for a in sample.iter() {
+                    if a.actor_id == self.actor_id && a.incarnation == self.incarnation {
+                        self.acked = self.acked.max(a.next_seq);
+                        self.durable = self.durable.max(a.durable_seq.min(a.next_seq));
+                    }
+                }
+            }
+        }
+        while self.retained.front().is_some_and(|t| t.seq < self.durable) {
+            self.retained.pop_front();
         }
     }
 
@@ -414,15 +530,13 @@ impl Publisher {
 
     /// Transitions pushed but not yet acknowledged by the service (still queued in shared memory).
     /// Actors wait while this is large: it is how the service's rate limiter reaches the acting loop.
+    /// After a service restart it is 0: what the old service held is resent by the next push or
+    /// flush, and waiting for its acknowledgement would wait forever.
     pub fn unacked(&mut self) -> u64 {
-        if let Some(p) = &self.ports {
-            while let Ok(Some(sample)) = p.acks.receive() {
-                for a in sample.iter() {
-                    if a.actor_id == self.actor_id && a.incarnation == self.incarnation {
-                        self.acked = self.acked.max(a.next_seq);
-                    }
-                }
-            }
+        self.take_acks();
+        self.watch_subscribers();
+        if self.resend_due {
+            return 0;
         }
         self.next_seq.saturating_sub(self.acked)
     }
@@ -433,14 +547,10 @@ impl Publisher {
     pub fn flush(&mut self, timeout: Duration) -> Result<(), IngestError> {
         let t0 = Instant::now();
         loop {
-            if let Some(p) = &self.ports {
-                while let Ok(Some(sample)) = p.acks.receive() {
-                    for a in sample.iter() {
-                        if a.actor_id == self.actor_id && a.incarnation == self.incarnation {
-                            self.acked = self.acked.max(a.next_seq);
-                        }
-                    }
-                }
+            self.take_acks();
+            self.watch_subscribers();
+            if self.resend_due && self.ports.is_some() {
+                self.resend_if_due()?;
             }
             if self.acked >= self.next_seq {
                 return Ok(());

@@ -271,5 +271,6 @@ pub fn stats_json(s: &proto::replay::StatsReply) -> serde_json::Value {
         "snapshots_written": s.snapshots_written, "total_priority": s.total_priority,
         "dead_nodes_cleaned": s.dead_nodes_cleaned, "duplicates": s.duplicates,
         "refused_calls": s.refused_calls,
+        "refused_by_code": s.refused_by_code,
     })
 }

@@ -5,6 +5,7 @@ use crate::buffer::{Batch, BufferConfig, PrioritizedBuffer};
 use crate::ingest::{IngestConfig, ServiceSizing};
 use crate::ratelimit::{RateLimitConfig, RateLimiter};
 use crate::record::{Ack, Reject, Shape, Transition};
+use crate::snapshot::{self, Accounting};
 use crate::{ipc, wire};
 use proto::replay::replay_server::{Replay, ReplayServer};
 use proto::replay::{
@@ -15,7 +16,7 @@ use proto::tonic::{self, Request, Response, Status, Streaming};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -209,6 +210,43 @@ pub struct ServiceStats {
     pub refused_calls: [u64; Refusal::LABELS.len()],
 }
 
+impl ServiceStats {
+    /// The counters a snapshot carries, by name.
+    pub fn named(&self) -> BTreeMap<String, u64> {
+        let mut m: BTreeMap<String, u64> = [
+            ("received_ipc", self.received_ipc),
+            ("received_grpc", self.received_grpc),
+            ("malformed_batches", self.malformed_batches),
+            ("lost", self.lost),
+            ("duplicates", self.duplicates),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        for (l, &n) in Reject::LABELS.iter().zip(&self.rejected) {
+            m.insert(format!("rejected.{l}"), n);
+        }
+        m
+    }
+
+    /// Counters that go on from a snapshot's (names this build does not know are ignored).
+    pub fn resumed(named: &BTreeMap<String, u64>) -> ServiceStats {
+        let get = |k: &str| named.get(k).copied().unwrap_or(0);
+        let mut s = ServiceStats {
+            received_ipc: get("received_ipc"),
+            received_grpc: get("received_grpc"),
+            malformed_batches: get("malformed_batches"),
+            lost: get("lost"),
+            duplicates: get("duplicates"),
+            ..Default::default()
+        };
+        for (k, l) in Reject::LABELS.iter().enumerate() {
+            s.rejected[k] = get(&format!("rejected.{l}"));
+        }
+        s
+    }
+}
+
 /// Why a gRPC call was refused as a whole, for the `refused_calls` counters an operator watches.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Refusal {
@@ -240,12 +278,17 @@ pub struct State {
     rng: ChaCha8Rng,
     /// Per actor: the incarnation last seen and the next expected sequence number.
     actors: HashMap<u32, (u32, u64)>,
+    /// `actors` as the last snapshot written holds it (what a restart restores); `None` when this
+    /// service writes no snapshots, so publishers keep nothing for a restart.
+    durable: Option<BTreeMap<u32, (u32, u64)>>,
     /// Actors whose acknowledgement changed since the last `acks` call.
     dirty_acks: std::collections::BTreeSet<u32>,
     /// After a restore, the first sequence number seen from an actor sets its baseline.
     restored: bool,
     /// Calls the [`Auth`] interceptor refused (it runs outside the lock).
     pub auth_refused: Arc<std::sync::atomic::AtomicU64>,
+    /// Calls answered with a refusal status, by gRPC code (counted at the server's edge).
+    pub refused_by_code: proto::rpc::Refusals,
     since_snapshot: u64,
     valid: Vec<Transition>,
     batch: Batch,
@@ -259,21 +302,30 @@ pub struct IngestOutcome {
 }
 
 impl State {
-    pub fn new(cfg: &ServeConfig, buffer: PrioritizedBuffer, restored: bool) -> Result<State, ServiceError> {
+    /// `restored` is the snapshot this state starts from, if any: its accounting (when the file has
+    /// one) continues every actor's sequence; without it the first number seen sets the baseline.
+    pub fn new(
+        cfg: &ServeConfig,
+        buffer: PrioritizedBuffer,
+        restored: Option<Option<Accounting>>,
+    ) -> Result<State, ServiceError> {
         let c = buffer.counters();
         let limiter = RateLimiter::new(cfg.rate_config(), cfg.max_sample_batch)
             .map_err(|e| ServiceError::Config(e.to_string()))?
             .with_counts(c.inserted, c.sampled);
+        let acc = restored.clone().flatten().unwrap_or_default();
         Ok(State {
             buffer,
             limiter,
-            stats: ServiceStats::default(),
+            stats: ServiceStats::resumed(&acc.counters),
             shape: cfg.shape(),
             rng: ChaCha8Rng::seed_from_u64(cfg.seed),
-            actors: HashMap::new(),
+            actors: acc.actors.iter().map(|(&k, &v)| (k, v)).collect(),
+            durable: cfg.snapshot.as_ref().map(|_| acc.actors.clone()),
             dirty_acks: Default::default(),
-            restored,
+            restored: matches!(restored, Some(None)),
             auth_refused: Default::default(),
+            refused_by_code: Default::default(),
             since_snapshot: 0,
             valid: Vec::new(),
             batch: Batch::default(),
@@ -385,8 +437,14 @@ impl State {
 
     /// Acknowledgements to publish: those that changed, or all of them when `all`.
     pub fn acks(&mut self, all: bool) -> Vec<Ack> {
+        let durable = &self.durable;
         let ack = |(&actor_id, &(incarnation, next_seq)): (&u32, &(u32, u64))| Ack {
             next_seq,
+            durable_seq: match durable {
+                // Without snapshots nothing survives a restart, so nothing is worth keeping.
+                None => next_seq,
+                Some(d) => d.get(&actor_id).filter(|e| e.0 == incarnation).map_or(0, |e| e.1),
+            },
             actor_id,
             incarnation,
         };
@@ -434,6 +492,7 @@ impl State {
                 .zip(self.refused_calls())
                 .map(|(l, n)| (l.to_string(), n))
                 .collect(),
+            refused_by_code: self.refused_by_code.by_code().into_iter().collect(),
         }
     }
 
@@ -442,6 +501,14 @@ impl State {
         let mut r = self.stats.refused_calls;
         r[Refusal::Unauthenticated as usize] += self.auth_refused.load(Ordering::Relaxed);
         r
+    }
+
+    /// What a snapshot keeps beside the buffer.
+    pub fn accounting(&self) -> Accounting {
+        Accounting {
+            actors: self.actors.iter().map(|(&k, &v)| (k, v)).collect(),
+            counters: self.stats.named(),
+        }
     }
 
     /// Count one refused call.
@@ -478,20 +545,28 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ServiceError> {
     Ok(())
 }
 
-/// Encode under the lock, write outside it.
+/// Encode under the lock, write outside it; once the file is durable, acknowledge every actor's
+/// accounting as of that moment (publishers may then forget what it covers).
 pub fn snapshot(shared: &Shared, path: &Path) -> Result<usize, ServiceError> {
-    let bytes = {
+    let (bytes, acc) = {
         let mut st = shared.lock().unwrap();
         st.since_snapshot = 0;
-        st.buffer.encode()
+        let acc = st.accounting();
+        (snapshot::encode(&st.buffer, &acc), acc)
     };
     write_atomic(path, &bytes)?;
-    shared.lock().unwrap().stats.snapshots_written += 1;
+    let mut st = shared.lock().unwrap();
+    st.stats.snapshots_written += 1;
+    if st.durable.is_some() {
+        st.dirty_acks.extend(acc.actors.keys().copied());
+        st.durable = Some(acc.actors);
+    }
     Ok(bytes.len())
 }
 
-/// Load a snapshot, refusing anything truncated, corrupt, or incompatible with `cfg`.
-pub fn restore(cfg: &ServeConfig, path: &Path) -> Result<PrioritizedBuffer, ServiceError> {
+/// Load a snapshot, refusing anything truncated, corrupt, or incompatible with `cfg`. The
+/// accounting is `None` for a snapshot written before it was part of the file.
+pub fn restore(cfg: &ServeConfig, path: &Path) -> Result<(PrioritizedBuffer, Option<Accounting>), ServiceError> {
     let refuse = |reason: String| ServiceError::Restore {
         path: path.display().to_string(),
         reason,
@@ -500,7 +575,7 @@ pub fn restore(cfg: &ServeConfig, path: &Path) -> Result<PrioritizedBuffer, Serv
         path: path.display().to_string(),
         source,
     })?;
-    let buf = PrioritizedBuffer::decode(&bytes).map_err(|e| refuse(e.to_string()))?;
+    let (buf, acc) = snapshot::decode(&bytes).map_err(|e| refuse(e.to_string()))?;
     let bc = buf.config();
     if bc.capacity != cfg.capacity {
         return Err(refuse(format!(
@@ -516,7 +591,7 @@ pub fn restore(cfg: &ServeConfig, path: &Path) -> Result<PrioritizedBuffer, Serv
                 .map_err(|r| refuse(format!("item {k} does not fit this configuration: {r}")))?;
         }
     }
-    Ok(buf)
+    Ok((buf, acc))
 }
 
 // ---- gRPC -----------------------------------------------------------------------------------------
@@ -705,10 +780,19 @@ pub struct Running {
 pub async fn start(cfg: ServeConfig, restore_from: Option<&Path>) -> Result<Running, ServiceError> {
     cfg.validate()?;
     let (buffer, restored) = match restore_from {
-        Some(p) => (restore(&cfg, p)?, true),
+        Some(p) => {
+            let (buffer, acc) = restore(&cfg, p)?;
+            if acc.is_none() {
+                tracing::warn!(
+                    "snapshot {} has no sequence accounting (older format): losses since it cannot be counted",
+                    p.display()
+                );
+            }
+            (buffer, Some(acc))
+        }
         None => (
             PrioritizedBuffer::new(cfg.buffer_config()).map_err(|e| ServiceError::Config(e.to_string()))?,
-            false,
+            None,
         ),
     };
     let shared: Shared = Arc::new(Mutex::new(State::new(&cfg, buffer, restored)?));
@@ -785,6 +869,7 @@ pub async fn start(cfg: ServeConfig, restore_from: Option<&Path>) -> Result<Runn
     .max_encoding_message_size(MAX_MESSAGE);
     let auth = Auth::counting(cfg.token.as_deref(), shared.lock().unwrap().auth_refused.clone());
     let svc = tonic::service::interceptor::InterceptedService::new(server, auth);
+    let svc = proto::rpc::CountRefusals::new(svc, shared.lock().unwrap().refused_by_code.clone());
     let (shutdown_tx, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(
         tonic::transport::Server::builder()
@@ -862,7 +947,61 @@ mod tests {
             ..ServeConfig::default()
         };
         let buf = PrioritizedBuffer::new(cfg.buffer_config()).unwrap();
-        State::new(&cfg, buf, false).unwrap()
+        State::new(&cfg, buf, None).unwrap()
+    }
+
+    fn snapshotting() -> ServeConfig {
+        ServeConfig {
+            capacity: 10_000,
+            snapshot: Some(PathBuf::from("unused.snap")),
+            ..ServeConfig::default()
+        }
+    }
+
+    /// What `snapshot` captures and what `start` restores, without the file.
+    fn restart(st: &State, cfg: &ServeConfig) -> State {
+        let (buf, acc) = snapshot::decode(&snapshot::encode(&st.buffer, &st.accounting())).unwrap();
+        State::new(cfg, buf, Some(acc)).unwrap()
+    }
+
+    #[test]
+    fn acks_say_durable_only_what_a_snapshot_holds() {
+        let cfg = snapshotting();
+        let mut st = State::new(&cfg, PrioritizedBuffer::new(cfg.buffer_config()).unwrap(), None).unwrap();
+        st.ingest(&(0..30).map(|i| rec(2, 5, i)).collect::<Vec<_>>(), Source::Ipc);
+        let a = st.acks(true)[0];
+        assert_eq!((a.next_seq, a.durable_seq), (30, 0));
+        // Without snapshots, everything taken is as durable as it gets.
+        let mut plain = state();
+        plain.ingest(&[rec(2, 5, 0)], Source::Ipc);
+        assert_eq!(plain.acks(true)[0].durable_seq, 1);
+    }
+
+    /// A service restored from its snapshot continues every actor's sequence: the copies an actor
+    /// sends again are duplicates up to the snapshot and new after it; a real gap is still loss.
+    #[test]
+    fn a_restored_service_counts_resent_copies_and_real_gaps() {
+        let cfg = snapshotting();
+        let mut st = State::new(&cfg, PrioritizedBuffer::new(cfg.buffer_config()).unwrap(), None).unwrap();
+        st.ingest(&(0..40).map(|i| rec(1, 9, i)).collect::<Vec<_>>(), Source::Ipc);
+        let mut back = restart(&st, &cfg);
+        assert_eq!(back.acks(true)[0].durable_seq, 40);
+        assert_eq!(back.stats.received_ipc, 40);
+        // (The old service took 40..60 after its snapshot and died.) The actor resends 30..60.
+        let o = back.ingest(&(30..60).map(|i| rec(1, 9, i)).collect::<Vec<_>>(), Source::Ipc);
+        assert_eq!((o.accepted, back.stats.duplicates, back.stats.lost), (20, 10, 0));
+        assert_eq!(back.stats.received_ipc, 70);
+        assert_eq!(back.buffer.len(), 60);
+        back.ingest(&[rec(1, 9, 65)], Source::Ipc);
+        assert_eq!(back.stats.lost, 5);
+    }
+
+    #[test]
+    fn an_older_snapshot_without_accounting_sets_a_baseline() {
+        let st = state();
+        let mut back = State::new(&snapshotting(), st.buffer.clone(), Some(None)).unwrap();
+        back.ingest(&[rec(4, 1, 500), rec(4, 1, 501)], Source::Ipc);
+        assert_eq!((back.stats.lost, back.buffer.len()), (0, 2));
     }
 
     fn rec(actor: u32, incarnation: u32, seq: u64) -> Transition {

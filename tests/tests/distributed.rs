@@ -349,12 +349,19 @@ fn a_killed_replay_service_restarts_from_its_snapshot() {
     assert!(restored.size >= 500, "{restored:?}");
     let (st, log) = learner.wait(Duration::from_secs(300));
     assert!(st.success(), "learner: {log}");
+    let mut resent = 0;
     for a in actors {
         let (st, log) = a.wait(Duration::from_secs(60));
         assert!(st.success(), "actor: {log}");
+        resent += log.matches("sending").count();
     }
+    assert!(resent > 0, "no actor resent what the dead service had not snapshotted");
     assert_eq!(c.stages().last().unwrap().file_name().unwrap(), "00004000");
-    stop_replay(replay);
+    let s = c.stats();
+    let log = stop_replay(replay);
+    // Continued accounting: nothing lost, every resent copy the snapshot already held counted.
+    assert_eq!(lost_in(&log), 0, "{log}");
+    assert!(s.inserted + s.duplicates <= s.received_ipc, "{s:?}");
     assert_no_leftovers(&before);
     std::fs::remove_dir_all(&c.dir).unwrap();
 }
@@ -381,6 +388,19 @@ fn wrong_tokens_and_garbage_are_refused_and_services_keep_running() {
         let mut buf = [0u8; 64];
         let _ = s.read(&mut buf);
     }
+    // Refused calls are counted by gRPC code on both services.
+    let (learner_refused, replay_refused) = refuse_a_few_calls(&c);
+    assert!(learner_refused["unauthenticated"] >= 2, "{learner_refused:?}");
+    assert_eq!(learner_refused["invalid_argument"], 1, "{learner_refused:?}");
+    assert_eq!(replay_refused.refused_by_code["out_of_range"], 1, "{replay_refused:?}");
+    assert_eq!(
+        replay_refused.refused_by_code["invalid_argument"], 1,
+        "{replay_refused:?}"
+    );
+    assert_eq!(
+        replay_refused.refused_calls["invalid_sample_request"], 1,
+        "{replay_refused:?}"
+    );
     // The right token trains to the end.
     let good = c.actor(0, &["--token", "sesame"]);
     let (st, log) = learner.wait(Duration::from_secs(300));
@@ -390,6 +410,59 @@ fn wrong_tokens_and_garbage_are_refused_and_services_keep_running() {
     stop_replay(replay);
     assert_no_leftovers(&before);
     std::fs::remove_dir_all(&c.dir).unwrap();
+}
+
+/// Against the learner (token "sesame"): a call without a token and an impossible report; against
+/// the replay service: an oversized message and an invalid sample request. Returns what each then
+/// reports as refused.
+fn refuse_a_few_calls(c: &Cluster) -> (std::collections::HashMap<String, u64>, proto::replay::StatsReply) {
+    use proto::learner::{learner_client::LearnerClient, ActorReport, StatusRequest};
+    use proto::replay::{SampleRequest, UpdatePrioritiesRequest};
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let mut l = LearnerClient::connect(format!("http://{}", c.learner_addr))
+            .await
+            .unwrap();
+        assert!(l.status(StatusRequest {}).await.is_err());
+        fn with_token<T>(m: T) -> proto::tonic::Request<T> {
+            let mut r = proto::tonic::Request::new(m);
+            r.metadata_mut()
+                .insert("authorization", "Bearer sesame".parse().unwrap());
+            r
+        }
+        let impossible = ActorReport {
+            actor_id: 5,
+            episodes: 1,
+            successes: 2,
+            ..Default::default()
+        };
+        let e = l.report(with_token(impossible)).await.unwrap_err();
+        assert_eq!(e.code(), proto::tonic::Code::InvalidArgument, "{e}");
+        let s = l.status(with_token(StatusRequest {})).await.unwrap().into_inner();
+        // A plain client (ours refuses to send an oversized message itself).
+        let mut r = proto::replay::replay_client::ReplayClient::connect(format!("http://{}", c.replay_addr))
+            .await
+            .unwrap();
+        let huge = UpdatePrioritiesRequest {
+            keys: vec![],
+            priorities: vec![1.0; 17 << 20],
+        };
+        // (The server answers before the client finished sending, so the client may see a reset.)
+        assert!(r.update_priorities(huge).await.is_err());
+        let e = r
+            .sample(SampleRequest {
+                batch_size: 0,
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), proto::tonic::Code::InvalidArgument, "{e}");
+        let st = r.stats(StatsRequest {}).await.unwrap().into_inner();
+        (s.refused_by_code, st)
+    })
 }
 
 /// Runs `ip` with `args`; `Err` with its stderr on failure.
@@ -544,34 +617,45 @@ struct FaultRow {
     shortfall: u64,
 }
 
-/// Run a 3,000-frame job with two actors (over gRPC with `grpc`), apply `fault` once 600 frames
-/// are in, let the run finish, and report the row.
-fn fault_row(
-    fault: &'static str,
-    grpc: bool,
-    apply: impl FnOnce(&mut Cluster, &mut Proc, &mut Vec<Proc>, &[&str]),
-) -> FaultRow {
+/// The processes of one fault row.
+struct Live {
+    replay: Proc,
+    learner: Proc,
+    actors: Vec<Proc>,
+    /// Extra actor arguments (the gRPC transport, when the row uses it).
+    extra: Vec<String>,
+}
+
+/// Run a 3,000-frame job with two actors (over gRPC with `grpc`) and a replay service that
+/// snapshots every 500 inserts, apply `fault` once 600 frames are in, let the run finish, and
+/// report the row.
+fn fault_row(fault: &'static str, grpc: bool, apply: impl FnOnce(&mut Cluster, &mut Live)) -> FaultRow {
     let mut c = Cluster::new(&format!("fault-{}", fault.replace(' ', "-")), 3000);
-    let replay = c.replay(&[]);
-    let mut learner = c.learner(&[]);
+    let replay = c.replay(&strs(&snapshot_args(&c, false)));
+    let learner = c.learner(&[]);
     let extra: Vec<String> = if grpc {
         vec!["--replay-grpc".into(), c.replay_addr.clone()]
     } else {
         Vec::new()
     };
-    let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
-    let mut actors: Vec<Proc> = (0..2).map(|i| c.actor(i, &extra)).collect();
+    let actors: Vec<Proc> = (0..2).map(|i| c.actor(i, &strs(&extra))).collect();
+    let mut live = Live {
+        replay,
+        learner,
+        actors,
+        extra,
+    };
     c.wait_frames(600, Duration::from_secs(120));
-    apply(&mut c, &mut learner, &mut actors, &extra);
-    let (st, log) = learner.wait(Duration::from_secs(300));
+    apply(&mut c, &mut live);
+    let (st, log) = live.learner.wait(Duration::from_secs(300));
     assert!(st.success(), "{fault}: learner: {log}");
-    for a in actors {
+    for a in live.actors {
         let (st, log) = a.wait(Duration::from_secs(60));
         assert!(st.success(), "{fault}: actor: {log}");
     }
     let s = c.stats();
     let m = learner::train::Stage::load_meta(c.stages().last().unwrap()).unwrap();
-    let log = stop_replay(replay);
+    let log = stop_replay(live.replay);
     let row = FaultRow {
         fault,
         received: s.received_ipc + s.received_grpc,
@@ -586,16 +670,41 @@ fn fault_row(
     row
 }
 
-fn kill_and_restart_actor(c: &mut Cluster, actors: &mut [Proc], extra: &[&str]) {
-    actors[1].signal(libc::SIGKILL);
-    std::thread::sleep(Duration::from_millis(300));
-    actors[1] = c.actor(1, extra);
+fn strs(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
 }
 
-fn kill_and_restart_learner(c: &mut Cluster, learner: &mut Proc) {
-    learner.signal(libc::SIGKILL);
+fn snapshot_args(c: &Cluster, restore: bool) -> Vec<String> {
+    let snap = c.dir.join("replay.snap").to_str().unwrap().to_string();
+    let mut a = vec!["--snapshot".into(), snap, "--snapshot-every".into(), "500".into()];
+    if restore {
+        a.push("--restore".into());
+    }
+    a
+}
+
+fn kill_and_restart_actor(c: &mut Cluster, l: &mut Live) {
+    l.actors[1].signal(libc::SIGKILL);
+    std::thread::sleep(Duration::from_millis(300));
+    l.actors[1] = c.actor(1, &strs(&l.extra));
+}
+
+fn kill_and_restart_learner(c: &mut Cluster, l: &mut Live) {
+    l.learner.signal(libc::SIGKILL);
     std::thread::sleep(Duration::from_millis(500));
-    *learner = c.learner(&[]);
+    l.learner = c.learner(&[]);
+}
+
+/// SIGKILL the replay service once a snapshot exists and restart it, restored, on the same address.
+fn kill_and_restore_replay(c: &mut Cluster, l: &mut Live) {
+    let t0 = Instant::now();
+    while !c.dir.join("replay.snap").is_file() {
+        assert!(t0.elapsed() < Duration::from_secs(30), "no snapshot written");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    l.replay.signal(libc::SIGKILL);
+    std::thread::sleep(Duration::from_millis(500));
+    l.replay = c.replay(&strs(&snapshot_args(c, true)));
 }
 
 fn wait_first_stage(c: &Cluster) {
@@ -608,33 +717,36 @@ fn wait_first_stage(c: &Cluster) {
 
 /// The fault matrix: each fault on its own run, one table. Targets: nothing lost from live actors,
 /// no duplicate inserted (retries are counted, never stored twice), and the final stage's updates
-/// equal to what was due or the shortfall recorded in its meta.json. (A SIGKILLed replay service
-/// restored from its snapshot is `a_killed_replay_service_restarts_from_its_snapshot`.)
+/// equal to what was due or the shortfall recorded in its meta.json.
 #[test]
 fn fault_matrix() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let before = iceoryx2_artefacts();
     let rows = vec![
-        fault_row("none", false, |_, _, _, _| {}),
-        fault_row("iceoryx2 actor killed", false, |c, _, a, x| {
-            kill_and_restart_actor(c, a, x)
-        }),
-        fault_row("grpc actor killed", true, |c, _, a, x| kill_and_restart_actor(c, a, x)),
-        fault_row("learner killed before stage 1", false, |c, l, _, _| {
-            kill_and_restart_learner(c, l)
-        }),
-        fault_row("learner killed after stage 1", false, |c, l, _, _| {
+        fault_row("none", false, |_, _| {}),
+        fault_row("iceoryx2 actor killed", false, kill_and_restart_actor),
+        fault_row("grpc actor killed", true, kill_and_restart_actor),
+        fault_row("learner killed before stage 1", false, kill_and_restart_learner),
+        fault_row("learner killed after stage 1", false, |c, l| {
             wait_first_stage(c);
             kill_and_restart_learner(c, l)
         }),
-        fault_row("actor and learner killed", false, |c, l, a, x| {
+        fault_row("replay killed, restored", false, kill_and_restore_replay),
+        fault_row("actor and learner killed", false, |c, l| {
             wait_first_stage(c);
-            actors_and_learner(c, l, a, x)
+            l.actors[1].signal(libc::SIGKILL);
+            kill_and_restart_learner(c, l);
+            l.actors[1] = c.actor(1, &strs(&l.extra));
         }),
-        fault_row("actor stopped 3 s", false, |_, _, a, _| {
-            a[1].signal(libc::SIGSTOP);
+        fault_row("replay and learner killed", false, |c, l| {
+            l.learner.signal(libc::SIGKILL);
+            kill_and_restore_replay(c, l);
+            l.learner = c.learner(&[]);
+        }),
+        fault_row("actor stopped 3 s", false, |_, l| {
+            l.actors[1].signal(libc::SIGSTOP);
             std::thread::sleep(Duration::from_secs(3));
-            a[1].signal(libc::SIGCONT);
+            l.actors[1].signal(libc::SIGCONT);
         }),
     ];
     let mut table =
@@ -656,12 +768,4 @@ fn fault_matrix() {
         assert_eq!((r.duplicates, r.shortfall), (0, 0), "{}\n{table}", r.fault);
     }
     assert_no_leftovers(&before);
-}
-
-fn actors_and_learner(c: &mut Cluster, learner: &mut Proc, actors: &mut [Proc], extra: &[&str]) {
-    actors[1].signal(libc::SIGKILL);
-    learner.signal(libc::SIGKILL);
-    std::thread::sleep(Duration::from_millis(500));
-    *learner = c.learner(&[]);
-    actors[1] = c.actor(1, extra);
 }
