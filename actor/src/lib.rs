@@ -11,7 +11,8 @@ use learner::rollout::{Model, Worker};
 use learner::serve::{decode_weights, RunConfigs};
 use proto::learner::learner_client::LearnerClient;
 use proto::learner::{ActorReport, SubscribeRequest};
-use replay::client::{Bearer, GrpcPusher};
+use proto::rpc::Bearer;
+use replay::client::GrpcPusher;
 use replay::ingest::{IngestConfig, Publisher};
 use replay::Transition;
 use sim::{Outcome, Scenario};
@@ -413,11 +414,11 @@ async fn receive(opts: ActorOptions, latest: Arc<Latest>, counters: Arc<Counters
     let mut have: Option<(u64, u64)> = None;
     let t0 = Instant::now();
     while !quit.load(Ordering::Relaxed) {
-        let client = match replay::client::channel(&opts.learner).await {
+        let client = match proto::rpc::channel(&opts.learner).await {
             Ok(ch) => match Bearer::new(opts.learner_token.as_deref()) {
                 Ok(b) => LearnerClient::with_interceptor(ch, b)
-                    .max_decoding_message_size(replay::service::MAX_MESSAGE)
-                    .max_encoding_message_size(replay::service::MAX_MESSAGE),
+                    .max_decoding_message_size(proto::rpc::MAX_MESSAGE)
+                    .max_encoding_message_size(proto::rpc::MAX_MESSAGE),
                 Err(e) => {
                     *latest.last_error.lock().unwrap() = e.to_string();
                     return;

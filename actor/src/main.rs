@@ -17,7 +17,7 @@ struct Cli {
     #[arg(long)]
     id: u32,
     /// The learner's gRPC address (weights, configs, progress reports).
-    #[arg(long, default_value = "127.0.0.1:50052")]
+    #[arg(long, default_value = proto::rpc::DEFAULT_LEARNER_ADDR)]
     learner: String,
     /// Push transitions over gRPC to this replay address instead of shared memory (another machine).
     #[arg(long)]

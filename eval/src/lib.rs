@@ -235,18 +235,9 @@ impl Rate {
     }
 }
 
-/// Write `bytes` to `path` through a temporary file and a rename, so readers never see half a file.
+/// Write `bytes` to `path` atomically and durably ([`files::write_atomic`]).
 pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {
-    use anyhow::Context;
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = std::path::PathBuf::from(tmp);
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
-    Ok(())
+    Ok(files::write_atomic(path, bytes)?)
 }
 
 /// The letter `Report::outcomes` uses for an outcome.

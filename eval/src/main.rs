@@ -229,7 +229,7 @@ enum Cmd {
 
 fn load_scenario(path: Option<&Path>) -> Result<sim::Scenario> {
     let cfg = match path {
-        Some(p) => sim::Config::load(p).with_context(|| format!("loading scenario config {}", p.display()))?,
+        Some(p) => files::load_scenario(p).with_context(|| format!("loading scenario config {}", p.display()))?,
         None => sim::Config::default(),
     };
     Ok(sim::Scenario::new(cfg))

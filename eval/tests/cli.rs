@@ -504,7 +504,7 @@ fn the_case_library_is_evaluated_per_group_and_on_held_out_worlds() {
     let lib = sim::CaseLibrary::from_toml(&std::fs::read_to_string(d.join("lib.toml")).unwrap()).unwrap();
     assert_eq!(lib, sim::CaseLibrary::paper());
 
-    train_tiny(&sim::Config::load(&cfg_path).unwrap(), &run_dir, 600, 300, 100);
+    train_tiny(&files::load_scenario(&cfg_path).unwrap(), &run_dir, 600, 300, 100);
     let r = run_dir.to_str().unwrap();
     let ok = eval_ok;
     ok(&["stages", "--run", r, "--episodes", "40", "--threads", "2"]);

@@ -87,7 +87,7 @@ impl RunArgs {
             rc.repeat_cases = v;
         }
         let sc = match &self.scenario_config {
-            Some(p) => sim::Config::load(p).with_context(|| format!("loading {}", p.display()))?,
+            Some(p) => files::load_scenario(p).with_context(|| format!("loading {}", p.display()))?,
             None => meta.as_ref().map(|m| m.scenario.clone()).unwrap_or_default(),
         };
         rc.validate().context("run config")?;
@@ -119,10 +119,10 @@ enum Cmd {
         #[command(flatten)]
         cfg: RunArgs,
         /// The replay service's gRPC address.
-        #[arg(long, default_value = "127.0.0.1:50051")]
+        #[arg(long, default_value = proto::rpc::DEFAULT_REPLAY_ADDR)]
         replay: String,
         /// Weight-stream listen address (non-loopback needs --token).
-        #[arg(long, default_value = "127.0.0.1:50052")]
+        #[arg(long, default_value = proto::rpc::DEFAULT_LEARNER_ADDR)]
         listen: std::net::SocketAddr,
         /// Bearer token: required from actors, presented to the replay service.
         #[arg(long, env = "UBRL_TOKEN", hide_env_values = true)]

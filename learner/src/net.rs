@@ -64,8 +64,8 @@ fn prior_hidden_default() -> usize {
     PRIOR_HIDDEN
 }
 
-/// Observation numbers the network accepts at most (the scenario config caps obs_dim at 32).
-pub const OBS_MAX: usize = 32;
+/// Observation numbers the network accepts at most (defined once, by the simulator's observation).
+pub use sim::OBS_MAX;
 
 /// The identity input map.
 pub fn identity_input() -> [[f32; 2]; OBS_MAX] {
@@ -874,13 +874,12 @@ impl Ensemble {
 
     /// Write weights, target and optimizer moments as one safetensors file (atomically).
     pub fn save(&self, path: &std::path::Path) -> Result<(), NetError> {
-        let tmp = path.with_extension("safetensors.tmp");
-        candle_core::safetensors::save(&self.tensors()?, &tmp)?;
-        std::fs::rename(&tmp, path).map_err(|e| NetError::Checkpoint {
+        let bad = |reason: String| NetError::Checkpoint {
             path: path.display().to_string(),
-            reason: e.to_string(),
-        })?;
-        Ok(())
+            reason,
+        };
+        let bytes = safetensors::serialize(self.tensors()?, None).map_err(|e| bad(e.to_string()))?;
+        files::write_atomic(path, &bytes).map_err(|e| bad(e.to_string()))
     }
 
     /// Load a file written by [`save`](Self::save); every tensor's presence, dtype and shape is checked

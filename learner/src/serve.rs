@@ -65,9 +65,9 @@ pub struct ServeOptions {
 impl Default for ServeOptions {
     fn default() -> Self {
         ServeOptions {
-            replay: "127.0.0.1:50051".into(),
+            replay: proto::rpc::DEFAULT_REPLAY_ADDR.into(),
             replay_token: None,
-            listen: "127.0.0.1:50052".parse().unwrap(),
+            listen: proto::rpc::DEFAULT_LEARNER_ADDR.parse().unwrap(),
             token: None,
             publish_every: Duration::from_secs(1),
             replay_timeout: Duration::from_secs(60),
@@ -395,12 +395,10 @@ pub fn serve(
     let (server_stop_tx, server_stop_rx) = tokio::sync::oneshot::channel::<()>();
     let server = {
         let svc = LearnerServer::new(Rpc(shared.clone()))
-            .max_encoding_message_size(replay::service::MAX_MESSAGE)
-            .max_decoding_message_size(replay::service::MAX_MESSAGE);
-        let svc = tonic::service::interceptor::InterceptedService::new(
-            svc,
-            replay::service::Auth::new(opts.token.as_deref()),
-        );
+            .max_encoding_message_size(proto::rpc::MAX_MESSAGE)
+            .max_decoding_message_size(proto::rpc::MAX_MESSAGE);
+        let svc =
+            tonic::service::interceptor::InterceptedService::new(svc, proto::rpc::Auth::new(opts.token.as_deref()));
         let svc = proto::rpc::CountRefusals::new(svc, shared.refusals.clone());
         let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
         rt.spawn(

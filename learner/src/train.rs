@@ -325,9 +325,9 @@ fn log_row(p: &Progress, beta: f32) -> String {
     )
 }
 
-/// Write `bytes` atomically (the replay service's temp file, fsync, rename).
+/// Write `bytes` atomically and durably ([`files::write_atomic`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
-    replay::service::write_atomic(path, bytes).map_err(|e| TrainError::Io {
+    files::write_atomic(path, bytes).map_err(|e| TrainError::Io {
         path: path.display().to_string(),
         source: std::io::Error::other(e.to_string()),
     })

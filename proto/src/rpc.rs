@@ -1,13 +1,147 @@
-//! Counting refused calls at the edge of a gRPC server: a wrapper around any tonic service that
-//! looks at each response's `grpc-status` and counts the refusals by code, whatever refused them
-//! (the auth interceptor, tonic's message-size limit, an unknown method, the handler's own checks).
+//! What every gRPC server and client of ubrl shares, in one place: the default addresses, the
+//! message limit, the bearer-token check (server) and header (client), the channel with Nagle off,
+//! the listener with Nagle off, and counting refused calls at the edge of a server (a wrapper that
+//! looks at each response's `grpc-status` and counts refusals by code, whatever refused them: the
+//! auth interceptor, tonic's message-size limit, an unknown method, the handler's own checks).
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::task::{Context, Poll};
+use std::time::Duration;
 use tonic::codegen::{http, BoxFuture, Service};
+use tonic::metadata::{Ascii, MetadataValue};
 use tonic::server::NamedService;
-use tonic::Code;
+use tonic::transport::Channel;
+use tonic::{Code, Request, Status};
+
+/// Largest gRPC message either side accepts (a 4096-batch of 32-float observations is ~1.3 MB).
+pub const MAX_MESSAGE: usize = 64 << 20;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RpcError {
+    #[error("invalid address {addr:?}: {reason}")]
+    Address { addr: String, reason: String },
+    #[error("cannot connect to {addr}: {reason}")]
+    Connect { addr: String, reason: String },
+    #[error("token is not valid header text")]
+    Token,
+}
+
+/// Checks `authorization: Bearer <token>` on every call when a token is configured (both
+/// servers), and counts the calls it refuses.
+#[derive(Clone)]
+pub struct Auth {
+    token: Option<Arc<str>>,
+    refused: Arc<AtomicU64>,
+}
+
+impl Auth {
+    pub fn new(token: Option<&str>) -> Auth {
+        Auth::counting(token, Default::default())
+    }
+
+    /// The same check, counting refusals into `refused`.
+    pub fn counting(token: Option<&str>, refused: Arc<AtomicU64>) -> Auth {
+        Auth {
+            token: token.map(Arc::from),
+            refused,
+        }
+    }
+
+    /// Calls refused so far.
+    pub fn refused(&self) -> u64 {
+        self.refused.load(Ordering::Relaxed)
+    }
+}
+
+impl tonic::service::Interceptor for Auth {
+    fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
+        let Some(token) = &self.token else { return Ok(req) };
+        let got = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
+        let why = match got.and_then(|v| v.strip_prefix("Bearer ")) {
+            Some(t) if constant_time_eq(t.as_bytes(), token.as_bytes()) => return Ok(req),
+            Some(_) => "wrong bearer token",
+            None => "missing bearer token (authorization: Bearer <token>)",
+        };
+        let n = self.refused.fetch_add(1, Ordering::Relaxed) + 1;
+        if n <= 5 || n.is_power_of_two() {
+            tracing::warn!(count = n, "refused a call: {why}");
+        }
+        Err(Status::unauthenticated(why))
+    }
+}
+
+/// Compares without an early exit, so the time taken says nothing about the token.
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// Adds `authorization: Bearer <token>` to every request when a token is set (both clients).
+#[derive(Clone)]
+pub struct Bearer(Option<MetadataValue<Ascii>>);
+
+impl Bearer {
+    /// The interceptor for `token` (none: calls go out without the header).
+    pub fn new(token: Option<&str>) -> Result<Bearer, RpcError> {
+        Ok(Bearer(match token {
+            Some(t) => Some(format!("Bearer {t}").parse().map_err(|_| RpcError::Token)?),
+            None => None,
+        }))
+    }
+}
+
+impl tonic::service::Interceptor for Bearer {
+    fn call(&mut self, mut req: Request<()>) -> Result<Request<()>, Status> {
+        if let Some(v) = &self.0 {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(req)
+    }
+}
+
+/// A channel to `addr` (`host:port` or `http://host:port`) with Nagle off and a 5 s connect timeout.
+pub async fn channel(addr: &str) -> Result<Channel, RpcError> {
+    let uri = if addr.starts_with("http://") || addr.starts_with("https://") {
+        addr.to_string()
+    } else {
+        format!("http://{addr}")
+    };
+    let endpoint = Channel::from_shared(uri).map_err(|e| RpcError::Address {
+        addr: addr.to_string(),
+        reason: e.to_string(),
+    })?;
+    endpoint
+        .connect_timeout(Duration::from_secs(5))
+        .tcp_nodelay(true)
+        .connect()
+        .await
+        .map_err(|e| RpcError::Connect {
+            addr: addr.to_string(),
+            reason: format!(
+                "{e} ({})",
+                std::error::Error::source(&e).map(|s| s.to_string()).unwrap_or_default()
+            ),
+        })
+}
+
+/// Accepted connections of `listener` with Nagle off: small request/reply messages must not wait
+/// for delayed ACKs (without this a `Sample` round trip costs ~40 ms).
+pub fn nodelay(
+    listener: tokio::net::TcpListener,
+) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+    use tokio_stream::StreamExt;
+    tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
+        let s = s?;
+        s.set_nodelay(true)?;
+        Ok(s)
+    })
+}
+
+/// Where `replay serve` listens for gRPC unless told otherwise (loopback: nothing outside this
+/// machine reaches it without an explicit address and a token).
+pub const DEFAULT_REPLAY_ADDR: &str = "127.0.0.1:50051";
+/// Where `learner serve` listens for actors unless told otherwise.
+pub const DEFAULT_LEARNER_ADDR: &str = "127.0.0.1:50052";
 
 /// The codes that mean "this call was refused" (not "try again later" or success).
 pub const REFUSAL_CODES: [Code; 6] = [

@@ -1,49 +1,22 @@
-//! gRPC clients of the replay service: a connection helper with bearer-token auth for the learner,
-//! and a blocking pusher for actors that cannot reach the service's shared memory.
+//! gRPC clients of the replay service: a connection helper for the learner (the channel and the
+//! bearer token come from `proto::rpc`), and a blocking pusher for actors that cannot reach the
+//! service's shared memory.
 
 use crate::record::Transition;
-use crate::service::MAX_MESSAGE;
 use crate::wire;
 use proto::replay::replay_client::ReplayClient;
 use proto::replay::PushRequest;
-use proto::tonic::{self, metadata::MetadataValue, service::interceptor::InterceptedService, transport::Channel};
-use std::time::Duration;
+use proto::rpc::{channel, Bearer, MAX_MESSAGE};
+use proto::tonic::{self, service::interceptor::InterceptedService, transport::Channel};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
-    #[error("invalid replay address {addr:?}: {reason}")]
-    Address { addr: String, reason: String },
-    #[error("cannot connect to {addr}: {reason}")]
-    Connect { addr: String, reason: String },
-    #[error("token is not valid header text")]
-    Token,
+    #[error(transparent)]
+    Link(#[from] proto::rpc::RpcError),
     #[error("gRPC call failed: {0}")]
     Rpc(#[from] tonic::Status),
     #[error("cannot start the client runtime: {0}")]
     Runtime(std::io::Error),
-}
-
-/// Adds `authorization: Bearer <token>` to every request when a token is set.
-#[derive(Clone)]
-pub struct Bearer(Option<MetadataValue<tonic::metadata::Ascii>>);
-
-impl Bearer {
-    /// The interceptor for `token` (none: calls go out without the header).
-    pub fn new(token: Option<&str>) -> Result<Bearer, ClientError> {
-        Ok(Bearer(match token {
-            Some(t) => Some(format!("Bearer {t}").parse().map_err(|_| ClientError::Token)?),
-            None => None,
-        }))
-    }
-}
-
-impl tonic::service::Interceptor for Bearer {
-    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-        if let Some(v) = &self.0 {
-            req.metadata_mut().insert("authorization", v.clone());
-        }
-        Ok(req)
-    }
 }
 
 pub type Client = ReplayClient<InterceptedService<Channel, Bearer>>;
@@ -55,32 +28,6 @@ pub async fn connect(addr: &str, token: Option<&str>) -> Result<Client, ClientEr
             .max_decoding_message_size(MAX_MESSAGE)
             .max_encoding_message_size(MAX_MESSAGE),
     )
-}
-
-/// A gRPC channel to `addr` (`host:port` or `http://host:port`) with Nagle off and a 5 s connect
-/// timeout; the learner's clients use it too.
-pub async fn channel(addr: &str) -> Result<Channel, ClientError> {
-    let uri = if addr.starts_with("http://") || addr.starts_with("https://") {
-        addr.to_string()
-    } else {
-        format!("http://{addr}")
-    };
-    let endpoint = Channel::from_shared(uri).map_err(|e| ClientError::Address {
-        addr: addr.to_string(),
-        reason: e.to_string(),
-    })?;
-    endpoint
-        .connect_timeout(Duration::from_secs(5))
-        .tcp_nodelay(true)
-        .connect()
-        .await
-        .map_err(|e| ClientError::Connect {
-            addr: addr.to_string(),
-            reason: format!(
-                "{e} ({})",
-                std::error::Error::source(&e).map(|s| s.to_string()).unwrap_or_default()
-            ),
-        })
 }
 
 /// Blocking pusher over the client-streaming `Push` RPC, for actors on other machines. Like the

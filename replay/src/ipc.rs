@@ -10,6 +10,21 @@ use iceoryx2::prelude::*;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+// SAFETY: both are `#[repr(C)]` plain data (numbers and fixed arrays, no pointers), their sizes
+// are asserted in `record`, and the names change with the layout (`record`'s table says so).
+unsafe impl ZeroCopySend for Transition {
+    unsafe fn type_name() -> &'static str {
+        "ubrl::Transition/v1"
+    }
+}
+
+// SAFETY: as above.
+unsafe impl ZeroCopySend for Ack {
+    unsafe fn type_name() -> &'static str {
+        "ubrl::Ack/v2"
+    }
+}
+
 fn ipc<E: std::fmt::Debug>(e: E) -> IngestError {
     IngestError::Ipc(format!("{e:?}"))
 }

@@ -27,7 +27,7 @@ enum Cmd {
     /// Print the service's Stats as JSON.
     Stats {
         /// gRPC address of the service.
-        #[arg(long, default_value = "127.0.0.1:50051")]
+        #[arg(long, default_value = proto::rpc::DEFAULT_REPLAY_ADDR)]
         addr: String,
         /// Bearer token, if the service requires one.
         #[arg(long, env = "UBRL_TOKEN", hide_env_values = true)]
@@ -120,7 +120,7 @@ fn serve_config(a: &ServeArgs) -> Result<ServeConfig> {
         None => ServeConfig::default(),
     };
     if let Some(p) = &a.scenario_config {
-        let sc = sim::Config::load(p).with_context(|| format!("loading scenario config {}", p.display()))?;
+        let sc = files::load_scenario(p).with_context(|| format!("loading scenario config {}", p.display()))?;
         cfg.obs_dim = sc.obs_dim();
         cfg.n_actions = sc.n_actions();
     }

@@ -26,15 +26,12 @@
 //! The iceoryx2 type name is `ubrl::Transition/v1`; changing the layout means a new name. (`horizon`
 //! took a byte that was reserved and zero, which reads as a one-step record: same layout, same name.)
 
-use iceoryx2::prelude::*;
-
-/// Largest observation the record carries (the ego plus seven vehicle slots of four numbers).
-pub const OBS_MAX: usize = 32;
+/// Largest observation the record carries (defined once, by the simulator's observation).
+pub use sim::OBS_MAX;
 /// Largest ensemble the bootstrap mask can address.
 pub const HEADS_MAX: usize = 16;
 
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("ubrl::Transition/v1")]
+#[derive(Debug, Clone, Copy, PartialEq)]
 #[repr(C)]
 pub struct Transition {
     pub state: [f32; OBS_MAX],
@@ -62,8 +59,7 @@ const _: () = assert!(std::mem::size_of::<Transition>() == 312);
 /// has arrived, and everything below `durable_seq` is in the last snapshot written (a restart
 /// restores it; the publisher keeps the rest to send again). Published on `<service>/acks`,
 /// latest value wins.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
-#[type_name("ubrl::Ack/v2")]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 #[repr(C)]
 pub struct Ack {
     pub next_seq: u64,

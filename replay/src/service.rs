@@ -12,6 +12,7 @@ use proto::replay::{
     PushReply, PushRequest, SampleReply, SampleRequest, StatsReply, StatsRequest, UpdatePrioritiesReply,
     UpdatePrioritiesRequest,
 };
+use proto::rpc::{Auth, MAX_MESSAGE};
 use proto::tonic::{self, Request, Response, Status, Streaming};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -77,7 +78,7 @@ impl Default for ServeConfig {
     fn default() -> Self {
         let sc = sim::Config::default();
         ServeConfig {
-            grpc_addr: "127.0.0.1:50051".parse().unwrap(),
+            grpc_addr: proto::rpc::DEFAULT_REPLAY_ADDR.parse().unwrap(),
             token: None,
             ipc_service: crate::ingest::DEFAULT_SERVICE.to_string(),
             max_publishers: ServiceSizing::default().max_publishers,
@@ -521,30 +522,6 @@ pub type Shared = Arc<Mutex<State>>;
 
 // ---- snapshots ------------------------------------------------------------------------------------
 
-/// Write `bytes` to `path` atomically: temp file, fsync, rename, fsync of the directory.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ServiceError> {
-    use std::io::Write;
-    let err = |source| ServiceError::Write {
-        path: path.display().to_string(),
-        source,
-    };
-    let tmp = path.with_extension("tmp");
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(err)?;
-    }
-    let mut f = std::fs::File::create(&tmp).map_err(err)?;
-    f.write_all(bytes).map_err(err)?;
-    f.sync_all().map_err(err)?;
-    drop(f);
-    std::fs::rename(&tmp, path).map_err(err)?;
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        if let Ok(d) = std::fs::File::open(dir) {
-            let _ = d.sync_all();
-        }
-    }
-    Ok(())
-}
-
 /// Encode under the lock, write outside it; once the file is durable, acknowledge every actor's
 /// accounting as of that moment (publishers may then forget what it covers).
 pub fn snapshot(shared: &Shared, path: &Path) -> Result<usize, ServiceError> {
@@ -554,7 +531,10 @@ pub fn snapshot(shared: &Shared, path: &Path) -> Result<usize, ServiceError> {
         let acc = st.accounting();
         (snapshot::encode(&st.buffer, &acc), acc)
     };
-    write_atomic(path, &bytes)?;
+    files::write_atomic(path, &bytes).map_err(|e| ServiceError::Write {
+        path: path.display().to_string(),
+        source: std::io::Error::other(e.to_string()),
+    })?;
     let mut st = shared.lock().unwrap();
     st.stats.snapshots_written += 1;
     if st.durable.is_some() {
@@ -706,62 +686,6 @@ impl Replay for ReplayGrpc {
     }
 }
 
-/// Checks `authorization: Bearer <token>` on every call when a token is configured, and counts
-/// the calls it refuses.
-#[derive(Clone)]
-pub struct Auth {
-    token: Option<Arc<str>>,
-    refused: Arc<std::sync::atomic::AtomicU64>,
-}
-
-impl Auth {
-    /// Check `authorization: Bearer <token>` on every call when `token` is set (the learner's
-    /// service uses the same check).
-    pub fn new(token: Option<&str>) -> Auth {
-        Auth {
-            token: token.map(Arc::from),
-            refused: Default::default(),
-        }
-    }
-
-    /// The same check, counting refusals into `refused`.
-    pub fn counting(token: Option<&str>, refused: Arc<std::sync::atomic::AtomicU64>) -> Auth {
-        Auth {
-            token: token.map(Arc::from),
-            refused,
-        }
-    }
-
-    /// Calls refused so far.
-    pub fn refused(&self) -> u64 {
-        self.refused.load(Ordering::Relaxed)
-    }
-}
-
-impl tonic::service::Interceptor for Auth {
-    fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
-        let Some(token) = &self.token else { return Ok(req) };
-        let got = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
-        let why = match got.and_then(|v| v.strip_prefix("Bearer ")) {
-            Some(t) if constant_time_eq(t.as_bytes(), token.as_bytes()) => return Ok(req),
-            Some(_) => "wrong bearer token",
-            None => "missing bearer token (authorization: Bearer <token>)",
-        };
-        let n = self.refused.fetch_add(1, Ordering::Relaxed) + 1;
-        if n <= 5 || n.is_power_of_two() {
-            tracing::warn!(count = n, "refused a call: {why}");
-        }
-        Err(Status::unauthenticated(why))
-    }
-}
-
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
-}
-
-/// Largest gRPC message either side accepts (a 4096-batch of 32-float observations is ~1.3 MB).
-pub const MAX_MESSAGE: usize = 64 << 20;
-
 // ---- the process ----------------------------------------------------------------------------------
 
 /// A running service (used by `replay serve` and by in-process benchmarks and tests).
@@ -874,7 +798,7 @@ pub async fn start(cfg: ServeConfig, restore_from: Option<&Path>) -> Result<Runn
     let server = tokio::spawn(
         tonic::transport::Server::builder()
             .add_service(svc)
-            .serve_with_incoming_shutdown(nodelay(listener), async {
+            .serve_with_incoming_shutdown(proto::rpc::nodelay(listener), async {
                 let _ = shutdown_rx.await;
             }),
     );
@@ -886,19 +810,6 @@ pub async fn start(cfg: ServeConfig, restore_from: Option<&Path>) -> Result<Runn
         shutdown_tx: Some(shutdown_tx),
         server: Some(server),
         snapshot_path: cfg.snapshot.clone(),
-    })
-}
-
-/// Accepted connections with Nagle off: small request/reply messages must not wait for delayed ACKs
-/// (without this a `Sample` round trip costs ~40 ms).
-fn nodelay(
-    listener: tokio::net::TcpListener,
-) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
-    use tokio_stream::StreamExt;
-    tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
-        let s = s?;
-        s.set_nodelay(true)?;
-        Ok(s)
     })
 }
 

@@ -216,7 +216,7 @@ fn four_publishers_lose_nothing_and_samples_match() {
             })
             .await
             .unwrap_err();
-        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert_eq!(e.code(), proto::tonic::Code::InvalidArgument);
         assert!(e.message().contains("not a finite"), "{}", e.message());
         let e = c
             .sample(SampleRequest {
@@ -226,7 +226,7 @@ fn four_publishers_lose_nothing_and_samples_match() {
             })
             .await
             .unwrap_err();
-        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert_eq!(e.code(), proto::tonic::Code::InvalidArgument);
     });
     sigterm_and_wait(server);
     assert_no_leftovers(&before);
@@ -326,11 +326,11 @@ fn garbage_is_rejected_counted_and_survived() {
         // Without the token, and with a wrong one: refused.
         let mut anon = client::connect(&addr, None).await.unwrap();
         let e = anon.stats(StatsRequest {}).await.unwrap_err();
-        assert_eq!(e.code(), tonic::Code::Unauthenticated);
+        assert_eq!(e.code(), proto::tonic::Code::Unauthenticated);
         let mut wrong = client::connect(&addr, Some("guess")).await.unwrap();
         assert_eq!(
             wrong.stats(StatsRequest {}).await.unwrap_err().code(),
-            tonic::Code::Unauthenticated
+            proto::tonic::Code::Unauthenticated
         );
 
         let mut c = client::connect(&addr, Some("s3cret")).await.unwrap();
@@ -352,7 +352,7 @@ fn garbage_is_rejected_counted_and_survived() {
             .push(tokio_stream::iter(vec![PushRequest { batch: Some(cols) }]))
             .await
             .unwrap_err();
-        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert_eq!(e.code(), proto::tonic::Code::InvalidArgument);
         // Out-of-range content is counted per reason.
         let mut t = replay::synth::transition(9, 0, obs_dim());
         t.action = 99;
@@ -384,7 +384,7 @@ fn garbage_is_rejected_counted_and_survived() {
             })
             .await
             .unwrap_err();
-        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert_eq!(e.code(), proto::tonic::Code::InvalidArgument);
         let e = c
             .update_priorities(UpdatePrioritiesRequest {
                 keys: vec![0, 1],
@@ -392,9 +392,9 @@ fn garbage_is_rejected_counted_and_survived() {
             })
             .await
             .unwrap_err();
-        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert_eq!(e.code(), proto::tonic::Code::InvalidArgument);
         let mut huge = replay::wire::to_columns(&[replay::synth::transition(9, 3, obs_dim())]);
-        huge.states = vec![0.5; (replay::service::MAX_MESSAGE / 4) + 16];
+        huge.states = vec![0.5; (proto::rpc::MAX_MESSAGE / 4) + 16];
         // (The service refuses it with OUT_OF_RANGE while the client is still sending, so the
         // client may see the stream reset instead.)
         let e = c
@@ -402,7 +402,7 @@ fn garbage_is_rejected_counted_and_survived() {
             .await
             .unwrap_err();
         assert!(
-            matches!(e.code(), tonic::Code::OutOfRange | tonic::Code::Internal),
+            matches!(e.code(), proto::tonic::Code::OutOfRange | proto::tonic::Code::Internal),
             "{e}"
         );
         let s = c.stats(StatsRequest {}).await.unwrap().into_inner();

@@ -4,12 +4,9 @@
 //! can trust the numbers. Defaults are the paper's Table III where it gives a value.
 
 use serde::{Deserialize, Serialize};
-use std::path::Path as FsPath;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("cannot read config {path}: {source}")]
-    Read { path: String, source: std::io::Error },
     #[error("malformed config: {0}")]
     Parse(#[from] toml::de::Error),
     #[error("invalid config: {0}")]
@@ -67,7 +64,7 @@ pub struct ScenarioConfig {
     pub jitter: Option<u64>,
     /// The ego starts at rest this far (m) before the near lane's centre line.
     pub ego_start: f64,
-    /// A library file's contents, read by [`Config::load`] (so a config travels whole to actors and
+    /// A library file's contents, read by `files::load_scenario` (so a config travels whole to actors and
     /// into stage checkpoints); empty for the built-in library.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub cases: Option<crate::cases::CaseLibrary>,
@@ -359,20 +356,20 @@ impl Config {
         Ok(cfg)
     }
 
-    /// Read, parse and validate a config file; a library file it names is read too (relative to it).
-    pub fn load(path: &FsPath) -> Result<Config, ConfigError> {
-        let read = |p: &FsPath| {
-            std::fs::read_to_string(p).map_err(|source| ConfigError::Read {
-                path: p.display().to_string(),
-                source,
-            })
-        };
-        let mut cfg: Config = toml::from_str(&read(path)?)?;
+    /// Parse TOML text whose case library (if it names a file) `read_library` supplies: given the
+    /// library's name as written, it returns the file's text or why it cannot. The file IO lives
+    /// with the caller (`files::load_scenario`), so the simulator does none.
+    pub fn from_toml_with_library(
+        text: &str,
+        read_library: impl FnOnce(&str) -> Result<String, String>,
+    ) -> Result<Config, ConfigError> {
+        let mut cfg: Config = toml::from_str(text)?;
         let sc = &mut cfg.scenario;
         if sc.kind == WorldKind::Cases && sc.library != "paper" && sc.cases.is_none() {
-            let p = path.parent().unwrap_or(FsPath::new("")).join(&sc.library);
-            let lib = crate::cases::CaseLibrary::from_toml(&read(&p)?)
-                .map_err(|e| ConfigError::Invalid(format!("case library {}: {e}", p.display())))?;
+            let name = sc.library.clone();
+            let bad = |e: String| ConfigError::Invalid(format!("case library {name}: {e}"));
+            let lib = crate::cases::CaseLibrary::from_toml(&read_library(&name).map_err(bad)?)
+                .map_err(|e| bad(e.to_string()))?;
             sc.cases = Some(lib);
         }
         cfg.validate()?;
@@ -517,13 +514,13 @@ impl Config {
                 )));
             }
         }
-        // A transition record holds at most 32 observation numbers.
-        if self.obs_dim() > 32 {
+        if self.obs_dim() > crate::obs::OBS_MAX {
             return Err(ConfigError::Invalid(format!(
-                "obs slots ({} left + {} right) make {} numbers; at most 32 fit a transition",
+                "obs slots ({} left + {} right) make {} numbers; at most {} fit a transition",
                 o.left_slots,
                 o.right_slots,
-                self.obs_dim()
+                self.obs_dim(),
+                crate::obs::OBS_MAX
             )));
         }
         Ok(())
@@ -596,29 +593,32 @@ mod tests {
 
     #[test]
     fn a_case_library_file_is_read_relative_to_the_config_and_checked() {
-        let dir = std::env::temp_dir().join(format!("ubrl-cfg-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
         let lib = "[[case]]\n[[case.vehicle]]\nside = \"left\"\noffset = 20.0\n\n[[case]]\n[[case.vehicle]]\nside = \"right\"\noffset = 5.0\nspeed = 3.0\n";
-        std::fs::write(dir.join("two.toml"), lib).unwrap();
-        std::fs::write(
-            dir.join("c.toml"),
-            "[scenario]\nkind = \"cases\"\nlibrary = \"two.toml\"\n",
-        )
-        .unwrap();
-        let c = Config::load(&dir.join("c.toml")).unwrap();
+        let text = "[scenario]\nkind = \"cases\"\nlibrary = \"two.toml\"\n";
+        let with = |l: &str| {
+            let l = l.to_string();
+            Config::from_toml_with_library(text, move |name| {
+                assert_eq!(name, "two.toml");
+                Ok(l)
+            })
+        };
+        let c = with(lib).unwrap();
         assert_eq!(c.scenario.library().unwrap().cases.len(), 2);
         // The config travels whole (to actors and into checkpoints): its library comes along.
         let back: Config = serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
         assert_eq!(back, c);
         back.validate().unwrap();
         // A vehicle off the road is refused, naming the case.
-        std::fs::write(dir.join("two.toml"), lib.replace("offset = 5.0", "offset = 500.0")).unwrap();
-        let e = Config::load(&dir.join("c.toml")).unwrap_err().to_string();
+        let e = with(&lib.replace("offset = 5.0", "offset = 500.0"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("case 1: vehicle 0 is off the road"), "{e}");
-        std::fs::write(dir.join("two.toml"), "").unwrap();
-        let e = Config::load(&dir.join("c.toml")).unwrap_err().to_string();
+        let e = with("").unwrap_err().to_string();
         assert!(e.contains("case library is empty"), "{e}");
-        std::fs::remove_dir_all(&dir).unwrap();
+        let e = Config::from_toml_with_library(text, |_| Err("no such file".into()))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("case library two.toml: no such file"), "{e}");
         // Without a file to read it from, a library path is refused.
         let e = err("[scenario]\nkind = \"cases\"\nlibrary = \"two.toml\"");
         assert!(e.contains("load the config from its file"), "{e}");

@@ -22,3 +22,4 @@ pub use episode::{
     episode_seed, run_episode, Baseline, BatchPolicy, Episode, EpisodeError, EpisodeSummary, GapRule, Oracle, Outcome,
     Policy, Scenario, StepInfo,
 };
+pub use obs::OBS_MAX;

@@ -70,6 +70,10 @@ pub fn input_affine(cfg: &Config) -> Vec<[f32; 2]> {
 /// Numbers in the ego slot.
 pub const EGO_DIMS: usize = 7;
 
+/// Longest observation the system carries end to end (the ego plus seven vehicle slots of four
+/// numbers): the transition record's fixed arrays and the network's input map are this long.
+pub const OBS_MAX: usize = 32;
+
 /// Write the observation of `world` into `out` (cleared first); `stopped_time` is how long (s) the
 /// ego has been below the stuck speed.
 pub fn observe(world: &World, stopped_time: f64, out: &mut Vec<f32>) {

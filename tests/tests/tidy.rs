@@ -1,0 +1,175 @@
+//! The repository's shape, checked on every `cargo test` (after rust-analyzer's `tidy.rs`): no
+//! tracked binary files, no file or network IO in the simulator, iceoryx2 and tonic/prost only in
+//! their modules, a `//!` line atop every Rust file, and every dependency declared once in the
+//! workspace. Each rule lists every offender, so one run says everything that is wrong.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+/// Tracked files (what git would commit), or every file outside `target`/`.git` without git.
+fn files() -> Vec<String> {
+    let out = Command::new("git")
+        .args(["ls-files", "-z"])
+        .current_dir(root())
+        .output();
+    match out {
+        Ok(o) if o.status.success() => String::from_utf8(o.stdout)
+            .unwrap()
+            .split('\0')
+            .filter(|f| !f.is_empty() && root().join(f).is_file())
+            .map(String::from)
+            .collect(),
+        _ => walk(&root(), ""),
+    }
+}
+
+fn walk(dir: &Path, rel: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap().flatten() {
+        let name = e.file_name().to_string_lossy().to_string();
+        let r = if rel.is_empty() {
+            name.clone()
+        } else {
+            format!("{rel}/{name}")
+        };
+        if matches!(name.as_str(), "target" | ".git" | "runs") {
+            continue;
+        }
+        if e.path().is_dir() {
+            out.extend(walk(&e.path(), &r));
+        } else {
+            out.push(r);
+        }
+    }
+    out
+}
+
+fn rust_files() -> Vec<String> {
+    files().into_iter().filter(|f| f.ends_with(".rs")).collect()
+}
+
+/// Lines of code (comments stripped) of a Rust file.
+fn code_lines(f: &str) -> Vec<(usize, String)> {
+    let text = std::fs::read_to_string(root().join(f)).unwrap();
+    text.lines()
+        .enumerate()
+        .map(|(i, l)| (i + 1, l.split("//").next().unwrap_or("").to_string()))
+        .collect()
+}
+
+fn check(rule: &str, offenders: Vec<String>) {
+    assert!(offenders.is_empty(), "tidy: {rule}:\n  {}", offenders.join("\n  "));
+}
+
+/// Lines that use any of `needles` in code (not comments), in files under `within` (a path
+/// prefix, "" for all) but not under any `allowed` prefix.
+fn users(needles: &[&str], within: &str, allowed: &[&str]) -> Vec<String> {
+    let mut out = Vec::new();
+    for f in rust_files() {
+        // This file names what it looks for.
+        let me = f == "tests/tests/tidy.rs";
+        if me || !f.starts_with(within) || allowed.iter().any(|a| f.starts_with(a)) {
+            continue;
+        }
+        for (n, l) in code_lines(&f) {
+            if needles.iter().any(|w| l.contains(w)) {
+                out.push(format!("{f}:{n}: {}", l.trim()));
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn no_binary_files_are_tracked() {
+    let mut bad = Vec::new();
+    for f in files() {
+        let bytes = std::fs::read(root().join(&f)).unwrap();
+        let head = &bytes[..bytes.len().min(8192)];
+        if head.contains(&0) || (bytes.len() > 1 << 20 && f != "Cargo.lock") {
+            bad.push(format!("{f} ({} bytes)", bytes.len()));
+        }
+    }
+    check(
+        "binary or over-1-MiB files are tracked (build outputs and downloads stay out)",
+        bad,
+    );
+}
+
+#[test]
+fn the_simulator_does_no_file_or_network_io() {
+    let bad = users(
+        &["std::fs", "std::net", "File::", "TcpStream", "UdpSocket"],
+        "sim/",
+        &[],
+    );
+    check(
+        "sim/ uses file or network IO (it belongs in `files` or the binaries)",
+        bad,
+    );
+}
+
+#[test]
+fn iceoryx2_stays_in_the_transport_modules() {
+    let bad = users(
+        &["iceoryx2::", "use iceoryx2"],
+        "",
+        &["replay/src/ingest.rs", "replay/src/ipc.rs"],
+    );
+    check("iceoryx2 used outside replay::{ingest, ipc}", bad);
+}
+
+#[test]
+fn tonic_and_prost_stay_in_the_grpc_modules() {
+    let grpc_modules = [
+        "proto/",
+        "replay/src/service.rs",
+        "replay/src/client.rs",
+        "replay/src/wire.rs",
+        "learner/src/serve.rs",
+        "actor/src/lib.rs",
+        // Tests talk to the services as independent clients would.
+        "replay/tests/",
+        "tests/tests/",
+    ];
+    let bad = users(&["tonic::", "prost::", "use tonic", "use prost"], "", &grpc_modules);
+    check("tonic/prost used outside the gRPC modules", bad);
+}
+
+#[test]
+fn every_rust_file_starts_with_a_module_doc_line() {
+    let bad = rust_files()
+        .into_iter()
+        .filter(|f| {
+            let text = std::fs::read_to_string(root().join(f)).unwrap();
+            !text.lines().next().is_some_and(|l| l.starts_with("//!"))
+        })
+        .collect();
+    check("Rust files without a `//!` first line", bad);
+}
+
+#[test]
+fn every_dependency_is_declared_once_in_the_workspace() {
+    let mut bad = Vec::new();
+    for f in files().into_iter().filter(|f| f.ends_with("/Cargo.toml")) {
+        let mut in_deps = false;
+        for (n, l) in std::fs::read_to_string(root().join(&f)).unwrap().lines().enumerate() {
+            let l = l.trim();
+            if l.starts_with('[') {
+                in_deps = l.ends_with("dependencies]");
+                continue;
+            }
+            if in_deps && !l.is_empty() && !l.starts_with('#') && !l.contains("workspace = true") {
+                bad.push(format!("{f}:{}: {l}", n + 1));
+            }
+        }
+    }
+    check(
+        "member dependencies not taken from [workspace.dependencies] (write `name.workspace = true`)",
+        bad,
+    );
+}
