@@ -95,12 +95,8 @@ wait_for() { # file pattern seconds pid errlog: give up at once if the process h
 
 # A run that already holds a stage at the frame budget is not trained again (the learner would
 # refuse); its stages are evaluated again instead.
-done_frames=0
-for m in "$RUN_DIR"/stages/*/meta.json; do
-  [[ -f $m ]] || continue
-  f=$(basename "$(dirname "$m")")
-  if (( 10#$f > done_frames )); then done_frames=$(( 10#$f )); fi
-done
+done_frames=$("$BIN/learner" stages --dir "$RUN_DIR" | tail -n 1)
+done_frames=${done_frames:-0}
 
 T0=$(date +%s)
 if (( done_frames >= FRAMES )); then

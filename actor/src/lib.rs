@@ -410,7 +410,7 @@ fn deliver(
 /// The receiving thread: subscribe, decode each version, hand it over; reconnect when the learner
 /// goes away (the acting loop keeps its last weights meanwhile). Also reports progress each second.
 async fn receive(opts: ActorOptions, latest: Arc<Latest>, counters: Arc<Counters>, quit: Arc<AtomicBool>) {
-    let mut configs: Option<(u64, learner::train::RunConfig, sim::Config)> = None;
+    let mut configs: Option<(u64, learner::config::RunConfig, sim::Config)> = None;
     let mut have: Option<(u64, u64)> = None;
     let t0 = Instant::now();
     while !quit.load(Ordering::Relaxed) {

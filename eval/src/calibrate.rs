@@ -14,7 +14,7 @@ use crate::{run_lockstep, LOCKSTEP_SLOTS};
 use anyhow::Result;
 use indicatif::ProgressBar;
 use learner::net::Ensemble;
-use learner::train::Stage;
+use learner::stage::Stage;
 use learner::ubrl::{drl_action, mean_var};
 use serde::{Deserialize, Serialize};
 use sim::{BatchPolicy, Episode, Outcome};

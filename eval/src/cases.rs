@@ -8,7 +8,7 @@
 use crate::plot::{Chart, Series};
 use crate::stages::stage_dirs;
 use anyhow::{bail, Result};
-use learner::train::Stage;
+use learner::stage::Stage;
 use learner::ubrl::mean_var;
 use serde::{Deserialize, Serialize};
 use std::path::Path;

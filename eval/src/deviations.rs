@@ -10,7 +10,7 @@
 //! going on against the planner's collision check.
 
 use anyhow::Result;
-use learner::train::Stage;
+use learner::stage::Stage;
 use learner::ubrl::mean_var;
 use serde::{Deserialize, Serialize};
 use sim::{Episode, Scenario};
@@ -264,9 +264,10 @@ impl Deviations {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use learner::config::RunConfig;
     use learner::counts::{CountConfig, TrainCounts};
     use learner::net::Ensemble;
-    use learner::train::{Learner, RunConfig, StageMeta};
+    use learner::train::Learner;
 
     fn stage() -> Stage {
         let sc = sim::Config::default();
@@ -275,7 +276,7 @@ mod tests {
         let counts = TrainCounts::new(CountConfig::default(), sc.obs_dim()).unwrap();
         let learner = Learner::new(net, counts);
         Stage {
-            meta: StageMeta::new(0, 0, 0.0, 0.0, &run, &sc, &learner),
+            meta: learner.stage_meta(0, 0, 0.0, 0.0, &run, &sc),
             net: learner.net,
             counts: learner.counts,
             counted: Default::default(),

@@ -18,12 +18,12 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
 /// A stage folder's name and the stage it holds; the error names the stage.
-pub fn load_stage(dir: &std::path::Path) -> anyhow::Result<(String, learner::train::Stage)> {
+pub fn load_stage(dir: &std::path::Path) -> anyhow::Result<(String, learner::stage::Stage)> {
     use anyhow::Context;
     let name = dir
         .file_name()
         .map_or_else(String::new, |n| n.to_string_lossy().to_string());
-    let stage = learner::train::Stage::load(dir)
+    let stage = learner::stage::Stage::load(dir)
         .map_err(anyhow::Error::msg)
         .with_context(|| format!("loading stage {name}"))?;
     Ok((name, stage))

@@ -239,7 +239,7 @@ fn load_scenario(path: Option<&Path>) -> Result<sim::Scenario> {
 /// `world`.
 fn run_scenario(run: &Path, world: eval::World) -> Result<sim::Scenario> {
     for dir in eval::stages::stage_dirs(run)? {
-        if let Ok(meta) = learner::train::Stage::load_meta(&dir) {
+        if let Ok(meta) = learner::stage::Stage::load_meta(&dir) {
             return Ok(sim::Scenario::new(world.apply(&meta.scenario)?));
         }
     }

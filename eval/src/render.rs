@@ -3,7 +3,7 @@
 //! (the paper's example-case figure).
 
 use anyhow::{Context, Result};
-use learner::train::Stage;
+use learner::stage::Stage;
 use learner::ubrl::{decide, drl_action, mean_var, UbrlParams};
 use serde::Serialize;
 use std::fmt::Write as _;

@@ -2,10 +2,10 @@
 
 use crate::stats::{paired, PairedDiff};
 use crate::{run_lockstep, run_parallel, Report, LOCKSTEP_SLOTS};
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use indicatif::ProgressBar;
 use learner::policy::{Drl, Ubrl, UbrlStats};
-use learner::train::Stage;
+use learner::stage::Stage;
 use learner::ubrl::UbrlParams;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -36,19 +36,14 @@ pub struct StageRow {
     pub error: Option<String>,
 }
 
-/// Stage folders of a run, in order of frames.
+/// Complete stage folders of a run, in order of frames ([`learner::stage::stage_dirs`]); none is an
+/// error that says where it looked.
 pub fn stage_dirs(run: &Path) -> Result<Vec<PathBuf>> {
     let dir = run.join("stages");
     if !dir.is_dir() {
         bail!("no stage checkpoints under {} (no such folder)", dir.display());
     }
-    let mut v: Vec<PathBuf> = std::fs::read_dir(&dir)
-        .with_context(|| format!("reading {}", dir.display()))?
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.is_dir())
-        .collect();
-    v.sort();
+    let v = learner::stage::stage_dirs(run);
     if v.is_empty() {
         bail!("no stage checkpoints under {}", dir.display());
     }

@@ -15,7 +15,7 @@ pub enum FileError {
     #[error("cannot read config {path}: {source}")]
     ReadConfig { path: PathBuf, source: std::io::Error },
     #[error("{path}: {source}")]
-    Config { path: PathBuf, source: sim::ConfigError },
+    Config { path: PathBuf, source: Box<sim::ConfigError> },
 }
 
 /// Write `bytes` to `path` atomically and durably: a temporary file beside it, fsync, rename over
@@ -60,7 +60,7 @@ pub fn load_scenario(path: &Path) -> Result<sim::Config, FileError> {
     })
     .map_err(|source| FileError::Config {
         path: path.to_path_buf(),
-        source,
+        source: Box::new(source),
     })
 }
 

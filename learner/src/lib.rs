@@ -3,11 +3,13 @@
 //!
 //! **Invariant**: `counts` and `ubrl` are pure (no IO, no clocks).
 
+pub mod config;
 pub mod counts;
 pub mod net;
 pub mod nstep;
 pub mod policy;
 pub mod rollout;
 pub mod serve;
+pub mod stage;
 pub mod train;
 pub mod ubrl;

@@ -3,8 +3,8 @@
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use learner::config::RunConfig;
 use learner::net::{Ensemble, NetConfig, TargetMode, TrainBatch, TrainConfig};
-use learner::train::RunConfig;
 use rand::{Rng, SeedableRng};
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -56,9 +56,9 @@ impl RunArgs {
     fn load(&self, recorded: bool) -> Result<(PathBuf, RunConfig, sim::Config)> {
         let dir = self.runs_dir.join(&self.run);
         let meta = if recorded {
-            learner::train::stage_dirs(&dir)
+            learner::stage::stage_dirs(&dir)
                 .last()
-                .map(|d| learner::train::Stage::load_meta(d))
+                .map(|d| learner::stage::Stage::load_meta(d))
                 .transpose()
                 .map_err(anyhow::Error::msg)?
         } else {
@@ -140,6 +140,13 @@ enum Cmd {
     ReplayConfig {
         #[command(flatten)]
         cfg: RunArgs,
+    },
+    /// Print the frame count of every complete stage of a run (one per line, in order; nothing
+    /// when it has none): the one rule of what a stage is, for scripts.
+    Stages {
+        /// Run folder (the one holding `stages/`).
+        #[arg(long)]
+        dir: PathBuf,
     },
     /// Update-step throughput (E=10, 4 FC layers, H=256, B=64, Double DQN + Adam) and batch-1
     /// all-heads inference latency.
@@ -309,6 +316,16 @@ fn main() -> Result<()> {
             default_sigpipe();
             let (_, rc, sc) = cfg.load(true)?;
             print!("{}", learner::serve::replay_config_toml(&rc, &sc));
+            Ok(())
+        }
+        Cmd::Stages { dir } => {
+            default_sigpipe();
+            for d in learner::stage::stage_dirs(&dir) {
+                println!(
+                    "{}",
+                    learner::stage::Stage::load_meta(&d).map_err(anyhow::Error::msg)?.frames
+                );
+            }
             Ok(())
         }
         Cmd::Bench {

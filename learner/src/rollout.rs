@@ -2,10 +2,10 @@
 //! rule on the episode's head, and the masked transition it produces. The single-process trainer
 //! and the `actor` process both step this type, so the two modes share one acting code path.
 
+use crate::config::RunConfig;
 use crate::counts::TrainCounts;
 use crate::net::{Ensemble, NetError};
 use crate::nstep::NStep;
-use crate::train::RunConfig;
 use crate::ubrl::{explore, ExploreBranch, ExploreParams, Held};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -303,7 +303,7 @@ mod tests {
     #[test]
     fn a_worker_restored_mid_hold_continues_the_hold() {
         let sc = Scenario::new(sim::Config::default());
-        let run = crate::train::RunConfig::default();
+        let run = crate::config::RunConfig::default();
         let model = Model {
             net: Ensemble::new(run.net_config(&sc.cfg), run.train, 1).unwrap(),
             counts: TrainCounts::new(run.counts, sc.cfg.obs_dim()).unwrap(),

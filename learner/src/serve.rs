@@ -11,9 +11,11 @@
 //! stage it cannot bring to `updates_due(F)` once the budget is collected is written with what it
 //! has, and the shortfall goes into the stage's `meta.json` (`update_shortfall`) and the log.
 
+use crate::config::{beta_at, updates_due, RunConfig};
 use crate::counts::TrainCounts;
 use crate::net::Ensemble;
-use crate::train::{beta_at, stage_dir, stage_dirs, updates_due, write_stage, Learner, RunConfig, Stage, StageMeta};
+use crate::stage::{stage_dir, stage_dirs, Stage};
+use crate::train::Learner;
 use proto::learner::learner_server::{Learner as LearnerRpc, LearnerServer};
 use proto::learner::{ActorReport, ReportReply, StatusReply, StatusRequest, SubscribeRequest, Weights};
 use proto::replay::{SampleReply, SampleRequest, StatsRequest, UpdatePrioritiesRequest};
@@ -300,7 +302,7 @@ pub fn serve(
     mut progress: impl FnMut(&ServeProgress),
     on_listening: impl FnOnce(SocketAddr),
 ) -> Result<Vec<PathBuf>, ServeError> {
-    run.validate()?;
+    run.validate().map_err(crate::train::TrainError::from)?;
     opts.validate()?;
     let t0 = Instant::now();
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -337,7 +339,7 @@ pub fn serve(
             );
             let (frames, wall, episodes) = (stage.meta.frames, stage.meta.wall_time_s, stage.meta.episodes);
             (
-                stage.into_learner(),
+                Learner::from_stage(stage),
                 (frames + run.stage_every).min(run.frames),
                 wall,
                 episodes,
@@ -545,16 +547,15 @@ pub fn serve(
             let episodes = reports.iter().map(|a| a.episodes).sum::<u64>();
             let recent_n: u32 = reports.iter().map(|a| a.recent_episodes).sum();
             let recent_s: u32 = reports.iter().map(|a| a.recent_successes).sum();
-            let meta = StageMeta::new(
+            let meta = learner.stage_meta(
                 next_stage,
                 episodes.max(episodes_before),
                 wall_before + t0.elapsed().as_secs_f64(),
                 recent_s as f64 / recent_n.max(1) as f64,
                 run,
                 scenario,
-                &learner,
             );
-            write_stage(&dir, &learner, &meta)?;
+            learner.write_stage(&dir, &meta)?;
             tracing::info!("stage {} written ({} updates)", dir.display(), learner.net.updates);
             stages.push(dir);
             shared.status.lock().unwrap().stages_written += 1;

@@ -4,10 +4,12 @@
 //! deterministic for any K (actors are stepped in a fixed order on one thread; the ensemble's heads
 //! run in parallel but each head's arithmetic is sequential).
 
-use crate::counts::{CountConfig, CountWhat, KeySet, TrainCounts};
-use crate::net::{Ensemble, NetConfig, StepReport, TrainBatch, TrainConfig};
+use crate::config::{beta_at, updates_due, RunConfig};
+use crate::counts::{CountWhat, KeySet, TrainCounts};
+use crate::net::{Ensemble, StepReport, TrainBatch};
 use crate::rollout::{ModelRef, Worker, WorkerState};
-use crate::ubrl::{ExploreBranch, ExploreParams};
+use crate::stage::{stage_dir, stage_dirs, Stage, StageMeta};
+use crate::ubrl::ExploreBranch;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use replay::{Batch, BufferConfig, PrioritizedBuffer, Transition};
@@ -22,6 +24,10 @@ pub enum TrainError {
     #[error("invalid training config: {0}")]
     Config(String),
     #[error(transparent)]
+    RunConfig(#[from] crate::config::RunConfigError),
+    #[error(transparent)]
+    Stage(#[from] crate::stage::StageError),
+    #[error(transparent)]
     Net(#[from] crate::net::NetError),
     #[error(transparent)]
     Counts(#[from] crate::counts::CountError),
@@ -31,220 +37,6 @@ pub enum TrainError {
     Resume(String),
     #[error("cannot write {path}: {source}")]
     Io { path: String, source: std::io::Error },
-}
-
-/// A prior scale that keeps heads apart away from the data (`prior_tests`). Off by default: at 40k
-/// frames (dt 0.5, 300 paired seeds) UBRL reached 26% with it and physical inputs, against 23%
-/// with physical inputs alone and 48–60% with neither (README, "Learning status").
-pub const PRIOR_SCALE: f32 = 0.3;
-
-/// How observations are scaled before the network's first layer.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum NetInput {
-    Box,
-    Physical,
-}
-
-impl NetInput {
-    fn legacy() -> NetInput {
-        NetInput::Box
-    }
-}
-
-/// Everything a training run needs besides the scenario config.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct RunConfig {
-    /// Collected frames (decisions) to train for (the paper: 300,000).
-    pub frames: u64,
-    /// Simulated actors stepped round-robin.
-    pub actors: usize,
-    pub seed: u64,
-    /// A stage checkpoint every this many frames.
-    pub stage_every: u64,
-    pub batch_size: usize,
-    /// Updates per collected frame (the authors: 10 updates every 20 frames = 0.5).
-    pub replay_ratio: f64,
-    /// Frames collected before the first update.
-    pub learning_starts: u64,
-    pub capacity: usize,
-    pub alpha: f64,
-    /// IS exponent, rising linearly from `beta_start` to 1 over `beta_frames` frames.
-    pub beta_start: f32,
-    /// Frames over which β rises to 1 (the paper's budget by default), independent of `frames`, so a
-    /// short diagnostic run sees the same weights as the first part of a long one.
-    pub beta_frames: u64,
-    /// n-step returns: each stored record spans up to this many decisions (1 = one-step TD).
-    pub n_step: u32,
-    /// A time limit ends an episode without making it terminal: its records bootstrap from the last
-    /// state (the observation holds no clock, so a terminal timeout is a value the state cannot tell).
-    pub bootstrap_timeouts: bool,
-    /// Diagnostic, not the default (0 = off): every actor cycles the first k evaluation episodes
-    /// `Scenario::episode_key(seed, 0..k)`, which `eval ... --episodes k --seed <seed>` evaluates
-    /// exactly (in the case world, the first k cases of the evaluation order).
-    pub repeat_cases: u64,
-    /// Probability that a head trains on a transition (Bernoulli bootstrap mask).
-    pub bootstrap_p: f64,
-    pub heads: usize,
-    pub hidden: usize,
-    /// What the network sees: `box` (the [0, 1] observation as is, the default) or `physical`
-    /// (positions in tens of metres, speeds in 5 m/s, see `sim::obs::input_affine`; measured worse,
-    /// see README "Learning status"). An absent field means `box`, what older checkpoints used.
-    #[serde(default = "NetInput::legacy")]
-    pub net_input: NetInput,
-    /// Scale of each head's fixed random prior network (`net::NetConfig::prior_scale`); absent in
-    /// checkpoints written before priors existed, which had none.
-    #[serde(default)]
-    pub prior_scale: f32,
-    pub train: TrainConfig,
-    pub explore: ExploreParams,
-    pub counts: CountConfig,
-}
-
-impl Default for RunConfig {
-    fn default() -> Self {
-        RunConfig {
-            frames: 300_000,
-            actors: 1,
-            seed: 0,
-            stage_every: 20_000,
-            batch_size: 64,
-            replay_ratio: 0.5,
-            learning_starts: 2_000,
-            capacity: 1_000_000,
-            alpha: 0.9,
-            beta_start: 0.1,
-            beta_frames: 300_000,
-            n_step: 10,
-            bootstrap_timeouts: true,
-            repeat_cases: 0,
-            bootstrap_p: 0.8,
-            heads: 10,
-            hidden: 256,
-            net_input: NetInput::Box,
-            prior_scale: 0.0,
-            train: TrainConfig::default(),
-            explore: ExploreParams::default(),
-            counts: CountConfig::default(),
-        }
-    }
-}
-
-impl RunConfig {
-    pub fn validate(&self) -> Result<(), TrainError> {
-        let bad = |m: String| Err(TrainError::Config(m));
-        if self.frames == 0 || self.actors == 0 || self.stage_every == 0 || self.batch_size == 0 {
-            return bad("frames, actors, stage_every and batch_size must be positive".into());
-        }
-        if !(self.replay_ratio.is_finite() && self.replay_ratio > 0.0 && self.replay_ratio <= 64.0) {
-            return bad(format!("replay_ratio must be in (0, 64], got {}", self.replay_ratio));
-        }
-        if !(0.0..=1.0).contains(&self.bootstrap_p) || !(0.0..=1.0).contains(&self.beta_start) {
-            return bad("bootstrap_p and beta_start must lie in [0, 1]".into());
-        }
-        if self.heads == 0 || self.heads > replay::HEADS_MAX {
-            return bad(format!("heads must be in 1..={}", replay::HEADS_MAX));
-        }
-        if self.beta_frames == 0 {
-            return bad("beta_frames must be positive".into());
-        }
-        if !(1..=crate::nstep::N_MAX).contains(&self.n_step) {
-            return bad(format!(
-                "n_step must be in 1..={} decisions, got {}",
-                crate::nstep::N_MAX,
-                self.n_step
-            ));
-        }
-        let t = &self.train;
-        if !(t.target_tau.is_finite() && (0.0..=1.0).contains(&t.target_tau)) {
-            return bad(format!("train.target_tau must lie in [0, 1], got {}", t.target_tau));
-        }
-        if t.target_every == 0 {
-            return bad("train.target_every must be positive".into());
-        }
-        if !(t.gamma.is_finite() && t.gamma > 0.0 && t.gamma <= 1.0) {
-            return bad(format!("train.gamma must lie in (0, 1], got {}", t.gamma));
-        }
-        if !(t.adam_eps.is_finite() && t.adam_eps > 0.0 && t.adam_eps <= 1.0) {
-            return bad(format!("train.adam_eps must lie in (0, 1], got {}", t.adam_eps));
-        }
-        if !(t.lr.is_finite() && t.lr > 0.0 && t.lr <= 1.0) {
-            return bad(format!("train.lr must lie in (0, 1], got {}", t.lr));
-        }
-        if !(1..=1000).contains(&self.explore.hold) {
-            return bad(format!(
-                "explore.hold must be in 1..=1000 decisions, got {}",
-                self.explore.hold
-            ));
-        }
-        Ok(())
-    }
-
-    pub fn net_config(&self, sc: &Config) -> NetConfig {
-        let mut input_affine = crate::net::identity_input();
-        if self.net_input == NetInput::Physical {
-            for (slot, m) in input_affine.iter_mut().zip(sim::obs::input_affine(sc)) {
-                *slot = m;
-            }
-        }
-        NetConfig {
-            heads: self.heads,
-            hidden: self.hidden,
-            obs_dim: sc.obs_dim(),
-            n_actions: sc.n_actions(),
-            input_affine,
-            prior_scale: self.prior_scale,
-            prior_hidden: crate::net::PRIOR_HIDDEN,
-        }
-    }
-}
-
-/// Metadata written next to every stage's tensors.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct StageMeta {
-    pub frames: u64,
-    pub updates: u64,
-    pub episodes: u64,
-    pub wall_time_s: f64,
-    pub run: RunConfig,
-    pub scenario: Config,
-    pub code_version: String,
-    pub recent_success_rate: f64,
-    pub count_cells: usize,
-    pub count_memory_bytes: usize,
-    /// Updates this stage is short of `updates_due(frames)` (the distributed learner after a
-    /// restart: batches the dead learner drew were never applied); 0 when exact. Absent in older
-    /// checkpoints.
-    #[serde(default)]
-    pub update_shortfall: u64,
-}
-
-impl StageMeta {
-    /// The metadata of a stage at `frames` holding `learner`'s weights and counts.
-    pub fn new(
-        frames: u64,
-        episodes: u64,
-        wall_time_s: f64,
-        recent_success_rate: f64,
-        run: &RunConfig,
-        scenario: &Config,
-        learner: &Learner,
-    ) -> StageMeta {
-        StageMeta {
-            frames,
-            updates: learner.net.updates,
-            episodes,
-            wall_time_s,
-            run: run.clone(),
-            scenario: scenario.clone(),
-            code_version: env!("CARGO_PKG_VERSION").to_string(),
-            recent_success_rate,
-            count_cells: learner.counts.cells(),
-            count_memory_bytes: learner.counts.memory_bytes(),
-            update_shortfall: updates_due(run, frames).saturating_sub(learner.net.updates),
-        }
-    }
 }
 
 /// Progress callback data.
@@ -348,6 +140,48 @@ pub struct Learner {
 }
 
 impl Learner {
+    /// The learner a stage holds (to continue training).
+    pub fn from_stage(stage: Stage) -> Learner {
+        let mut l = Learner::new(stage.net, stage.counts);
+        l.counted = stage.counted;
+        l
+    }
+
+    /// The metadata of this learner as the stage at `frames`.
+    pub fn stage_meta(
+        &self,
+        frames: u64,
+        episodes: u64,
+        wall_time_s: f64,
+        recent_success_rate: f64,
+        run: &RunConfig,
+        scenario: &Config,
+    ) -> StageMeta {
+        StageMeta::new(
+            frames,
+            episodes,
+            wall_time_s,
+            recent_success_rate,
+            run,
+            scenario,
+            &self.net,
+            &self.counts,
+        )
+    }
+
+    /// Write this learner as the stage `meta` describes, into `dir`.
+    pub fn write_stage(&self, dir: &Path, meta: &StageMeta) -> Result<(), TrainError> {
+        Ok(crate::stage::write_stage(
+            dir,
+            &self.net,
+            &self.counts,
+            &self.counted,
+            meta,
+        )?)
+    }
+}
+
+impl Learner {
     pub fn new(net: Ensemble, counts: TrainCounts) -> Learner {
         Learner {
             net,
@@ -432,55 +266,6 @@ impl Learner {
     }
 }
 
-/// β at `frames` of a run: linear from `beta_start` to 1 over `beta_frames`.
-pub fn beta_at(run: &RunConfig, frames: u64) -> f32 {
-    run.beta_start + (1.0 - run.beta_start) * (frames as f32 / run.beta_frames as f32).min(1.0)
-}
-
-/// Updates due once `frames` have been collected.
-pub fn updates_due(run: &RunConfig, frames: u64) -> u64 {
-    if frames < run.learning_starts {
-        0
-    } else {
-        ((frames - run.learning_starts + 1) as f64 * run.replay_ratio).floor() as u64
-    }
-}
-
-/// Folder of the stage at `frames`.
-pub fn stage_dir(run_dir: &Path, frames: u64) -> PathBuf {
-    run_dir.join("stages").join(format!("{frames:08}"))
-}
-
-/// The stage folders of a run that hold a `meta.json`, in order of frames.
-pub fn stage_dirs(run_dir: &Path) -> Vec<PathBuf> {
-    let mut v: Vec<PathBuf> = std::fs::read_dir(run_dir.join("stages"))
-        .into_iter()
-        .flatten()
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| p.join("meta.json").is_file())
-        .collect();
-    v.sort();
-    v
-}
-
-/// Write one stage: tensors, counts, then `meta.json` last (its presence marks a complete stage).
-pub fn write_stage(dir: &Path, learner: &Learner, meta: &StageMeta) -> Result<(), TrainError> {
-    std::fs::create_dir_all(dir).map_err(|source| TrainError::Io {
-        path: dir.display().to_string(),
-        source,
-    })?;
-    learner.net.save(&dir.join("ensemble.safetensors"))?;
-    write_atomic(&dir.join("counts.bin"), &learner.counts.to_bytes())?;
-    if learner.counts.config().count == CountWhat::Samples {
-        write_atomic(&dir.join(COUNTED_FILE), &learner.counted.to_bytes())?;
-    }
-    write_atomic(
-        &dir.join("meta.json"),
-        &serde_json::to_vec_pretty(meta).expect("meta serialises"),
-    )
-}
-
 /// What a single-process run needs beyond the stage to continue bit for bit.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 struct ResumeState {
@@ -560,7 +345,7 @@ pub fn train(
                 .collect::<Result<Vec<_>, _>>()
                 .map_err(TrainError::Resume)?;
             tracing::info!("resuming from {} at {frames} frames", last.display());
-            (stage.into_learner(), buffer, workers)
+            (Learner::from_stage(stage), buffer, workers)
         }
         (_, None) => (
             Learner::new(
@@ -656,16 +441,15 @@ pub fn train(
                 &dir.join(RESUME_FILE),
                 &serde_json::to_vec(&rs).expect("resume state serialises"),
             )?;
-            let meta = StageMeta::new(
+            let meta = learner.stage_meta(
                 frames,
                 episodes,
                 wall_before + t0.elapsed().as_secs_f64(),
                 recent_success,
                 run,
                 scenario,
-                &learner,
             );
-            write_stage(&dir, &learner, &meta)?;
+            learner.write_stage(&dir, &meta)?;
             // Only the latest stage keeps the (large) buffer: resuming needs no older one.
             if let Some(p) = prev_stage.replace(dir.clone()) {
                 let _ = std::fs::remove_file(p.join(BUFFER_FILE));
@@ -708,66 +492,13 @@ fn read(p: &Path) -> Result<Vec<u8>, TrainError> {
     std::fs::read(p).map_err(|e| TrainError::Resume(format!("cannot read {}: {e}", p.display())))
 }
 
-/// `count = "samples"`: the replay keys already counted, next to `counts.bin`.
-pub const COUNTED_FILE: &str = "counted.bin";
-
-/// A stage checkpoint loaded back: the ensemble, the counts and the metadata.
-pub struct Stage {
-    pub meta: StageMeta,
-    pub net: Ensemble,
-    pub counts: TrainCounts,
-    /// The counted replay keys (`count = "samples"`; empty otherwise).
-    pub counted: KeySet,
-}
-
-impl Stage {
-    /// The stage's `meta.json` alone.
-    pub fn load_meta(dir: &Path) -> Result<StageMeta, String> {
-        let meta_path = dir.join("meta.json");
-        serde_json::from_slice(
-            &std::fs::read(&meta_path).map_err(|e| format!("cannot read {}: {e}", meta_path.display()))?,
-        )
-        .map_err(|e| format!("corrupt {}: {e}", meta_path.display()))
-    }
-
-    pub fn load(dir: &Path) -> Result<Stage, String> {
-        let meta = Stage::load_meta(dir)?;
-        let net_cfg = meta.run.net_config(&meta.scenario);
-        let net = Ensemble::load(net_cfg, meta.run.train, meta.updates, &dir.join("ensemble.safetensors"))
-            .map_err(|e| e.to_string())?;
-        let cpath = dir.join("counts.bin");
-        let counts = TrainCounts::from_bytes(
-            &std::fs::read(&cpath).map_err(|e| format!("cannot read {}: {e}", cpath.display()))?,
-        )
-        .map_err(|e| format!("{}: {e}", cpath.display()))?
-        .with_count(meta.run.counts.count);
-        let counted = if counts.config().count == CountWhat::Samples {
-            let kpath = dir.join(COUNTED_FILE);
-            KeySet::from_bytes(&std::fs::read(&kpath).map_err(|e| format!("cannot read {}: {e}", kpath.display()))?)
-                .map_err(|e| format!("{}: {e}", kpath.display()))?
-        } else {
-            KeySet::default()
-        };
-        Ok(Stage {
-            meta,
-            net,
-            counts,
-            counted,
-        })
-    }
-
-    /// The learner this stage holds (to continue training).
-    pub fn into_learner(self) -> Learner {
-        let mut l = Learner::new(self.net, self.counts);
-        l.counted = self.counted;
-        l
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::counts::CountConfig;
+    use crate::net::{NetConfig, TrainConfig};
     use crate::policy::Ubrl;
+    use crate::stage::COUNTED_FILE;
     use crate::ubrl::UbrlParams;
 
     /// The bounded target's masks come from the learner's own count table: with nothing counted at
@@ -1022,6 +753,7 @@ mod tests {
 /// the true γ^(len − 1 − k) over the chain's states.
 #[cfg(test)]
 pub(crate) fn chain_value_error(run: &RunConfig, len: u32, updates: u64) -> f64 {
+    use crate::net::NetConfig;
     use crate::nstep::NStep;
     use rand::Rng;
     let cfg = NetConfig {
@@ -1085,6 +817,7 @@ pub(crate) fn chain_value_error(run: &RunConfig, len: u32, updates: u64) -> f64 
 #[cfg(test)]
 mod td_sanity {
     use super::*;
+    use crate::net::TrainConfig;
 
     /// The value of the first decision of a 40-decision episode reaches the discounted terminal
     /// reward within 3,000 updates with the default settings. One-step targets with a target copy
@@ -1119,6 +852,7 @@ mod td_sanity {
 #[cfg(test)]
 mod prior_tests {
     use super::*;
+    use crate::config::{NetInput, PRIOR_SCALE};
 
     /// Observations of a few baseline episodes.
     fn states(sc: &Scenario) -> Vec<Vec<f32>> {
