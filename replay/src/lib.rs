@@ -2,7 +2,7 @@
 //! prioritized buffer over a sum/min tree, a samples-per-insert rate limiter, the iceoryx2 ingest
 //! path (actor side `ingest`, service side `ipc`), and the gRPC service and clients.
 //!
-//! **Invariant**: `record`, `sumtree`, `buffer`, `snapshot` and `ratelimit` do no IO and keep no clocks.
+//! **Invariant**: `record`, `sumtree`, `buffer`, `sequence`, `snapshot` and `ratelimit` do no IO and keep no clocks.
 //! **API boundary**: only `ingest` and `ipc` touch iceoryx2; gRPC types come from `proto`.
 
 pub mod buffer;
@@ -11,6 +11,7 @@ pub mod ingest;
 pub mod ipc;
 pub mod ratelimit;
 pub mod record;
+pub mod sequence;
 pub mod service;
 pub mod snapshot;
 pub mod sumtree;

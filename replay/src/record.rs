@@ -122,7 +122,7 @@ pub enum Reject {
     #[error("reserved byte or padding entries are not zero")]
     Reserved,
     /// A sequence number no live actor can send: `u64::MAX`, or a jump of more than
-    /// `service::MAX_SEQ_GAP` past the next expected one (it would count that many as lost).
+    /// `sequence::MAX_SEQ_GAP` past the next expected one (it would count that many as lost).
     #[error("sequence number {got} is implausible (next expected {expected})")]
     ImplausibleSeq { got: u64, expected: u64 },
 }

@@ -5,6 +5,7 @@ use crate::buffer::{Batch, BufferConfig, PrioritizedBuffer};
 use crate::ingest::{IngestConfig, ServiceSizing};
 use crate::ratelimit::{RateLimitConfig, RateLimiter};
 use crate::record::{Ack, Reject, Shape, Transition};
+use crate::sequence::{Admit, Sequences};
 use crate::snapshot::{self, Accounting};
 use crate::{ipc, wire};
 use proto::replay::replay_server::{Replay, ReplayServer};
@@ -17,7 +18,7 @@ use proto::tonic::{self, Request, Response, Status, Streaming};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -266,9 +267,7 @@ impl Refusal {
     ];
 }
 
-/// Largest forward jump in one actor's sequence numbers counted as loss (2^24 transitions, far
-/// beyond what an actor holds unacknowledged); a larger one is refused as `implausible_seq`.
-pub const MAX_SEQ_GAP: u64 = 1 << 24;
+pub use crate::sequence::MAX_SEQ_GAP;
 
 /// The buffer plus everything guarded by the same lock.
 pub struct State {
@@ -278,14 +277,12 @@ pub struct State {
     shape: Shape,
     rng: ChaCha8Rng,
     /// Per actor: the incarnation last seen and the next expected sequence number.
-    actors: HashMap<u32, (u32, u64)>,
+    sequences: Sequences,
     /// `actors` as the last snapshot written holds it (what a restart restores); `None` when this
     /// service writes no snapshots, so publishers keep nothing for a restart.
     durable: Option<BTreeMap<u32, (u32, u64)>>,
     /// Actors whose acknowledgement changed since the last `acks` call.
     dirty_acks: std::collections::BTreeSet<u32>,
-    /// After a restore, the first sequence number seen from an actor sets its baseline.
-    restored: bool,
     /// Calls the [`Auth`] interceptor refused (it runs outside the lock).
     pub auth_refused: Arc<std::sync::atomic::AtomicU64>,
     /// Calls answered with a refusal status, by gRPC code (counted at the server's edge).
@@ -321,10 +318,9 @@ impl State {
             stats: ServiceStats::resumed(&acc.counters),
             shape: cfg.shape(),
             rng: ChaCha8Rng::seed_from_u64(cfg.seed),
-            actors: acc.actors.iter().map(|(&k, &v)| (k, v)).collect(),
+            sequences: Sequences::new(&acc.actors, matches!(restored, Some(None))),
             durable: cfg.snapshot.as_ref().map(|_| acc.actors.clone()),
             dirty_acks: Default::default(),
-            restored: matches!(restored, Some(None)),
             auth_refused: Default::default(),
             refused_by_code: Default::default(),
             since_snapshot: 0,
@@ -344,41 +340,23 @@ impl State {
                 Source::Grpc => self.stats.received_grpc += 1,
             }
             // Sequence accounting first: a record that arrived is not lost, even if it is invalid.
-            let restored = self.restored;
-            let entry = self
-                .actors
-                .entry(t.actor_id)
-                .or_insert((t.incarnation, if restored { t.seq } else { 0 }));
-            if entry.0 != t.incarnation {
-                // A restarted actor (new incarnation) counts from zero again.
-                *entry = (t.incarnation, 0);
-            }
-            let expected = &mut entry.1;
-            if t.seq < *expected {
+            match self.sequences.admit(t.actor_id, t.incarnation, t.seq) {
                 // A retried batch whose first copy had in fact arrived: keep the first copy.
-                self.stats.duplicates += 1;
-                continue;
+                Admit::Duplicate => {
+                    self.stats.duplicates += 1;
+                    continue;
+                }
+                Admit::Implausible { expected } => {
+                    let r = Reject::ImplausibleSeq { got: t.seq, expected };
+                    self.count_reject(&mut out, t, &r);
+                    continue;
+                }
+                Admit::New { lost } if lost > 0 => {
+                    self.stats.lost += lost;
+                    tracing::warn!(actor = t.actor_id, lost, got = t.seq, "sequence gap: transitions lost");
+                }
+                Admit::New { .. } => {}
             }
-            // `t.seq >= expected`, so the gap cannot wrap; a hostile number moves nothing.
-            let gap = t.seq - *expected;
-            if gap > MAX_SEQ_GAP || t.seq == u64::MAX {
-                let r = Reject::ImplausibleSeq {
-                    got: t.seq,
-                    expected: *expected,
-                };
-                self.count_reject(&mut out, t, &r);
-                continue;
-            }
-            if gap > 0 {
-                self.stats.lost += gap;
-                tracing::warn!(
-                    actor = t.actor_id,
-                    expected = *expected,
-                    got = t.seq,
-                    "sequence gap: transitions lost"
-                );
-            }
-            *expected = t.seq + 1;
             self.dirty_acks.insert(t.actor_id);
             if let Err(r) = t.validate(&self.shape) {
                 self.count_reject(&mut out, t, &r);
@@ -439,7 +417,7 @@ impl State {
     /// Acknowledgements to publish: those that changed, or all of them when `all`.
     pub fn acks(&mut self, all: bool) -> Vec<Ack> {
         let durable = &self.durable;
-        let ack = |(&actor_id, &(incarnation, next_seq)): (&u32, &(u32, u64))| Ack {
+        let ack = |actor_id: u32, (incarnation, next_seq): (u32, u64)| Ack {
             next_seq,
             durable_seq: match durable {
                 // Without snapshots nothing survives a restart, so nothing is worth keeping.
@@ -450,11 +428,11 @@ impl State {
             incarnation,
         };
         let out = if all {
-            self.actors.iter().map(ack).collect()
+            self.sequences.to_map().into_iter().map(|(id, e)| ack(id, e)).collect()
         } else {
             self.dirty_acks
                 .iter()
-                .filter_map(|id| self.actors.get_key_value(id).map(ack))
+                .filter_map(|&id| self.sequences.get(id).map(|e| ack(id, e)))
                 .collect()
         };
         self.dirty_acks.clear();
@@ -483,7 +461,7 @@ impl State {
             lost: self.stats.lost,
             received_ipc: self.stats.received_ipc,
             received_grpc: self.stats.received_grpc,
-            actors_seen: self.actors.len() as u64,
+            actors_seen: self.sequences.len() as u64,
             snapshots_written: self.stats.snapshots_written,
             total_priority: self.buffer.total_priority(),
             dead_nodes_cleaned: self.stats.dead_nodes_cleaned,
@@ -507,7 +485,7 @@ impl State {
     /// What a snapshot keeps beside the buffer.
     pub fn accounting(&self) -> Accounting {
         Accounting {
-            actors: self.actors.iter().map(|(&k, &v)| (k, v)).collect(),
+            actors: self.sequences.to_map(),
             counters: self.stats.named(),
         }
     }
