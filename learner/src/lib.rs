@@ -3,6 +3,7 @@
 //!
 //! **Invariant**: `counts` and `ubrl` are pure (no IO, no clocks).
 
+pub mod bench;
 pub mod config;
 pub mod counts;
 pub mod net;

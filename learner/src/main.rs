@@ -4,8 +4,6 @@
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use learner::config::RunConfig;
-use learner::net::{Ensemble, NetConfig, TargetMode, TrainBatch, TrainConfig};
-use rand::{Rng, SeedableRng};
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -335,107 +333,13 @@ fn main() -> Result<()> {
             batch,
         } => {
             default_sigpipe();
-            let cfg = NetConfig {
-                heads: 10,
-                hidden,
-                obs_dim: 16,
-                n_actions: 8,
-                input_affine: learner::net::identity_input(),
-                prior_scale: 0.0,
-                prior_hidden: learner::net::PRIOR_HIDDEN,
-            };
-            // Three variants side by side, so their ratios come from one run: one-step targets with
-            // hard target copies (the old learner), n-step records (γ^n per transition), and n-step
-            // with a Polyak-averaged target (one more pass over the weights per update).
-            let variants = [
-                ("one-step, hard copies", false, 0.0),
-                ("n-step, hard copies", true, 0.0),
-                ("n-step, Polyak τ", true, 0.005),
-            ];
-            let mut rates = Vec::new();
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-            for (name, nstep, tau) in variants {
-                let train = TrainConfig {
-                    target_mode: TargetMode::Double,
-                    target_tau: tau,
-                    ..Default::default()
-                };
-                let r = bench_updates(cfg, train, batch, nstep, seconds / 3.0)?;
-                println!("ensemble update E=10 H={hidden} B={batch} (double DQN + Adam, {name}): {r:.1} updates/s");
-                rates.push(r);
-            }
-            println!(
-                "n-step / one-step: {:.3}; n-step + Polyak / one-step: {:.3}",
-                rates[1] / rates[0],
-                rates[2] / rates[0]
-            );
-            let updates_per_s = rates[2];
-            let net = Ensemble::new(cfg, TrainConfig::default(), 0)?;
-            let x: Vec<f32> = (0..16).map(|_| rng.gen()).collect();
-            for _ in 0..100 {
-                net.q(&x)?;
-            }
-            let t0 = Instant::now();
-            let mut k = 0;
-            while t0.elapsed() < Duration::from_secs_f64(seconds.min(3.0)) {
-                std::hint::black_box(net.q(&x)?);
-                k += 1;
-            }
-            let infer_us = t0.elapsed().as_secs_f64() * 1e6 / k as f64;
-            println!("batch-1 inference, all heads: {infer_us:.1} us");
-            // What a lockstep evaluation does: one pass over the weights for 32 episodes' states.
-            let xs: Vec<f32> = (0..32 * 16).map(|_| rng.gen()).collect();
-            let t0 = Instant::now();
-            let mut k = 0;
-            while t0.elapsed() < Duration::from_secs_f64(seconds.min(3.0)) {
-                std::hint::black_box(net.q_rows(&xs)?);
-                k += 1;
-            }
-            let infer32_us = t0.elapsed().as_secs_f64() * 1e6 / (32 * k) as f64;
-            println!("batch-32 inference, all heads: {infer32_us:.1} us per row");
+            let r = learner::bench::run(hidden, batch, seconds, &mut |line| println!("{line}"))?;
             if let Some(p) = json {
-                let v = serde_json::json!({"updates_per_s": updates_per_s, "updates_per_s_one_step": rates[0],
-                    "updates_per_s_n_step": rates[1], "infer_batch1_us": infer_us,
-                    "infer_batch32_us_per_row": infer32_us,
-                    "heads": 10, "hidden": hidden, "batch": batch, "threads": std::thread::available_parallelism().map_or(1, |n| n.get())});
-                std::fs::write(&p, serde_json::to_vec_pretty(&v)?)
-                    .with_context(|| format!("writing {}", p.display()))?;
+                let v = serde_json::to_vec_pretty(&r.json(hidden, batch))?;
+                std::fs::write(&p, v).with_context(|| format!("writing {}", p.display()))?;
             }
             Ok(())
         }
     }
 }
 
-/// Updates per second of an E = 10 ensemble on random batches (`nstep`: horizons 1..=5).
-fn bench_updates(cfg: NetConfig, train: TrainConfig, batch: usize, nstep: bool, seconds: f64) -> Result<f64> {
-    let mut net = Ensemble::new(cfg, train, 0)?;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    let batches: Vec<TrainBatch> = (0..16)
-        .map(|_| TrainBatch {
-            states: (0..batch * 16).map(|_| rng.gen()).collect(),
-            next_states: (0..batch * 16).map(|_| rng.gen()).collect(),
-            actions: (0..batch).map(|_| rng.gen_range(0..8)).collect(),
-            rewards: (0..batch).map(|_| rng.gen()).collect(),
-            dones: vec![false; batch],
-            next_baseline_actions: (0..batch).map(|_| rng.gen_range(0..8)).collect(),
-            horizons: if nstep {
-                (0..batch).map(|_| rng.gen_range(1..=5)).collect()
-            } else {
-                Vec::new()
-            },
-            masks: (0..batch).map(|_| rng.gen::<u16>() & 0x3ff).collect(),
-            weights: vec![1.0; batch],
-            next_allowed: Vec::new(),
-        })
-        .collect();
-    for b in batches.iter().take(3) {
-        net.step(b)?;
-    }
-    let t0 = Instant::now();
-    let mut n = 0;
-    while t0.elapsed() < Duration::from_secs_f64(seconds) {
-        net.step(&batches[n % batches.len()])?;
-        n += 1;
-    }
-    Ok(n as f64 / t0.elapsed().as_secs_f64())
-}

@@ -1,0 +1,129 @@
+//! The learner's update-throughput and inference-latency benchmark (`learner bench`): three update
+//! variants side by side in one run, so their ratios are measured together, then all-heads
+//! inference at batch 1 and batch 32.
+
+use crate::net::{Ensemble, NetConfig, NetError, TargetMode, TrainBatch, TrainConfig};
+use rand::{Rng, SeedableRng};
+use std::time::{Duration, Instant};
+
+/// What one run measured.
+#[derive(Clone, Debug)]
+pub struct BenchResult {
+    /// Updates per second: one-step with hard copies, n-step with hard copies, n-step with Polyak τ.
+    pub rates: [f64; 3],
+    pub infer_batch1_us: f64,
+    pub infer_batch32_us_per_row: f64,
+}
+
+impl BenchResult {
+    /// The JSON `learner bench --json` writes (`updates_per_s` is the default learner's).
+    pub fn json(&self, hidden: usize, batch: usize) -> serde_json::Value {
+        serde_json::json!({"updates_per_s": self.rates[2], "updates_per_s_one_step": self.rates[0],
+            "updates_per_s_n_step": self.rates[1], "infer_batch1_us": self.infer_batch1_us,
+            "infer_batch32_us_per_row": self.infer_batch32_us_per_row,
+            "heads": 10, "hidden": hidden, "batch": batch,
+            "threads": std::thread::available_parallelism().map_or(1, |n| n.get())})
+    }
+}
+
+/// Run the benchmark for about `seconds` (plus up to 6 s of inference), reporting each figure to
+/// `say` as it is measured.
+pub fn run(hidden: usize, batch: usize, seconds: f64, say: &mut dyn FnMut(String)) -> Result<BenchResult, NetError> {
+    let cfg = NetConfig {
+        heads: 10,
+        hidden,
+        obs_dim: 16,
+        n_actions: 8,
+        input_affine: crate::net::identity_input(),
+        prior_scale: 0.0,
+        prior_hidden: crate::net::PRIOR_HIDDEN,
+    };
+    // Three variants side by side, so their ratios come from one run: one-step targets with hard
+    // target copies (the old learner), n-step records (γ^n per transition), and n-step with a
+    // Polyak-averaged target (one more pass over the weights per update).
+    let variants = [
+        ("one-step, hard copies", false, 0.0),
+        ("n-step, hard copies", true, 0.0),
+        ("n-step, Polyak τ", true, 0.005),
+    ];
+    let mut rates = [0.0; 3];
+    for (k, (name, nstep, tau)) in variants.into_iter().enumerate() {
+        let train = TrainConfig {
+            target_mode: TargetMode::Double,
+            target_tau: tau,
+            ..Default::default()
+        };
+        rates[k] = bench_updates(cfg, train, batch, nstep, seconds / 3.0)?;
+        say(format!(
+            "ensemble update E=10 H={hidden} B={batch} (double DQN + Adam, {name}): {:.1} updates/s",
+            rates[k]
+        ));
+    }
+    say(format!(
+        "n-step / one-step: {:.3}; n-step + Polyak / one-step: {:.3}",
+        rates[1] / rates[0],
+        rates[2] / rates[0]
+    ));
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let net = Ensemble::new(cfg, TrainConfig::default(), 0)?;
+    let x: Vec<f32> = (0..16).map(|_| rng.gen()).collect();
+    for _ in 0..100 {
+        net.q(&x)?;
+    }
+    let window = Duration::from_secs_f64(seconds.min(3.0));
+    let (t0, mut k) = (Instant::now(), 0);
+    while t0.elapsed() < window {
+        std::hint::black_box(net.q(&x)?);
+        k += 1;
+    }
+    let infer_batch1_us = t0.elapsed().as_secs_f64() * 1e6 / k as f64;
+    say(format!("batch-1 inference, all heads: {infer_batch1_us:.1} us"));
+    // What a lockstep evaluation does: one pass over the weights for 32 episodes' states.
+    let xs: Vec<f32> = (0..32 * 16).map(|_| rng.gen()).collect();
+    let (t0, mut k) = (Instant::now(), 0);
+    while t0.elapsed() < window {
+        std::hint::black_box(net.q_rows(&xs)?);
+        k += 1;
+    }
+    let infer_batch32_us_per_row = t0.elapsed().as_secs_f64() * 1e6 / (32 * k) as f64;
+    say(format!("batch-32 inference, all heads: {infer_batch32_us_per_row:.1} us per row"));
+    Ok(BenchResult {
+        rates,
+        infer_batch1_us,
+        infer_batch32_us_per_row,
+    })
+}
+
+/// Updates per second of an E = 10 ensemble on random batches (`nstep`: horizons 1..=5).
+fn bench_updates(cfg: NetConfig, train: TrainConfig, batch: usize, nstep: bool, seconds: f64) -> Result<f64, NetError> {
+    let mut net = Ensemble::new(cfg, train, 0)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let batches: Vec<TrainBatch> = (0..16)
+        .map(|_| TrainBatch {
+            states: (0..batch * 16).map(|_| rng.gen()).collect(),
+            next_states: (0..batch * 16).map(|_| rng.gen()).collect(),
+            actions: (0..batch).map(|_| rng.gen_range(0..8)).collect(),
+            rewards: (0..batch).map(|_| rng.gen()).collect(),
+            dones: vec![false; batch],
+            next_baseline_actions: (0..batch).map(|_| rng.gen_range(0..8)).collect(),
+            horizons: if nstep {
+                (0..batch).map(|_| rng.gen_range(1..=5)).collect()
+            } else {
+                Vec::new()
+            },
+            masks: (0..batch).map(|_| rng.gen::<u16>() & 0x3ff).collect(),
+            weights: vec![1.0; batch],
+            next_allowed: Vec::new(),
+        })
+        .collect();
+    for b in batches.iter().take(3) {
+        net.step(b)?;
+    }
+    let t0 = Instant::now();
+    let mut n = 0;
+    while t0.elapsed() < Duration::from_secs_f64(seconds) {
+        net.step(&batches[n % batches.len()])?;
+        n += 1;
+    }
+    Ok(n as f64 / t0.elapsed().as_secs_f64())
+}
