@@ -15,7 +15,10 @@ pub enum FileError {
     #[error("cannot read config {path}: {source}")]
     ReadConfig { path: PathBuf, source: std::io::Error },
     #[error("{path}: {source}")]
-    Config { path: PathBuf, source: Box<sim::ConfigError> },
+    Config {
+        path: PathBuf,
+        source: Box<sim::ConfigError>,
+    },
 }
 
 /// Write `bytes` to `path` atomically and durably: a temporary file beside it, fsync, rename over

@@ -86,7 +86,9 @@ pub fn run(hidden: usize, batch: usize, seconds: f64, say: &mut dyn FnMut(String
         k += 1;
     }
     let infer_batch32_us_per_row = t0.elapsed().as_secs_f64() * 1e6 / (32 * k) as f64;
-    say(format!("batch-32 inference, all heads: {infer_batch32_us_per_row:.1} us per row"));
+    say(format!(
+        "batch-32 inference, all heads: {infer_batch32_us_per_row:.1} us per row"
+    ));
     Ok(BenchResult {
         rates,
         infer_batch1_us,

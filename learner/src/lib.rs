@@ -12,5 +12,6 @@ pub mod policy;
 pub mod rollout;
 pub mod serve;
 pub mod stage;
+pub mod td;
 pub mod train;
 pub mod ubrl;

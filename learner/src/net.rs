@@ -11,6 +11,7 @@
 //! measured variance across heads of an untrained ensemble's Q-values is far above σ_thres = 0.05
 //! (`untrained_heads_disagree` checks > 0.1).
 
+use crate::td;
 use candle_core::{DType, Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -493,33 +494,6 @@ fn sum_sq(v: &[f32]) -> f64 {
 /// Adam moments smaller than this are zero (see the Adam loop in `Ensemble::step`).
 const MOMENT_FLOOR: f32 = 1e-30;
 
-fn huber_grad(td: f32) -> f32 {
-    td.clamp(-1.0, 1.0)
-}
-
-fn huber(td: f32) -> f32 {
-    let a = td.abs();
-    if a <= 1.0 {
-        0.5 * td * td
-    } else {
-        a - 0.5
-    }
-}
-
-fn argmax(v: &[f32]) -> usize {
-    (0..v.len()).fold(0, |b, a| if v[a] > v[b] { a } else { b })
-}
-
-/// The argmax over the actions whose bit is set in `allowed` (ties to the lower index), if any.
-fn argmax_allowed(v: &[f32], allowed: u16) -> Option<usize> {
-    (0..v.len())
-        .filter(|&a| allowed >> a & 1 == 1)
-        .fold(None, |b: Option<usize>, a| match b {
-            Some(b) if v[b] >= v[a] => Some(b),
-            _ => Some(a),
-        })
-}
-
 impl Ensemble {
     pub fn new(cfg: NetConfig, train: TrainConfig, seed: u64) -> Result<Ensemble, NetError> {
         Self::build(cfg, train, Some(seed))
@@ -657,7 +631,7 @@ impl Ensemble {
         let (gamma, mode) = (self.train.gamma, self.train.target_mode);
         let affine = self.cfg.input_affine;
         let cfg = self.cfg;
-        let [q_lo, q_hi] = self.train.q_bounds;
+        let self_bounds = self.train.q_bounds;
         // Phase 1 (parallel over heads): forward, TD errors, backward.
         if !batch.horizons.is_empty() && batch.horizons.len() != bsz {
             return Err(NetError::Config(format!(
@@ -665,10 +639,7 @@ impl Ensemble {
                 batch.horizons.len()
             )));
         }
-        // γ^n for each transition's bootstrap.
-        let discounts: Vec<f32> = (0..bsz)
-            .map(|i| gamma.powi(batch.horizons.get(i).map_or(1, |&n| n.max(1)) as i32))
-            .collect();
+        let discounts = td::discounts(gamma, &batch.horizons, bsz);
         if mode == TargetMode::Bounded && batch.next_allowed.len() != bsz {
             return Err(NetError::Config(format!(
                 "the bounded target needs one allowed-action mask per transition, got {} for {bsz}",
@@ -715,33 +686,13 @@ impl Ensemble {
                         qo.iter_mut().zip(&pn).for_each(|(v, p)| *v += k * p);
                     }
                 }
-                // Each head's loss is the mean over its own bootstrap subset, so its gradient scale
-                // does not shrink with the number of heads (with a sum over all heads' samples the
-                // gradients fell below Adam's ε = 1e-4 and learning stalled).
-                let n_e = (batch.masks.iter().filter(|&&m| m >> e & 1 == 1).count() as f32).max(1.0);
-                let mut g = vec![0f32; bsz * a_n];
-                let mut tds = Vec::with_capacity(bsz);
-                let mut loss = 0f32;
-                for i in 0..bsz {
-                    let a_next = match (&qo, mode) {
-                        (Some(qo), TargetMode::Bounded) => {
-                            argmax_allowed(&qo[i * a_n..(i + 1) * a_n], batch.next_allowed[i])
-                                .unwrap_or(batch.next_baseline_actions[i] as usize)
-                        }
-                        (Some(qo), _) => argmax(&qo[i * a_n..(i + 1) * a_n]),
-                        (None, _) => batch.next_baseline_actions[i] as usize,
-                    };
-                    let not_done = if batch.dones[i] { 0.0 } else { 1.0 };
-                    let y = (batch.rewards[i] + discounts[i] * not_done * qt[i * a_n + a_next]).clamp(q_lo, q_hi);
-                    let a = batch.actions[i] as usize;
-                    let td = q[i * a_n + a] - y;
-                    tds.push(td);
-                    if batch.masks[i] >> e & 1 == 1 {
-                        let w = batch.weights[i];
-                        loss += w * huber(td) / n_e;
-                        g[i * a_n + a] = w * huber_grad(td) / n_e;
-                    }
-                }
+                let hq = td::HeadQ {
+                    q: &q,
+                    target_next: &qt,
+                    online_next: qo.as_deref(),
+                };
+                let td::HeadLoss { tds, loss, grad: g } =
+                    td::head_loss(e, a_n, mode, self_bounds, &discounts, batch, &hq);
                 let acts = std::mem::take(&mut h.acts);
                 head_backward(&h.online, &d, &acts, g, bsz, &mut h.grads);
                 h.acts = acts;
@@ -812,21 +763,8 @@ impl Ensemble {
             }
         }
         let loss = per_head.iter().map(|p| p.1).sum();
-        // The heads' |TD| (not |mean signed TD|: errors of opposite sign cancelled, and priorities
-        // fell to the 1e-6 floor while every head was still wrong).
-        let priorities = (0..bsz)
-            .map(|i| {
-                let (mut s, mut k, mut all) = (0f32, 0f32, 0f32);
-                for (e, p) in per_head.iter().enumerate() {
-                    all += p.0[i].abs();
-                    if batch.masks[i] >> e & 1 == 1 {
-                        s += p.0[i].abs();
-                        k += 1.0;
-                    }
-                }
-                (if k > 0.0 { s / k } else { all / per_head.len() as f32 }) + 1e-6
-            })
-            .collect();
+        let tds: Vec<&[f32]> = per_head.iter().map(|p| p.0.as_slice()).collect();
+        let priorities = td::priorities(&tds, &batch.masks);
         let mean_abs_td =
             per_head.iter().flat_map(|p| &p.0).map(|t| t.abs()).sum::<f32>() / (per_head.len() * bsz).max(1) as f32;
         Ok(StepReport {
@@ -999,6 +937,7 @@ impl Ensemble {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::td::argmax_allowed;
 
     /// Checkpoints, weight broadcasts and resumes all load through `from_bytes`: a non-finite value
     /// anywhere is refused, naming the tensor.
