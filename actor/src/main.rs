@@ -25,9 +25,8 @@ struct Cli {
     /// iceoryx2 service of the replay's transition stream (same machine).
     #[arg(long, default_value = replay::ingest::DEFAULT_SERVICE)]
     ipc_service: String,
-    /// Bearer token for the learner and the replay service.
-    #[arg(long, env = "UBRL_TOKEN", hide_env_values = true)]
-    token: Option<String>,
+    #[command(flatten)]
+    auth: cli::Token,
     /// Transitions per push.
     #[arg(long, default_value_t = 64)]
     batch: usize,
@@ -46,17 +45,17 @@ struct Cli {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .with_writer(std::io::stderr)
-        .init();
+    cli::init_tracing();
     let cli = Cli::parse();
     let opts = actor::ActorOptions {
         id: cli.id,
         learner: cli.learner,
-        learner_token: cli.token.clone(),
+        learner_token: cli.auth.token.clone(),
         transport: match cli.replay_grpc {
-            Some(addr) => actor::Transport::Grpc { addr, token: cli.token },
+            Some(addr) => actor::Transport::Grpc {
+                addr,
+                token: cli.auth.token,
+            },
             None => actor::Transport::Ipc {
                 service: cli.ipc_service,
             },

@@ -270,17 +270,8 @@ fn progress(n: usize, what: &str) -> ProgressBar {
     pb
 }
 
-/// Die quietly on a closed stdout (`eval ... | head`), as a Unix filter does, instead of panicking
-/// in `println!` (Rust ignores SIGPIPE, so the write fails with EPIPE). `eval` opens no sockets.
-fn default_sigpipe() {
-    // SAFETY: called first in main, before any thread exists; SIG_DFL is a valid disposition.
-    unsafe {
-        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
-    }
-}
-
 fn main() -> Result<()> {
-    default_sigpipe();
+    cli::default_sigpipe();
     let cli = Cli::parse();
     let sc = load_scenario(cli.config.as_deref())?;
     match cli.cmd {

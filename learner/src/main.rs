@@ -122,9 +122,8 @@ enum Cmd {
         /// Weight-stream listen address (non-loopback needs --token).
         #[arg(long, default_value = proto::rpc::DEFAULT_LEARNER_ADDR)]
         listen: std::net::SocketAddr,
-        /// Bearer token: required from actors, presented to the replay service.
-        #[arg(long, env = "UBRL_TOKEN", hide_env_values = true)]
-        token: Option<String>,
+        #[command(flatten)]
+        auth: cli::Token,
         /// Publish weights at most this often (milliseconds).
         #[arg(long, default_value_t = 1000)]
         publish_every_ms: u64,
@@ -160,22 +159,6 @@ enum Cmd {
         #[arg(long, default_value_t = 64)]
         batch: usize,
     },
-}
-
-fn init_tracing() {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .with_writer(std::io::stderr)
-        .init();
-}
-
-/// For the subcommands that only print (`bench | head`): die quietly on a closed stdout instead
-/// of panicking in `println!`. Not for `serve`, which writes to sockets and must see EPIPE.
-fn default_sigpipe() {
-    // SAFETY: SIG_DFL is a valid disposition; these subcommands start no other threads first.
-    unsafe {
-        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
-    }
 }
 
 fn main() -> Result<()> {
@@ -242,16 +225,16 @@ fn main() -> Result<()> {
             cfg,
             replay,
             listen,
-            token,
+            auth,
             publish_every_ms,
             replay_timeout,
         } => {
-            init_tracing();
+            cli::init_tracing();
             let opts = learner::serve::ServeOptions {
                 replay,
-                replay_token: token.clone(),
+                replay_token: auth.token.clone(),
                 listen,
-                token,
+                token: auth.token,
                 publish_every: Duration::from_millis(publish_every_ms),
                 replay_timeout: Duration::from_secs_f64(replay_timeout),
                 ..Default::default()
@@ -311,13 +294,13 @@ fn main() -> Result<()> {
             Ok(())
         }
         Cmd::ReplayConfig { cfg } => {
-            default_sigpipe();
+            cli::default_sigpipe();
             let (_, rc, sc) = cfg.load(true)?;
             print!("{}", learner::serve::replay_config_toml(&rc, &sc));
             Ok(())
         }
         Cmd::Stages { dir } => {
-            default_sigpipe();
+            cli::default_sigpipe();
             for d in learner::stage::stage_dirs(&dir) {
                 println!(
                     "{}",
@@ -332,7 +315,7 @@ fn main() -> Result<()> {
             hidden,
             batch,
         } => {
-            default_sigpipe();
+            cli::default_sigpipe();
             let r = learner::bench::run(hidden, batch, seconds, &mut |line| println!("{line}"))?;
             if let Some(p) = json {
                 let v = serde_json::to_vec_pretty(&r.json(hidden, batch))?;

@@ -29,9 +29,8 @@ enum Cmd {
         /// gRPC address of the service.
         #[arg(long, default_value = proto::rpc::DEFAULT_REPLAY_ADDR)]
         addr: String,
-        /// Bearer token, if the service requires one.
-        #[arg(long, env = "UBRL_TOKEN", hide_env_values = true)]
-        token: Option<String>,
+        #[command(flatten)]
+        auth: cli::Token,
     },
     /// Buffer, ingest and gRPC benchmarks.
     Bench {
@@ -88,9 +87,8 @@ struct ServeArgs {
     /// gRPC listen address (loopback unless told otherwise; port 0 picks a free port).
     #[arg(long)]
     grpc_addr: Option<std::net::SocketAddr>,
-    /// Bearer token required on every gRPC call (required for a non-loopback address).
-    #[arg(long, env = "UBRL_TOKEN", hide_env_values = true)]
-    token: Option<String>,
+    #[command(flatten)]
+    auth: cli::Token,
     /// iceoryx2 service name of the transition stream.
     #[arg(long)]
     ipc_service: Option<String>,
@@ -127,7 +125,7 @@ fn serve_config(a: &ServeArgs) -> Result<ServeConfig> {
     if let Some(v) = a.grpc_addr {
         cfg.grpc_addr = v;
     }
-    if let Some(v) = &a.token {
+    if let Some(v) = &a.auth.token {
         cfg.token = Some(v.clone());
     }
     if let Some(v) = &a.ipc_service {
@@ -236,19 +234,13 @@ fn synth(a: SynthArgs) -> Result<()> {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .init();
+    cli::init_tracing();
     let cli = Cli::parse();
     match cli.cmd {
         Cmd::Serve(a) => tokio::runtime::Runtime::new()?.block_on(serve(a)),
         Cmd::Synth(a) => synth(a),
-        Cmd::Stats { addr, token } => tokio::runtime::Runtime::new()?.block_on(async {
-            let mut c = replay::client::connect(&addr, token.as_deref()).await?;
+        Cmd::Stats { addr, auth } => tokio::runtime::Runtime::new()?.block_on(async {
+            let mut c = replay::client::connect(&addr, auth.token.as_deref()).await?;
             let s = c.stats(proto::replay::StatsRequest {}).await?.into_inner();
             println!("{}", stats_json(&s));
             Ok(())
