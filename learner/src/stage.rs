@@ -2,7 +2,7 @@
 //! stages (those with a `meta.json`, written last), writing one, and loading one back with every
 //! file checked.
 
-use crate::config::{updates_due, RunConfig};
+use crate::config::RunConfig;
 use crate::counts::{CountWhat, KeySet, TrainCounts};
 use crate::net::Ensemble;
 use serde::{Deserialize, Serialize};
@@ -35,35 +35,6 @@ pub struct StageMeta {
     /// checkpoints.
     #[serde(default)]
     pub update_shortfall: u64,
-}
-
-impl StageMeta {
-    /// The metadata of a stage at `frames` holding `net` and `counts`.
-    #[allow(clippy::too_many_arguments)]
-    pub fn new(
-        frames: u64,
-        episodes: u64,
-        wall_time_s: f64,
-        recent_success_rate: f64,
-        run: &RunConfig,
-        scenario: &Config,
-        net: &Ensemble,
-        counts: &TrainCounts,
-    ) -> StageMeta {
-        StageMeta {
-            frames,
-            updates: net.updates,
-            episodes,
-            wall_time_s,
-            run: run.clone(),
-            scenario: scenario.clone(),
-            code_version: env!("CARGO_PKG_VERSION").to_string(),
-            recent_success_rate,
-            count_cells: counts.cells(),
-            count_memory_bytes: counts.memory_bytes(),
-            update_shortfall: updates_due(run, frames).saturating_sub(net.updates),
-        }
-    }
 }
 
 /// Folder of the stage at `frames`.

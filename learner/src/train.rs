@@ -157,16 +157,19 @@ impl Learner {
         run: &RunConfig,
         scenario: &Config,
     ) -> StageMeta {
-        StageMeta::new(
+        StageMeta {
             frames,
+            updates: self.net.updates,
             episodes,
             wall_time_s,
+            run: run.clone(),
+            scenario: scenario.clone(),
+            code_version: env!("CARGO_PKG_VERSION").to_string(),
             recent_success_rate,
-            run,
-            scenario,
-            &self.net,
-            &self.counts,
-        )
+            count_cells: self.counts.cells(),
+            count_memory_bytes: self.counts.memory_bytes(),
+            update_shortfall: updates_due(run, frames).saturating_sub(self.net.updates),
+        }
     }
 
     /// Write this learner as the stage `meta` describes, into `dir`.
