@@ -311,50 +311,12 @@ pub fn serve(
         .build()
         .map_err(ServeError::Runtime)?;
 
-    // Resume from the latest stage, or start fresh.
-    let (mut learner, mut next_stage, wall_before, episodes_before) = match stage_dirs(run_dir).last() {
-        Some(last) => {
-            let stage = Stage::load(last).map_err(|reason| ServeError::Resume {
-                path: last.display().to_string(),
-                reason,
-            })?;
-            if stage.meta.run != *run || stage.meta.scenario != *scenario {
-                return Err(ServeError::Resume {
-                    path: last.display().to_string(),
-                    reason: "the stage was trained with a different config".into(),
-                });
-            }
-            if stage.meta.frames >= run.frames {
-                return Err(ServeError::Config(format!(
-                    "{} already reached the {}-frame budget",
-                    run_dir.display(),
-                    run.frames
-                )));
-            }
-            tracing::info!(
-                "resuming from {} ({} frames, {} updates)",
-                last.display(),
-                stage.meta.frames,
-                stage.meta.updates
-            );
-            let (frames, wall, episodes) = (stage.meta.frames, stage.meta.wall_time_s, stage.meta.episodes);
-            (
-                Learner::from_stage(stage),
-                (frames + run.stage_every).min(run.frames),
-                wall,
-                episodes,
-            )
-        }
-        None => (
-            Learner::new(
-                Ensemble::new(run.net_config(scenario), run.train, run.seed).map_err(crate::train::TrainError::from)?,
-                TrainCounts::new(run.counts, scenario.obs_dim()).map_err(crate::train::TrainError::from)?,
-            ),
-            run.stage_every.min(run.frames),
-            0.0,
-            0,
-        ),
-    };
+    let Resumed {
+        mut learner,
+        mut next_stage,
+        wall_before,
+        episodes_before,
+    } = resume_or_start(scenario, run, run_dir)?;
     // Tells a restarted learner's versions (which restart at the stage's update count) from old ones.
     let incarnation = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -384,33 +346,8 @@ pub fn serve(
         subscribers: Arc::new(AtomicU64::new(0)),
         refusals: Default::default(),
     });
-    let listener = rt
-        .block_on(tokio::net::TcpListener::bind(opts.listen))
-        .map_err(|source| ServeError::Bind {
-            addr: opts.listen,
-            source,
-        })?;
-    let addr = listener.local_addr().map_err(|source| ServeError::Bind {
-        addr: opts.listen,
-        source,
-    })?;
-    let (server_stop_tx, server_stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let server = {
-        let svc = LearnerServer::new(Rpc(shared.clone()))
-            .max_encoding_message_size(proto::rpc::MAX_MESSAGE)
-            .max_decoding_message_size(proto::rpc::MAX_MESSAGE);
-        let svc =
-            tonic::service::interceptor::InterceptedService::new(svc, proto::rpc::Auth::new(opts.token.as_deref()));
-        let svc = proto::rpc::CountRefusals::new(svc, shared.refusals.clone());
-        let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
-        rt.spawn(
-            tonic::transport::Server::builder()
-                .add_service(svc)
-                .serve_with_incoming_shutdown(incoming, async {
-                    let _ = server_stop_rx.await;
-                }),
-        )
-    };
+    let server = start_weight_server(&rt, &shared, opts)?;
+    let addr = server.addr;
     on_listening(addr);
 
     // The replay client, with retries while the service is (re)starting.
@@ -420,86 +357,15 @@ pub fn serve(
         opts.replay_timeout,
         &stop,
     ))?;
-    let frames = Arc::new(AtomicU64::new(0));
-    let replay_ok = Arc::new(AtomicBool::new(true));
-    // Milliseconds since t0 of the last successful Stats call.
-    let replay_seen = Arc::new(AtomicU64::new(0));
-    let done = Arc::new(AtomicBool::new(false));
-
-    // Prefetch: keep one decoded batch waiting while the current one trains. The gate uses the
-    // replay's own counters (accepted transitions, sampled items), so it stays consistent when the
-    // service restarts from an older snapshot or this learner restarts from an older stage: the
-    // run's pace is `updates_due(inserted)` sampled batches, and the service's samples-per-insert
-    // limit holds actors to it.
-    let sampled_batches = Arc::new(AtomicU64::new(0));
-    let (btx, mut brx) = mpsc::channel::<Sampled>(1);
-    rt.spawn({
-        let (mut c, frames, done, run) = (client.clone(), frames.clone(), done.clone(), run.clone());
-        let (ok, seen, sampled_batches) = (replay_ok.clone(), replay_seen.clone(), sampled_batches.clone());
-        async move {
-            let mut warned = false;
-            let fail = |e: String, warned: &mut bool| {
-                if ok.swap(false, Ordering::Relaxed) || !*warned {
-                    tracing::warn!("replay service: {e}; retrying");
-                    *warned = true;
-                }
-            };
-            // Counters from the last sample reply: while the learner is behind it samples back to
-            // back, asking Stats only when that reply says it has caught up.
-            let mut known: Option<(u64, u64)> = None;
-            while !done.load(Ordering::Relaxed) {
-                let (inserted, sampled) = match known.take() {
-                    Some(k) => k,
-                    None => match c.stats(StatsRequest {}).await {
-                        Ok(s) => {
-                            let s = s.into_inner();
-                            (s.inserted, s.sampled)
-                        }
-                        Err(e) => {
-                            fail(e.message().to_string(), &mut warned);
-                            tokio::time::sleep(Duration::from_millis(100)).await;
-                            continue;
-                        }
-                    },
-                };
-                if !ok.swap(true, Ordering::Relaxed) {
-                    tracing::info!("replay service reachable again");
-                }
-                warned = false;
-                seen.store(t0.elapsed().as_millis() as u64, Ordering::Relaxed);
-                frames.store(inserted, Ordering::Relaxed);
-                let sb = sampled / run.batch_size as u64;
-                sampled_batches.store(sb, Ordering::Relaxed);
-                if sb >= updates_due(&run, inserted.min(run.frames)) {
-                    tokio::time::sleep(Duration::from_millis(2)).await;
-                    continue;
-                }
-                let req = SampleRequest {
-                    batch_size: run.batch_size as u32,
-                    beta: beta_at(&run, inserted),
-                    wait_ms: 200,
-                };
-                match c
-                    .sample(req)
-                    .await
-                    .map_err(|e| e.message().to_string())
-                    .and_then(|r| decode_sample(r.into_inner()))
-                {
-                    Ok(b) => {
-                        known = Some(b.counters);
-                        if btx.send(b).await.is_err() {
-                            break;
-                        }
-                    }
-                    // The limiter said not yet (or the service is restarting): ask again shortly.
-                    Err(e) => {
-                        tracing::debug!("sample: {e}");
-                        tokio::time::sleep(Duration::from_millis(20)).await;
-                    }
-                }
-            }
-        }
-    });
+    let gates = Gates::new();
+    let mut brx = spawn_prefetch(&rt, client.clone(), run.clone(), t0, gates.clone());
+    let Gates {
+        frames,
+        replay_ok,
+        replay_seen,
+        done,
+        sampled_batches,
+    } = gates;
 
     // Priorities go back without blocking training; keys of evicted items are ignored there.
     let (ptx, mut prx) = mpsc::unbounded_channel::<(Vec<u64>, Vec<f32>)>();
@@ -636,12 +502,232 @@ pub fn serve(
         let _ = tokio::time::timeout(Duration::from_secs(2), prio_task).await;
         tokio::time::sleep(opts.linger).await;
     });
-    let _ = server_stop_tx.send(());
-    rt.block_on(async {
-        let _ = tokio::time::timeout(Duration::from_secs(2), server).await;
-    });
+    server.shutdown(&rt);
     rt.shutdown_timeout(Duration::from_secs(1));
     result.map(|_| stages)
+}
+
+/// Where a run stands when `serve` starts: resumed from its latest stage, or fresh.
+struct Resumed {
+    learner: Learner,
+    next_stage: u64,
+    wall_before: f64,
+    episodes_before: u64,
+}
+
+/// Resume from the run's latest stage (it must have been trained with the same configs and be
+/// short of the budget), or start a fresh learner.
+fn resume_or_start(scenario: &Config, run: &RunConfig, run_dir: &Path) -> Result<Resumed, ServeError> {
+    let r = match stage_dirs(run_dir).last() {
+        Some(last) => {
+            let stage = Stage::load(last).map_err(|reason| ServeError::Resume {
+                path: last.display().to_string(),
+                reason,
+            })?;
+            if stage.meta.run != *run || stage.meta.scenario != *scenario {
+                return Err(ServeError::Resume {
+                    path: last.display().to_string(),
+                    reason: "the stage was trained with a different config".into(),
+                });
+            }
+            if stage.meta.frames >= run.frames {
+                return Err(ServeError::Config(format!(
+                    "{} already reached the {}-frame budget",
+                    run_dir.display(),
+                    run.frames
+                )));
+            }
+            tracing::info!(
+                "resuming from {} ({} frames, {} updates)",
+                last.display(),
+                stage.meta.frames,
+                stage.meta.updates
+            );
+            let (frames, wall, episodes) = (stage.meta.frames, stage.meta.wall_time_s, stage.meta.episodes);
+            Resumed {
+                learner: Learner::from_stage(stage),
+                next_stage: (frames + run.stage_every).min(run.frames),
+                wall_before: wall,
+                episodes_before: episodes,
+            }
+        }
+        None => Resumed {
+            learner: Learner::new(
+                Ensemble::new(run.net_config(scenario), run.train, run.seed).map_err(crate::train::TrainError::from)?,
+                TrainCounts::new(run.counts, scenario.obs_dim()).map_err(crate::train::TrainError::from)?,
+            ),
+            next_stage: run.stage_every.min(run.frames),
+            wall_before: 0.0,
+            episodes_before: 0,
+        },
+    };
+    Ok(r)
+}
+
+/// The weight stream's gRPC server, running on the serve runtime.
+struct WeightServer {
+    addr: SocketAddr,
+    stop: tokio::sync::oneshot::Sender<()>,
+    handle: tokio::task::JoinHandle<Result<(), tonic::transport::Error>>,
+}
+
+/// Bind `opts.listen` and serve the `Learner` service (auth, message limits, refusal counts).
+fn start_weight_server(
+    rt: &tokio::runtime::Runtime,
+    shared: &Arc<Shared>,
+    opts: &ServeOptions,
+) -> Result<WeightServer, ServeError> {
+    let listener = rt
+        .block_on(tokio::net::TcpListener::bind(opts.listen))
+        .map_err(|source| ServeError::Bind {
+            addr: opts.listen,
+            source,
+        })?;
+    let addr = listener.local_addr().map_err(|source| ServeError::Bind {
+        addr: opts.listen,
+        source,
+    })?;
+    let (stop, server_stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let handle = {
+        let svc = LearnerServer::new(Rpc(shared.clone()))
+            .max_encoding_message_size(proto::rpc::MAX_MESSAGE)
+            .max_decoding_message_size(proto::rpc::MAX_MESSAGE);
+        let svc =
+            tonic::service::interceptor::InterceptedService::new(svc, proto::rpc::Auth::new(opts.token.as_deref()));
+        let svc = proto::rpc::CountRefusals::new(svc, shared.refusals.clone());
+        let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+        rt.spawn(
+            tonic::transport::Server::builder()
+                .add_service(svc)
+                .serve_with_incoming_shutdown(incoming, async {
+                    let _ = server_stop_rx.await;
+                }),
+        )
+    };
+    Ok(WeightServer { addr, stop, handle })
+}
+
+impl WeightServer {
+    /// Stop accepting calls and wait (at most 2 s) for the server to end.
+    fn shutdown(self, rt: &tokio::runtime::Runtime) {
+        let _ = self.stop.send(());
+        rt.block_on(async {
+            let _ = tokio::time::timeout(Duration::from_secs(2), self.handle).await;
+        });
+    }
+}
+
+/// What the prefetch task and the training loop share: the replay's frame count, whether it is
+/// reachable and when it last answered (milliseconds since the start), how many batches the
+/// replay has handed out, and the loop's "done".
+#[derive(Clone)]
+struct Gates {
+    frames: Arc<AtomicU64>,
+    replay_ok: Arc<AtomicBool>,
+    replay_seen: Arc<AtomicU64>,
+    done: Arc<AtomicBool>,
+    sampled_batches: Arc<AtomicU64>,
+}
+
+impl Gates {
+    fn new() -> Gates {
+        Gates {
+            frames: Default::default(),
+            replay_ok: Arc::new(AtomicBool::new(true)),
+            replay_seen: Default::default(),
+            done: Default::default(),
+            sampled_batches: Default::default(),
+        }
+    }
+}
+
+/// Prefetch: keep one decoded batch waiting while the current one trains. The gate uses the
+/// replay's own counters (accepted transitions, sampled items), so it stays consistent when the
+/// service restarts from an older snapshot or this learner restarts from an older stage: the
+/// run's pace is `updates_due(inserted)` sampled batches, and the service's samples-per-insert
+/// limit holds actors to it.
+fn spawn_prefetch(
+    rt: &tokio::runtime::Runtime,
+    client: replay::client::Client,
+    run: RunConfig,
+    t0: Instant,
+    g: Gates,
+) -> mpsc::Receiver<Sampled> {
+    let (btx, brx) = mpsc::channel::<Sampled>(1);
+    rt.spawn({
+        let mut c = client;
+        let Gates {
+            frames,
+            replay_ok: ok,
+            replay_seen: seen,
+            done,
+            sampled_batches,
+        } = g;
+        async move {
+            let mut warned = false;
+            let fail = |e: String, warned: &mut bool| {
+                if ok.swap(false, Ordering::Relaxed) || !*warned {
+                    tracing::warn!("replay service: {e}; retrying");
+                    *warned = true;
+                }
+            };
+            // Counters from the last sample reply: while the learner is behind it samples back to
+            // back, asking Stats only when that reply says it has caught up.
+            let mut known: Option<(u64, u64)> = None;
+            while !done.load(Ordering::Relaxed) {
+                let (inserted, sampled) = match known.take() {
+                    Some(k) => k,
+                    None => match c.stats(StatsRequest {}).await {
+                        Ok(s) => {
+                            let s = s.into_inner();
+                            (s.inserted, s.sampled)
+                        }
+                        Err(e) => {
+                            fail(e.message().to_string(), &mut warned);
+                            tokio::time::sleep(Duration::from_millis(100)).await;
+                            continue;
+                        }
+                    },
+                };
+                if !ok.swap(true, Ordering::Relaxed) {
+                    tracing::info!("replay service reachable again");
+                }
+                warned = false;
+                seen.store(t0.elapsed().as_millis() as u64, Ordering::Relaxed);
+                frames.store(inserted, Ordering::Relaxed);
+                let sb = sampled / run.batch_size as u64;
+                sampled_batches.store(sb, Ordering::Relaxed);
+                if sb >= updates_due(&run, inserted.min(run.frames)) {
+                    tokio::time::sleep(Duration::from_millis(2)).await;
+                    continue;
+                }
+                let req = SampleRequest {
+                    batch_size: run.batch_size as u32,
+                    beta: beta_at(&run, inserted),
+                    wait_ms: 200,
+                };
+                match c
+                    .sample(req)
+                    .await
+                    .map_err(|e| e.message().to_string())
+                    .and_then(|r| decode_sample(r.into_inner()))
+                {
+                    Ok(b) => {
+                        known = Some(b.counters);
+                        if btx.send(b).await.is_err() {
+                            break;
+                        }
+                    }
+                    // The limiter said not yet (or the service is restarting): ask again shortly.
+                    Err(e) => {
+                        tracing::debug!("sample: {e}");
+                        tokio::time::sleep(Duration::from_millis(20)).await;
+                    }
+                }
+            }
+        }
+    });
+    brx
 }
 
 async fn connect_retry(
