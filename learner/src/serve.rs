@@ -577,16 +577,12 @@ fn start_weight_server(
     shared: &Arc<Shared>,
     opts: &ServeOptions,
 ) -> Result<WeightServer, ServeError> {
-    let listener = rt
-        .block_on(tokio::net::TcpListener::bind(opts.listen))
+    let (listener, addr) = rt
+        .block_on(proto::rpc::bind(opts.listen))
         .map_err(|source| ServeError::Bind {
             addr: opts.listen,
             source,
         })?;
-    let addr = listener.local_addr().map_err(|source| ServeError::Bind {
-        addr: opts.listen,
-        source,
-    })?;
     let (stop, server_stop_rx) = tokio::sync::oneshot::channel::<()>();
     let handle = {
         let svc = LearnerServer::new(Rpc(shared.clone()))

@@ -124,6 +124,13 @@ pub async fn channel(addr: &str) -> Result<Channel, RpcError> {
         })
 }
 
+/// Bind `addr` and say where it listens (port 0 picks a free one).
+pub async fn bind(addr: std::net::SocketAddr) -> std::io::Result<(tokio::net::TcpListener, std::net::SocketAddr)> {
+    let listener = tokio::net::TcpListener::bind(addr).await?;
+    let local = listener.local_addr()?;
+    Ok((listener, local))
+}
+
 /// Accepted connections of `listener` with Nagle off: small request/reply messages must not wait
 /// for delayed ACKs (without this a `Sample` round trip costs ~40 ms).
 pub fn nodelay(

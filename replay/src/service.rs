@@ -753,16 +753,12 @@ pub async fn start(cfg: ServeConfig, restore_from: Option<&Path>) -> Result<Runn
         _ => return Err(ServiceError::Config("iceoryx2 ingest thread died at start".into())),
     }
 
-    let listener = tokio::net::TcpListener::bind(cfg.grpc_addr)
+    let (listener, grpc_addr) = proto::rpc::bind(cfg.grpc_addr)
         .await
         .map_err(|source| ServiceError::Bind {
             addr: cfg.grpc_addr,
             source,
         })?;
-    let grpc_addr = listener.local_addr().map_err(|source| ServiceError::Bind {
-        addr: cfg.grpc_addr,
-        source,
-    })?;
     let server = ReplayServer::new(ReplayGrpc {
         shared: shared.clone(),
         max_batch: cfg.max_sample_batch,
