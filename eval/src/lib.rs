@@ -4,6 +4,7 @@
 pub mod calibrate;
 pub mod cases;
 pub mod deviations;
+pub mod outputs;
 pub mod plot;
 pub mod q;
 pub mod render;

@@ -5,7 +5,6 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use eval::{run_parallel, Report};
 use indicatif::{ProgressBar, ProgressStyle};
-use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -249,15 +248,7 @@ fn run_scenario(run: &Path, world: eval::World) -> Result<sim::Scenario> {
     )
 }
 
-fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
-    eval::write_atomic(path, &serde_json::to_vec_pretty(value)?)
-}
-
-fn plot_or_warn(path: &Path, chart: &eval::plot::Chart) {
-    if let Some(why) = eval::plot::try_line_chart(path, chart) {
-        eprintln!("warning: plot {} not drawn: {why}", path.display());
-    }
-}
+use eval::outputs::json as write_json;
 
 fn progress(n: usize, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(n as u64);
@@ -323,12 +314,7 @@ fn main() -> Result<()> {
                 progress(episodes, what)
             })?;
             print!("{}", eval::stages::render(&rows));
-            let out = json.unwrap_or_else(|| run.join(format!("stages{}.json", world.suffix())));
-            write_json(&out, &rows)?;
-            let csv = out.with_extension("csv");
-            eval::write_atomic(&csv, eval::stages::csv(&rows).as_bytes())?;
-            let png = out.with_extension("png");
-            plot_or_warn(&png, &eval::stages::chart(&rows));
+            let wrote = eval::outputs::stages(&run, world, json, &rows)?;
             let secs: Vec<f64> = rows.iter().filter_map(|r| r.eval_seconds).collect();
             if !secs.is_empty() {
                 println!(
@@ -338,7 +324,7 @@ fn main() -> Result<()> {
                     rows[0].baseline.wall_time_s
                 );
             }
-            println!("wrote {}, {}, {}", out.display(), csv.display(), png.display());
+            println!("{wrote}");
         }
         Cmd::Sweep {
             run,
@@ -350,11 +336,7 @@ fn main() -> Result<()> {
         } => {
             let (episodes, seed, threads) = paired.checked(&run_scenario(&run, eval::World::Trained)?)?;
             let values = if values.is_empty() {
-                match param {
-                    eval::sweep::Param::PThres => (0..=10).map(|i| i as f64 / 10.0).collect(),
-                    eval::sweep::Param::NThres => (0..=10).map(|i| 10.0 * i as f64).collect(),
-                    eval::sweep::Param::VehicleStep => vec![1.0, 2.0, 4.0],
-                }
+                param.default_values()
             } else {
                 values
             };
@@ -363,23 +345,13 @@ fn main() -> Result<()> {
                 progress(episodes, w)
             })?;
             print!("{}", sw.render());
-            let base = run.join(format!("sweep_{}", param.name()));
-            write_json(&base.with_extension("json"), &sw)?;
-            eval::write_atomic(&base.with_extension("csv"), sw.csv().as_bytes())?;
-            let (a, b) = sw.charts();
-            plot_or_warn(&base.with_extension("png"), &a);
-            let act = run.join(format!("sweep_{}_activation.png", param.name()));
-            plot_or_warn(&act, &b);
-            println!("wrote {}.{{json,csv,png}} and {}", base.display(), act.display());
+            println!("{}", eval::outputs::sweep(&run, param, &sw)?);
         }
         Cmd::Calibrate { run, paired } => {
             let (episodes, seed, threads) = paired.checked(&run_scenario(&run, eval::World::Trained)?)?;
             let rows = eval::calibrate::calibrate(&run, episodes, seed, threads, |w| progress(episodes, w))?;
             print!("{}", eval::calibrate::render(&rows));
-            write_json(&run.join("calibrate.json"), &rows)?;
-            eval::write_atomic(&run.join("calibrate.csv"), eval::calibrate::csv(&rows).as_bytes())?;
-            plot_or_warn(&run.join("calibrate.png"), &eval::calibrate::chart(&rows));
-            println!("wrote {}/calibrate.{{json,csv,png}}", run.display());
+            println!("{}", eval::outputs::calibrate(&run, &rows)?);
         }
         Cmd::Deviations {
             run,
@@ -393,9 +365,7 @@ fn main() -> Result<()> {
             let d = eval::deviations::deviations(&dir, episodes, seed, every, threads, || pb.inc(1))?;
             pb.finish_and_clear();
             print!("{}", d.render());
-            write_json(&run.join("deviations.json"), &d)?;
-            eval::write_atomic(&run.join("deviations.csv"), d.csv().as_bytes())?;
-            println!("wrote {}/deviations.{{json,csv}}", run.display());
+            println!("{}", eval::outputs::deviations(&run, &d)?);
         }
         Cmd::Cases {
             run,
@@ -405,18 +375,7 @@ fn main() -> Result<()> {
         } => {
             let c = eval::cases::cases(&run, episodes, seed, n_thres)?;
             print!("{}", c.render());
-            write_json(&run.join("cases.json"), &c)?;
-            eval::write_atomic(&run.join("cases.csv"), c.csv().as_bytes())?;
-            for k in &c.cases {
-                plot_or_warn(
-                    &run.join(format!("cases_q_{}.png", k.name)),
-                    &eval::cases::Cases::q_chart(k),
-                );
-            }
-            let (v, n) = c.uncertainty_charts();
-            plot_or_warn(&run.join("cases_variance.png"), &v);
-            plot_or_warn(&run.join("cases_counts.png"), &n);
-            println!("wrote {}/cases.{{json,csv}} and cases_*.png", run.display());
+            println!("{}", eval::outputs::cases(&run, &c)?);
         }
         Cmd::Render {
             run,

@@ -36,6 +36,15 @@ impl Param {
         }
     }
 
+    /// The values swept when none are given: 0, 0.1, ..., 1; 0, 10, ..., 100; 1, 2, 4.
+    pub fn default_values(self) -> Vec<f64> {
+        match self {
+            Param::PThres => (0..=10).map(|i| i as f64 / 10.0).collect(),
+            Param::NThres => (0..=10).map(|i| 10.0 * i as f64).collect(),
+            Param::VehicleStep => vec![1.0, 2.0, 4.0],
+        }
+    }
+
     /// `base` with this parameter set to `v`; rejects values the rule cannot take.
     pub fn apply(self, base: UbrlParams, v: f64) -> Result<UbrlParams> {
         let mut p = base;
