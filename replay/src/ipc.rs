@@ -49,20 +49,27 @@ pub struct IpcStats {
 /// holds inserts back; beyond it the service stops receiving and publishers block as before.
 const HOLD_SAMPLES: usize = 1024;
 
-/// Run the receive loop until `stop` is set. `ready` is called once the subscriber exists (publishers
-/// can connect from then on). `sink` gets every received batch; `can_take` is asked before each
-/// receive; `acks(all)` returns the acknowledgements to publish after each drain (all of them on the
-/// periodic tick, so a publisher that missed one gets it again); `tick` runs about every 100 ms.
-#[allow(clippy::too_many_arguments)]
+/// What the receive loop hands its batches to (the replay service's state, or a test's).
+pub trait Sink {
+    /// The subscriber exists: publishers can connect from now on. Called once.
+    fn ready(&mut self);
+    /// Asked before each receive: may more be taken now?
+    fn can_take(&mut self) -> Flow;
+    /// Every received batch, in order.
+    fn ingest(&mut self, batch: &[Transition]);
+    /// The acknowledgements to publish after each drain; all of them when `all` (the periodic
+    /// tick, so a publisher that missed one gets it again).
+    fn acks(&mut self, all: bool) -> Vec<Ack>;
+    /// About every 100 ms, with the loop's counters.
+    fn tick(&mut self, stats: &IpcStats);
+}
+
+/// Run the receive loop until `stop` is set, handing everything to `sink`.
 pub fn serve(
     base: &str,
     sizing: ServiceSizing,
     stop: &AtomicBool,
-    ready: impl FnOnce(),
-    mut can_take: impl FnMut() -> Flow,
-    mut sink: impl FnMut(&[Transition]),
-    mut acks: impl FnMut(bool) -> Vec<Ack>,
-    mut tick: impl FnMut(&IpcStats),
+    sink: &mut impl Sink,
 ) -> Result<IpcStats, IngestError> {
     crate::ingest::quiet_iceoryx2_logs();
     let (data, wake, ack_name) = service_names(base)?;
@@ -132,7 +139,7 @@ pub fn serve(
         .map_err(ipc)?;
     let _wake_guard = waitset.attach_notification(&listener).map_err(ipc)?;
     let _tick_guard = waitset.attach_interval(Duration::from_millis(2)).map_err(ipc)?;
-    ready();
+    sink.ready();
     let mut held: std::collections::VecDeque<Vec<Transition>> = Default::default();
     let mut last_tick = Instant::now();
     let mut last_clean = Instant::now();
@@ -144,10 +151,10 @@ pub fn serve(
         'drain: loop {
             // Held batches go in first, oldest first, as far as the rate limiter allows.
             while let Some(front) = held.front() {
-                if let Flow::Pause = can_take() {
+                if let Flow::Pause = sink.can_take() {
                     break;
                 }
-                sink(front);
+                sink.ingest(front);
                 held.pop_front();
             }
             if held.len() >= HOLD_SAMPLES {
@@ -157,8 +164,8 @@ pub fn serve(
             match subscriber.receive().map_err(ipc)? {
                 Some(sample) => {
                     stats.samples += 1;
-                    if held.is_empty() && matches!(can_take(), Flow::Continue) {
-                        sink(&sample);
+                    if held.is_empty() && matches!(sink.can_take(), Flow::Continue) {
+                        sink.ingest(&sample);
                     } else {
                         // The limiter holds inserts back. Keep receiving (and release the sample
                         // slot) instead of leaving batches in the queue: the queue serves publishers
@@ -177,22 +184,22 @@ pub fn serve(
             }
         }
         let periodic = last_tick.elapsed() >= Duration::from_millis(100);
-        send_acks(acks(periodic))?;
+        send_acks(sink.acks(periodic))?;
         if last_clean.elapsed() >= Duration::from_secs(1) {
             // Publishers that died leave their nodes behind; remove them so their slots free up.
             stats.dead_nodes_cleaned += clean_dead_nodes();
             last_clean = Instant::now();
         }
         if last_tick.elapsed() >= Duration::from_millis(100) {
-            tick(&stats);
+            sink.tick(&stats);
             last_tick = Instant::now();
         }
     }
     // Received batches are never dropped at shutdown: the limiter paces training, it does not
     // decide what is kept.
     for b in held.drain(..) {
-        sink(&b);
+        sink.ingest(&b);
     }
-    send_acks(acks(true))?;
+    send_acks(sink.acks(true))?;
     Ok(stats)
 }

@@ -666,6 +666,53 @@ impl Replay for ReplayGrpc {
 
 // ---- the process ----------------------------------------------------------------------------------
 
+/// The service's state as the iceoryx2 receive loop's sink: batches go through [`State::ingest`]
+/// under the lock, the rate limiter decides when to take more, and the periodic tick writes the
+/// snapshot when it is due.
+struct IpcSink<'a> {
+    shared: &'a Shared,
+    ready: Option<std::sync::mpsc::Sender<Result<(), String>>>,
+    snapshot_every: u64,
+    snapshot: Option<&'a Path>,
+}
+
+impl ipc::Sink for IpcSink<'_> {
+    fn ready(&mut self) {
+        if let Some(tx) = self.ready.take() {
+            let _ = tx.send(Ok(()));
+        }
+    }
+
+    fn can_take(&mut self) -> ipc::Flow {
+        if self.shared.lock().unwrap().limiter.can_insert(64) {
+            ipc::Flow::Continue
+        } else {
+            ipc::Flow::Pause
+        }
+    }
+
+    fn ingest(&mut self, batch: &[Transition]) {
+        self.shared.lock().unwrap().ingest(batch, Source::Ipc);
+    }
+
+    fn acks(&mut self, all: bool) -> Vec<Ack> {
+        self.shared.lock().unwrap().acks(all)
+    }
+
+    fn tick(&mut self, stats: &ipc::IpcStats) {
+        let due = {
+            let mut st = self.shared.lock().unwrap();
+            st.stats.dead_nodes_cleaned = stats.dead_nodes_cleaned;
+            st.since_snapshot >= self.snapshot_every
+        };
+        if let (true, Some(p)) = (due, self.snapshot) {
+            if let Err(e) = snapshot(self.shared, p) {
+                tracing::error!("periodic snapshot failed: {e}");
+            }
+        }
+    }
+}
+
 /// A running service (used by `replay serve` and by in-process benchmarks and tests).
 pub struct Running {
     pub shared: Shared,
@@ -708,38 +755,13 @@ pub async fn start(cfg: ServeConfig, restore_from: Option<&Path>) -> Result<Runn
             .name("replay-ipc".into())
             .spawn(move || {
                 let ready_tx2 = ready_tx.clone();
-                let snapshot_every = cfg.snapshot_every;
-                let r = ipc::serve(
-                    &cfg.ipc_service,
-                    cfg.sizing(),
-                    &stop,
-                    || {
-                        let _ = ready_tx.send(Ok(()));
-                    },
-                    || {
-                        if shared.lock().unwrap().limiter.can_insert(64) {
-                            ipc::Flow::Continue
-                        } else {
-                            ipc::Flow::Pause
-                        }
-                    },
-                    |ts| {
-                        shared.lock().unwrap().ingest(ts, Source::Ipc);
-                    },
-                    |all| shared.lock().unwrap().acks(all),
-                    |stats| {
-                        let due = {
-                            let mut st = shared.lock().unwrap();
-                            st.stats.dead_nodes_cleaned = stats.dead_nodes_cleaned;
-                            st.since_snapshot >= snapshot_every
-                        };
-                        if let (true, Some(p)) = (due, &cfg.snapshot) {
-                            if let Err(e) = snapshot(&shared, p) {
-                                tracing::error!("periodic snapshot failed: {e}");
-                            }
-                        }
-                    },
-                );
+                let mut sink = IpcSink {
+                    shared: &shared,
+                    ready: Some(ready_tx),
+                    snapshot_every: cfg.snapshot_every,
+                    snapshot: cfg.snapshot.as_deref(),
+                };
+                let r = ipc::serve(&cfg.ipc_service, cfg.sizing(), &stop, &mut sink);
                 if let Err(e) = &r {
                     let _ = ready_tx2.send(Err(e.to_string()));
                 }
