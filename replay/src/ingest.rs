@@ -489,19 +489,18 @@ impl Publisher {
     /// restarted service, which holds nothing of ours beyond its snapshot.
     fn watch_subscribers(&mut self) {
         let Some(p) = &self.ports else { return };
-        let mut now = Vec::new();
+        // Called in the actor's wait loop: compare in place, allocate only for a new port.
+        let (known, had_data) = (&mut self.subscribers, self.next_seq > 0);
+        let mut restarted = false;
         p.service.dynamic_config().list_subscribers(|d| {
-            now.push(d.subscriber_id.value());
+            let id = d.subscriber_id.value();
+            if !known.contains(&id) {
+                restarted |= !known.is_empty() && had_data;
+                known.push(id);
+            }
             CallbackProgression::Continue
         });
-        for id in now {
-            if !self.subscribers.contains(&id) {
-                if !self.subscribers.is_empty() && self.next_seq > 0 {
-                    self.resend_due = true;
-                }
-                self.subscribers.push(id);
-            }
-        }
+        self.resend_due |= restarted;
     }
 
     /// Read every acknowledgement waiting for this incarnation.
