@@ -8,7 +8,7 @@
 //! configs, so the two cannot disagree. It acts with the configs of the first message it receives.
 
 use learner::rollout::{Model, Worker};
-use learner::serve::{decode_weights, RunConfigs};
+use learner::weights::RunConfigs;
 use proto::learner::learner_client::LearnerClient;
 use proto::learner::{ActorReport, SubscribeRequest};
 use proto::rpc::Bearer;
@@ -466,7 +466,7 @@ async fn receive(opts: ActorOptions, latest: Arc<Latest>, counters: Arc<Counters
                                 }
                             }
                             let (_, run, sc) = configs.as_ref().unwrap();
-                            match decode_weights(&w, run, sc) {
+                            match learner::weights::decode(&w, run, sc) {
                                 Ok(m) => {
                                     have = Some((w.incarnation, w.version));
                                     *latest.model.lock().unwrap() = Some(Arc::new(m));

@@ -190,12 +190,10 @@ pub fn svg(r: &Rendered, map: &sim::map::Map) -> String {
         (0..SNAPSHOTS).map(|i| i * (n - 1) / (SNAPSHOTS - 1)).collect()
     };
     let rows = picks.len().div_ceil(COLS);
-    let gap = 10.0;
     let top = 30.0;
-    let width = COLS as f64 * (PW + gap) + gap;
-    let strip_y = top + rows as f64 * (PH + 38.0 + gap);
-    let var_h = 120.0;
-    let height = strip_y + 40.0 + var_h + 50.0;
+    let width = COLS as f64 * (PW + GAP) + GAP;
+    let strip_y = top + rows as f64 * (PH + 38.0 + GAP);
+    let height = strip_y + 40.0 + VAR_H + 50.0;
     let mut s = String::new();
     let _ = writeln!(
         s,
@@ -204,108 +202,126 @@ pub fn svg(r: &Rendered, map: &sim::map::Map) -> String {
     let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
     let _ = writeln!(
         s,
-        r#"<text x="{gap}" y="20" font-size="15">seed {} · policy {:?} · stage {} · outcome {} · {} decisions</text>"#,
+        r#"<text x="{GAP}" y="20" font-size="15">seed {} · policy {:?} · stage {} · outcome {} · {} decisions</text>"#,
         r.seed, r.policy, r.stage, r.outcome, n
     );
-    let w = map.lane_width;
     for (k, &i) in picks.iter().enumerate() {
-        let f = &r.frames[i];
-        let ox = gap + (k % COLS) as f64 * (PW + gap);
-        let oy = top + (k / COLS) as f64 * (PH + 38.0 + gap);
-        let _ = writeln!(
-            s,
-            r##"<rect x="{ox:.1}" y="{oy:.1}" width="{PW:.0}" height="{PH:.0}" fill="#e8f0e0" stroke="#888"/>"##
-        );
-        // Road surface: the main road and the stem, then lane centre lines of every route.
-        let (rx, ry) = px(X0, w);
-        let _ = writeln!(
-            s,
-            r##"<rect x="{:.1}" y="{:.1}" width="{PW:.0}" height="{:.1}" fill="#bbb"/>"##,
-            rx + ox,
-            ry + oy,
-            2.0 * w * K
-        );
-        let (sx, sy) = px(-w, -w);
-        let _ = writeln!(
-            s,
-            r##"<rect x="{:.1}" y="{:.1}" width="{:.1}" height="{:.1}" fill="#bbb"/>"##,
-            sx + ox,
-            sy + oy,
-            2.0 * w * K,
-            (-w - Y0) * K
-        );
-        let sample = |p: &sim::path::Path| -> Vec<(f64, f64)> {
-            let len = p.length();
-            (0..=(len as usize))
-                .map(|d| {
-                    let q = p.pose(d as f64);
-                    (q.x, q.y)
-                })
-                .collect()
-        };
-        for route in &map.routes {
-            polyline(
-                &mut s,
-                &sample(&route.path),
-                ox,
-                oy,
-                r##"stroke="#fff" stroke-width="1" stroke-dasharray="4 4""##,
-            );
-        }
+        let ox = GAP + (k % COLS) as f64 * (PW + GAP);
+        let oy = top + (k / COLS) as f64 * (PH + 38.0 + GAP);
+        panel(&mut s, &r.frames[i], map, ox, oy);
+    }
+    strips(&mut s, r, width, strip_y);
+    s.push_str("</svg>\n");
+    s
+}
+
+/// Margin between panels.
+const GAP: f64 = 10.0;
+/// Height of the variance plot.
+const VAR_H: f64 = 120.0;
+
+/// One snapshot: the roads, every candidate (red where it collides), the baseline's and the
+/// chosen trajectory, the vehicles, and a caption, with its top-left corner at (ox, oy).
+fn panel(s: &mut String, f: &Frame, map: &sim::map::Map, ox: f64, oy: f64) {
+    let w = map.lane_width;
+    let _ = writeln!(
+        s,
+        r##"<rect x="{ox:.1}" y="{oy:.1}" width="{PW:.0}" height="{PH:.0}" fill="#e8f0e0" stroke="#888"/>"##
+    );
+    // Road surface: the main road and the stem, then lane centre lines of every route.
+    let (rx, ry) = px(X0, w);
+    let _ = writeln!(
+        s,
+        r##"<rect x="{:.1}" y="{:.1}" width="{PW:.0}" height="{:.1}" fill="#bbb"/>"##,
+        rx + ox,
+        ry + oy,
+        2.0 * w * K
+    );
+    let (sx, sy) = px(-w, -w);
+    let _ = writeln!(
+        s,
+        r##"<rect x="{:.1}" y="{:.1}" width="{:.1}" height="{:.1}" fill="#bbb"/>"##,
+        sx + ox,
+        sy + oy,
+        2.0 * w * K,
+        (-w - Y0) * K
+    );
+    let sample = |p: &sim::path::Path| -> Vec<(f64, f64)> {
+        let len = p.length();
+        (0..=(len as usize))
+            .map(|d| {
+                let q = p.pose(d as f64);
+                (q.x, q.y)
+            })
+            .collect()
+    };
+    for route in &map.routes {
         polyline(
-            &mut s,
-            &sample(&map.ego_path),
+            s,
+            &sample(&route.path),
             ox,
             oy,
-            r##"stroke="#68a" stroke-width="1" stroke-dasharray="2 3""##,
-        );
-        for (j, (pts, collides)) in f.candidates.iter().enumerate() {
-            if j == f.action {
-                continue;
-            }
-            let color = if *collides { "#d66" } else { "#777" };
-            polyline(&mut s, pts, ox, oy, &format!(r#"stroke="{color}" stroke-width="1""#));
-        }
-        if f.action != f.baseline_action {
-            polyline(
-                &mut s,
-                &f.candidates[f.baseline_action].0,
-                ox,
-                oy,
-                r##"stroke="#36c" stroke-width="2" stroke-dasharray="5 3""##,
-            );
-        }
-        let chosen = if f.rl { "#e80" } else { "#36c" };
-        polyline(
-            &mut s,
-            &f.candidates[f.action].0,
-            ox,
-            oy,
-            &format!(r#"stroke="{chosen}" stroke-width="3""#),
-        );
-        for v in &f.npcs {
-            poly_box(&mut s, v, if v.ignores_ego { "#c33" } else { "#eee" }, ox, oy);
-        }
-        poly_box(&mut s, &f.ego, "#36c", ox, oy);
-        let _ = writeln!(
-            s,
-            r#"<text x="{:.1}" y="{:.1}">decision {} · t = {:.1} s · action {} ({})</text><text x="{:.1}" y="{:.1}">a_rb = {} · var Q(s, a_rb) = {:.4}{}</text>"#,
-            ox,
-            oy + PH + 14.0,
-            f.step,
-            f.time_s,
-            f.action,
-            if f.rl { "RL" } else { "baseline" },
-            ox,
-            oy + PH + 28.0,
-            f.baseline_action,
-            f.var_rb,
-            f.fallback
-                .as_deref()
-                .map(|x| format!(" · fallback: {x}"))
-                .unwrap_or_default()
+            r##"stroke="#fff" stroke-width="1" stroke-dasharray="4 4""##,
         );
     }
+    polyline(
+        s,
+        &sample(&map.ego_path),
+        ox,
+        oy,
+        r##"stroke="#68a" stroke-width="1" stroke-dasharray="2 3""##,
+    );
+    for (j, (pts, collides)) in f.candidates.iter().enumerate() {
+        if j == f.action {
+            continue;
+        }
+        let color = if *collides { "#d66" } else { "#777" };
+        polyline(s, pts, ox, oy, &format!(r#"stroke="{color}" stroke-width="1""#));
+    }
+    if f.action != f.baseline_action {
+        polyline(
+            s,
+            &f.candidates[f.baseline_action].0,
+            ox,
+            oy,
+            r##"stroke="#36c" stroke-width="2" stroke-dasharray="5 3""##,
+        );
+    }
+    let chosen = if f.rl { "#e80" } else { "#36c" };
+    polyline(
+        s,
+        &f.candidates[f.action].0,
+        ox,
+        oy,
+        &format!(r#"stroke="{chosen}" stroke-width="3""#),
+    );
+    for v in &f.npcs {
+        poly_box(s, v, if v.ignores_ego { "#c33" } else { "#eee" }, ox, oy);
+    }
+    poly_box(s, &f.ego, "#36c", ox, oy);
+    let _ = writeln!(
+        s,
+        r#"<text x="{:.1}" y="{:.1}">decision {} · t = {:.1} s · action {} ({})</text><text x="{:.1}" y="{:.1}">a_rb = {} · var Q(s, a_rb) = {:.4}{}</text>"#,
+        ox,
+        oy + PH + 14.0,
+        f.step,
+        f.time_s,
+        f.action,
+        if f.rl { "RL" } else { "baseline" },
+        ox,
+        oy + PH + 28.0,
+        f.baseline_action,
+        f.var_rb,
+        f.fallback
+            .as_deref()
+            .map(|x| format!(" · fallback: {x}"))
+            .unwrap_or_default()
+    );
+}
+
+/// Below the panels: which branch acted at every decision, and the ensemble variance per decision.
+fn strips(s: &mut String, r: &Rendered, width: f64, strip_y: f64) {
+    let (gap, var_h, n) = (GAP, VAR_H, r.frames.len());
     // Which branch acted at every decision.
     let cw = (width - 2.0 * gap) / n.max(1) as f64;
     let _ = writeln!(
@@ -363,6 +379,4 @@ pub fn svg(r: &Rendered, map: &sim::map::Map) -> String {
         r#"<text x="{gap}" y="{:.1}">ensemble variance per decision (top = {vmax:.4}): blue Q(s, a_rb), orange Q(s, chosen action); vehicles: red ignores the ego, white yields</text>"#,
         vy + var_h + 18.0
     );
-    s.push_str("</svg>\n");
-    s
 }

@@ -72,6 +72,13 @@ fn pct(x: f64) -> String {
     format!("{:.1}%", 100.0 * x)
 }
 
+/// A claim's verdict and the evidence for it.
+type Finding = (Verdict, String);
+
+fn missing(what: &str) -> Finding {
+    (Verdict::NotChecked, format!("no {what} in the run folder"))
+}
+
 /// Evaluate the six claims from whatever outputs exist.
 pub fn claims(stages: Option<&[StageRow]>, p: Option<&Sweep>, n: Option<&Sweep>, cases: Option<&Cases>) -> Vec<Claim> {
     let ok: Vec<&StageRow> = stages
@@ -79,10 +86,48 @@ pub fn claims(stages: Option<&[StageRow]>, p: Option<&Sweep>, n: Option<&Sweep>,
         .iter()
         .filter(|r| r.error.is_none() && r.ubrl.is_some())
         .collect();
-    let missing = |what: &str| (Verdict::NotChecked, format!("no {what} in the run folder"));
-    let mut out = Vec::new();
+    let found = [
+        (
+            1,
+            "UBRL is never worse than the baseline, at every stage",
+            never_worse(&ok),
+        ),
+        (2, "UBRL improves with training", ubrl_improves(&ok)),
+        (
+            3,
+            "DRL is below the baseline early in training and above it later",
+            drl_crosses(&ok),
+        ),
+        (
+            4,
+            "larger p_thres gives less DRL activation; p_thres = 1 is the baseline",
+            p_thres_monotone(p),
+        ),
+        (
+            5,
+            "n_thres = 0 is worse than a moderate n_thres, and too large a value hurts",
+            n_thres_moderate(n),
+        ),
+        (
+            6,
+            "zero-count state–action pairs have the highest ensemble variance",
+            zero_count_variance(cases),
+        ),
+    ];
+    found
+        .into_iter()
+        .map(|(number, claim, (verdict, evidence))| Claim {
+            number,
+            claim,
+            verdict,
+            evidence,
+        })
+        .collect()
+}
 
-    let (v, e) = if ok.is_empty() {
+/// Claim 1: UBRL is never worse than the baseline, at every stage.
+fn never_worse(ok: &[&StageRow]) -> Finding {
+    if ok.is_empty() {
         missing("stages.json (run `eval stages`)")
     } else {
         let worst = ok
@@ -99,27 +144,24 @@ pub fn claims(stages: Option<&[StageRow]>, p: Option<&Sweep>, n: Option<&Sweep>,
             .map(|r| r.frames.to_string())
             .collect();
         (
-            Verdict::of(bad.is_empty()),
-            format!(
-                "{} of {} stages significantly worse than the baseline{}; least favourable stage {} frames: UBRL − baseline = {:+.1} pp (one-sided 95% lower bound {:+.1} pp, McNemar p_worse = {:.3})",
-                bad.len(),
-                ok.len(),
-                if bad.is_empty() { String::new() } else { format!(" (at {} frames)", bad.join(", ")) },
-                worst.frames,
-                100.0 * d.diff,
-                100.0 * d.lo95_one_sided,
-                d.p_worse
-            ),
-        )
-    };
-    out.push(Claim {
-        number: 1,
-        claim: "UBRL is never worse than the baseline, at every stage",
-        verdict: v,
-        evidence: e,
-    });
+        Verdict::of(bad.is_empty()),
+        format!(
+            "{} of {} stages significantly worse than the baseline{}; least favourable stage {} frames: UBRL − baseline = {:+.1} pp (one-sided 95% lower bound {:+.1} pp, McNemar p_worse = {:.3})",
+            bad.len(),
+            ok.len(),
+            if bad.is_empty() { String::new() } else { format!(" (at {} frames)", bad.join(", ")) },
+            worst.frames,
+            100.0 * d.diff,
+            100.0 * d.lo95_one_sided,
+            d.p_worse
+        ),
+    )
+    }
+}
 
-    let (v, e) = if ok.len() < 2 {
+/// Claim 2: UBRL improves with training.
+fn ubrl_improves(ok: &[&StageRow]) -> Finding {
+    if ok.len() < 2 {
         missing("two evaluated stages")
     } else {
         let (f, l) = (ok[0].ubrl.as_ref().unwrap(), ok.last().unwrap().ubrl.as_ref().unwrap());
@@ -136,15 +178,12 @@ pub fn claims(stages: Option<&[StageRow]>, p: Option<&Sweep>, n: Option<&Sweep>,
                 d.p_better
             ),
         )
-    };
-    out.push(Claim {
-        number: 2,
-        claim: "UBRL improves with training",
-        verdict: v,
-        evidence: e,
-    });
+    }
+}
 
-    let (v, e) = if ok.len() < 2 {
+/// Claim 3: DRL is below the baseline early in training and above it later.
+fn drl_crosses(ok: &[&StageRow]) -> Finding {
+    if ok.len() < 2 {
         missing("two evaluated stages")
     } else {
         let (f, l) = (ok[0], *ok.last().unwrap());
@@ -161,15 +200,12 @@ pub fn claims(stages: Option<&[StageRow]>, p: Option<&Sweep>, n: Option<&Sweep>,
                 dl.p_better
             ),
         )
-    };
-    out.push(Claim {
-        number: 3,
-        claim: "DRL is below the baseline early in training and above it later",
-        verdict: v,
-        evidence: e,
-    });
+    }
+}
 
-    let (v, e) = match p {
+/// Claim 4: larger p_thres gives less DRL activation; p_thres = 1 is the baseline.
+fn p_thres_monotone(p: Option<&Sweep>) -> Finding {
+    match p {
         None => missing("sweep_p_thres.json (run `eval sweep --param p_thres`)"),
         Some(s) => {
             let mut mono = true;
@@ -198,15 +234,12 @@ pub fn claims(stages: Option<&[StageRow]>, p: Option<&Sweep>, n: Option<&Sweep>,
                 ),
             )
         }
-    };
-    out.push(Claim {
-        number: 4,
-        claim: "larger p_thres gives less DRL activation; p_thres = 1 is the baseline",
-        verdict: v,
-        evidence: e,
-    });
+    }
+}
 
-    let (v, e) = match n {
+/// Claim 5: n_thres = 0 is worse than a moderate n_thres, and too large a value hurts.
+fn n_thres_moderate(n: Option<&Sweep>) -> Finding {
+    match n {
         None => missing("sweep_n_thres.json (run `eval sweep --param n_thres`)"),
         Some(s) => {
             let mut stages: Vec<&str> = s.rows.iter().map(|r| r.stage.as_str()).collect();
@@ -242,15 +275,12 @@ pub fn claims(stages: Option<&[StageRow]>, p: Option<&Sweep>, n: Option<&Sweep>,
             }
             (Verdict::of(holds), notes.join("; "))
         }
-    };
-    out.push(Claim {
-        number: 5,
-        claim: "n_thres = 0 is worse than a moderate n_thres, and too large a value hurts",
-        verdict: v,
-        evidence: e,
-    });
+    }
+}
 
-    let (v, e) = match cases {
+/// Claim 6: zero-count state–action pairs have the highest ensemble variance.
+fn zero_count_variance(cases: Option<&Cases>) -> Finding {
+    match cases {
         None => missing("cases.json (run `eval cases`)"),
         Some(c) => {
             let g = |name: &str| c.groups.iter().find(|g| g.name == name && g.pairs > 0);
@@ -270,14 +300,7 @@ pub fn claims(stages: Option<&[StageRow]>, p: Option<&Sweep>, n: Option<&Sweep>,
                 }
             }
         }
-    };
-    out.push(Claim {
-        number: 6,
-        claim: "zero-count state–action pairs have the highest ensemble variance",
-        verdict: v,
-        evidence: e,
-    });
-    out
+    }
 }
 
 /// Write `REPORT.md` (and `claims.json`) into `run`; returns the report's path.

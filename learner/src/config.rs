@@ -193,3 +193,25 @@ pub fn updates_due(run: &RunConfig, frames: u64) -> u64 {
         ((frames - run.learning_starts + 1) as f64 * run.replay_ratio).floor() as u64
     }
 }
+
+/// The replay service settings a run needs (TOML for `replay serve --config`): capacity, α and
+/// heads from the run, the scenario's shapes, and a samples-per-insert limit of
+/// `replay_ratio × batch_size` with about 1,000 frames of slack (so actors cannot outrun the learner
+/// by more, yet neither side waits on the other's round trips, as it did with 64),
+/// and a short shared-memory queue (8 samples per actor) so a held-back push blocks the actor instead
+/// of piling up stale transitions.
+pub fn replay_config_toml(run: &RunConfig, sc: &Config) -> String {
+    let spi = run.replay_ratio * run.batch_size as f64;
+    let max_batch = (run.batch_size * 4).max(64);
+    let error_buffer = spi.max(1.0) + max_batch as f64 + 1000.0 * spi.max(1.0);
+    format!(
+        "capacity = {}\nalpha = {}\nsamples_per_insert = {spi}\nmin_size_to_sample = {}\nerror_buffer = {error_buffer}\nmax_sample_batch = {max_batch}\nsubscriber_buffer = 8\nobs_dim = {}\nn_actions = {}\nn_heads = {}\nseed = {}\n",
+        run.capacity,
+        run.alpha,
+        run.learning_starts.max(run.batch_size as u64),
+        sc.obs_dim(),
+        sc.n_actions(),
+        run.heads,
+        run.seed
+    )
+}

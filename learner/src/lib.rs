@@ -15,3 +15,4 @@ pub mod stage;
 pub mod td;
 pub mod train;
 pub mod ubrl;
+pub mod weights;

@@ -249,13 +249,11 @@ fn main() -> Result<()> {
             let t0 = Instant::now();
             let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
             let mut last_line = Instant::now();
-            let stages = learner::serve::serve(
-                &sc,
-                &rc,
-                &dir,
-                &opts,
-                stop,
-                |p| {
+            let running = learner::serve::start(&sc, &rc, &dir, &opts, stop).context("learner")?;
+            // Scripts wait for this line before starting actors.
+            println!("learner listening on {}", running.addr());
+            let stages = running
+                .run(|p| {
                     let line = format!(
                         "frames {}/{} ({:.0}/s) | updates {} ({:.0}/s) | version lag {} | recent success {} | {} actors | IS weight {:.3} grad {:.1e}",
                         p.frames,
@@ -275,13 +273,8 @@ fn main() -> Result<()> {
                         last_line = Instant::now();
                         eprintln!("{line}");
                     }
-                },
-                |addr| {
-                    // Scripts wait for this line before starting actors.
-                    println!("learner listening on {addr}");
-                },
-            )
-            .context("learner")?;
+                })
+                .context("learner")?;
             if tty {
                 eprintln!();
             }
@@ -296,7 +289,7 @@ fn main() -> Result<()> {
         Cmd::ReplayConfig { cfg } => {
             cli::default_sigpipe();
             let (_, rc, sc) = cfg.load(true)?;
-            print!("{}", learner::serve::replay_config_toml(&rc, &sc));
+            print!("{}", learner::config::replay_config_toml(&rc, &sc));
             Ok(())
         }
         Cmd::Stages { dir } => {

@@ -294,7 +294,8 @@ pub struct TrainOptions {
     pub stop_at: Option<u64>,
 }
 
-/// Train and write stage checkpoints under `run_dir/stages/<frames>/`.
+/// Train a run from scratch (or resume it) until its frame budget or `opts.stop_at`. Returns the
+/// stages written.
 pub fn train(
     scenario: &Config,
     run: &RunConfig,
@@ -305,115 +306,21 @@ pub fn train(
     run.validate()?;
     let t0 = Instant::now();
     let sc = Scenario::new(scenario.clone());
-    let net_cfg = run.net_config(scenario);
-    let existing = stage_dirs(run_dir);
-    let mut frames = 0u64;
-    let mut episodes = 0u64;
-    let mut updates_done = 0u64;
-    let mut recent: VecDeque<bool> = Default::default();
-    let (mut rl_steps, mut steps) = (0u64, 0u64);
-    let mut rng = ChaCha8Rng::seed_from_u64(run.seed ^ 0x5eed);
-    let mut wall_before = 0.0;
-    let (mut learner, mut buffer, mut workers) = match (opts.resume, existing.last()) {
-        (false, Some(last)) => {
-            return Err(TrainError::Config(format!(
-                "{} already holds stages (latest {}); resume it or choose another run name",
-                run_dir.display(),
-                last.display()
-            )))
-        }
-        (true, Some(last)) => {
-            let stage = Stage::load(last).map_err(TrainError::Resume)?;
-            if stage.meta.run != *run || stage.meta.scenario != *scenario {
-                return Err(TrainError::Resume(format!(
-                    "{} was trained with a different config; resume with the config it records",
-                    last.display()
-                )));
-            }
-            let rs: ResumeState = serde_json::from_slice(&read(&last.join(RESUME_FILE))?)
-                .map_err(|e| TrainError::Resume(format!("{}: {e}", last.join(RESUME_FILE).display())))?;
-            let buffer = PrioritizedBuffer::decode(&read(&last.join(BUFFER_FILE))?)?;
-            frames = rs.frames;
-            episodes = rs.episodes;
-            updates_done = rs.updates_done;
-            recent = rs.recent.into_iter().collect();
-            rl_steps = rs.rl_steps;
-            steps = rs.steps;
-            rng.set_word_pos(((rs.sampler_word_pos[0] as u128) << 64) | rs.sampler_word_pos[1] as u128);
-            wall_before = stage.meta.wall_time_s;
-            let workers = rs
-                .workers
-                .iter()
-                .map(|w| Worker::restore(&sc, run.seed, run, w))
-                .collect::<Result<Vec<_>, _>>()
-                .map_err(TrainError::Resume)?;
-            tracing::info!("resuming from {} at {frames} frames", last.display());
-            (Learner::from_stage(stage), buffer, workers)
-        }
-        (_, None) => (
-            Learner::new(
-                Ensemble::new(net_cfg, run.train, run.seed)?,
-                TrainCounts::new(run.counts, net_cfg.obs_dim)?,
-            ),
-            PrioritizedBuffer::new(BufferConfig {
-                capacity: run.capacity,
-                alpha: run.alpha,
-                eps: 1e-6,
-            })?,
-            (0..run.actors as u32)
-                .map(|id| Worker::new(&sc, run.seed, id, run))
-                .collect::<Vec<_>>(),
-        ),
-    };
+    let mut st = Single::start(&sc, run, run_dir, opts.resume)?;
     let mut batch = Batch::default();
     let mut diag = Diag::default();
-    let mut seq = buffer.counters().inserted;
-    let mut log = open_log(run_dir, frames)?;
+    let mut log = open_log(run_dir, st.frames)?;
     let mut stages = Vec::new();
-    let mut prev_stage: Option<PathBuf> = existing.last().cloned();
-    while frames < run.frames {
-        // Round-robin: frame f is collected by worker f mod K (so a resumed run continues in turn).
-        let w = &mut workers[(frames % run.actors as u64) as usize];
-        let view = ModelRef {
-            net: &learner.net,
-            counts: &learner.counts,
-            version: learner.net.updates,
-        };
-        let out = w.step(&sc, Some(view), frames, &run.explore)?;
-        rl_steps += (out.branch != ExploreBranch::Baseline) as u64;
-        steps += 1;
-        for mut t in out.transitions {
-            t.seq = seq;
-            seq += 1;
-            buffer.insert(&t);
-        }
-        frames += 1;
-        if let Some(o) = out.outcome {
-            episodes += 1;
-            recent.push_back(o == Outcome::Success);
-            if recent.len() > 200 {
-                recent.pop_front();
-            }
-        }
+    let mut prev_stage: Option<PathBuf> = stage_dirs(run_dir).last().cloned();
+    while st.frames < run.frames {
+        st.collect(&sc, run)?;
         // Learn at the configured replay ratio.
-        while updates_done < updates_due(run, frames) {
-            buffer.sample_into(run.batch_size, beta_at(run, frames), &mut rng, &mut batch)?;
-            let rep = learner.update(&batch.items, &batch.keys, &batch.weights)?;
-            buffer.update_priorities(&batch.keys, &rep.priorities)?;
-            diag.add(&rep);
-            updates_done += 1;
+        while st.updates_done < updates_due(run, st.frames) {
+            st.learn(run, &mut batch, &mut diag)?;
         }
-        let recent_success = recent.iter().filter(|&&s| s).count() as f64 / recent.len().max(1) as f64;
-        if frames.is_multiple_of(1000) {
-            let p = Progress {
-                frames,
-                updates: learner.net.updates,
-                episodes,
-                recent_success,
-                rl_share: rl_steps as f64 / steps.max(1) as f64,
-                diag: diag.take(),
-            };
-            std::io::Write::write_all(&mut log, log_row(&p, beta_at(run, frames)).as_bytes()).map_err(|source| {
+        if st.frames.is_multiple_of(1000) {
+            let p = st.progress(diag.take());
+            std::io::Write::write_all(&mut log, log_row(&p, beta_at(run, st.frames)).as_bytes()).map_err(|source| {
                 TrainError::Io {
                     path: run_dir.join(TRAIN_LOG).display().to_string(),
                     source,
@@ -421,49 +328,211 @@ pub fn train(
             })?;
             progress(&p);
         }
-        if frames.is_multiple_of(run.stage_every) || frames == run.frames {
-            let dir = stage_dir(run_dir, frames);
-            std::fs::create_dir_all(&dir).map_err(|source| TrainError::Io {
-                path: dir.display().to_string(),
-                source,
-            })?;
-            // Resume state first: `meta.json` (written last by write_stage) marks the stage whole.
-            let pos = rng.get_word_pos();
-            let rs = ResumeState {
-                frames,
-                episodes,
-                updates_done,
-                sampler_word_pos: [(pos >> 64) as u64, pos as u64],
-                workers: workers.iter().map(Worker::state).collect(),
-                recent: recent.iter().copied().collect(),
-                rl_steps,
-                steps,
-            };
-            write_atomic(&dir.join(BUFFER_FILE), &buffer.encode())?;
-            write_atomic(
-                &dir.join(RESUME_FILE),
-                &serde_json::to_vec(&rs).expect("resume state serialises"),
-            )?;
-            let meta = learner.stage_meta(
-                frames,
-                episodes,
-                wall_before + t0.elapsed().as_secs_f64(),
-                recent_success,
-                run,
-                scenario,
-            );
-            learner.write_stage(&dir, &meta)?;
+        if st.frames.is_multiple_of(run.stage_every) || st.frames == run.frames {
+            let dir = st.write_stage(run_dir, run, scenario, t0.elapsed().as_secs_f64())?;
             // Only the latest stage keeps the (large) buffer: resuming needs no older one.
             if let Some(p) = prev_stage.replace(dir.clone()) {
                 let _ = std::fs::remove_file(p.join(BUFFER_FILE));
             }
             stages.push(dir);
-            if opts.stop_at.is_some_and(|s| frames >= s) {
+            if opts.stop_at.is_some_and(|s| st.frames >= s) {
                 break;
             }
         }
     }
     Ok(stages)
+}
+
+/// Everything a single-process run holds between frames (what a stage's resume state restores).
+struct Single {
+    learner: Learner,
+    buffer: PrioritizedBuffer,
+    workers: Vec<Worker>,
+    /// The sampler's random stream.
+    rng: ChaCha8Rng,
+    frames: u64,
+    episodes: u64,
+    updates_done: u64,
+    /// Outcomes of the last 200 episodes (true = success).
+    recent: VecDeque<bool>,
+    rl_steps: u64,
+    steps: u64,
+    /// Sequence number of the next transition inserted.
+    seq: u64,
+    wall_before: f64,
+}
+
+impl Single {
+    /// A fresh run, or the run's latest stage when `resume` (refusing stages that exist otherwise).
+    fn start(sc: &Scenario, run: &RunConfig, run_dir: &Path, resume: bool) -> Result<Single, TrainError> {
+        let rng = ChaCha8Rng::seed_from_u64(run.seed ^ 0x5eed);
+        match (resume, stage_dirs(run_dir).last()) {
+            (false, Some(last)) => Err(TrainError::Config(format!(
+                "{} already holds stages (latest {}); resume it or choose another run name",
+                run_dir.display(),
+                last.display()
+            ))),
+            (true, Some(last)) => Single::resume(sc, run, last, rng),
+            (_, None) => {
+                let net_cfg = run.net_config(&sc.cfg);
+                let buffer = PrioritizedBuffer::new(BufferConfig {
+                    capacity: run.capacity,
+                    alpha: run.alpha,
+                    eps: 1e-6,
+                })?;
+                Ok(Single {
+                    learner: Learner::new(
+                        Ensemble::new(net_cfg, run.train, run.seed)?,
+                        TrainCounts::new(run.counts, net_cfg.obs_dim)?,
+                    ),
+                    seq: buffer.counters().inserted,
+                    buffer,
+                    workers: (0..run.actors as u32)
+                        .map(|id| Worker::new(sc, run.seed, id, run))
+                        .collect(),
+                    rng,
+                    frames: 0,
+                    episodes: 0,
+                    updates_done: 0,
+                    recent: VecDeque::new(),
+                    rl_steps: 0,
+                    steps: 0,
+                    wall_before: 0.0,
+                })
+            }
+        }
+    }
+
+    fn resume(sc: &Scenario, run: &RunConfig, last: &Path, mut rng: ChaCha8Rng) -> Result<Single, TrainError> {
+        let stage = Stage::load(last).map_err(TrainError::Resume)?;
+        if stage.meta.run != *run || stage.meta.scenario != *sc.cfg {
+            return Err(TrainError::Resume(format!(
+                "{} was trained with a different config; resume with the config it records",
+                last.display()
+            )));
+        }
+        let rs: ResumeState = serde_json::from_slice(&read(&last.join(RESUME_FILE))?)
+            .map_err(|e| TrainError::Resume(format!("{}: {e}", last.join(RESUME_FILE).display())))?;
+        let buffer = PrioritizedBuffer::decode(&read(&last.join(BUFFER_FILE))?)?;
+        rng.set_word_pos(((rs.sampler_word_pos[0] as u128) << 64) | rs.sampler_word_pos[1] as u128);
+        let workers = rs
+            .workers
+            .iter()
+            .map(|w| Worker::restore(sc, run.seed, run, w))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(TrainError::Resume)?;
+        tracing::info!("resuming from {} at {} frames", last.display(), rs.frames);
+        Ok(Single {
+            wall_before: stage.meta.wall_time_s,
+            learner: Learner::from_stage(stage),
+            seq: buffer.counters().inserted,
+            buffer,
+            workers,
+            rng,
+            frames: rs.frames,
+            episodes: rs.episodes,
+            updates_done: rs.updates_done,
+            recent: rs.recent.into_iter().collect(),
+            rl_steps: rs.rl_steps,
+            steps: rs.steps,
+        })
+    }
+
+    /// One frame: worker `frames mod K` decides and steps (round-robin, so a resumed run continues
+    /// in turn), and its transitions go into the buffer.
+    fn collect(&mut self, sc: &Scenario, run: &RunConfig) -> Result<(), TrainError> {
+        let w = &mut self.workers[(self.frames % run.actors as u64) as usize];
+        let view = ModelRef {
+            net: &self.learner.net,
+            counts: &self.learner.counts,
+            version: self.learner.net.updates,
+        };
+        let out = w.step(sc, Some(view), self.frames, &run.explore)?;
+        self.rl_steps += (out.branch != ExploreBranch::Baseline) as u64;
+        self.steps += 1;
+        for mut t in out.transitions {
+            t.seq = self.seq;
+            self.seq += 1;
+            self.buffer.insert(&t);
+        }
+        self.frames += 1;
+        if let Some(o) = out.outcome {
+            self.episodes += 1;
+            self.recent.push_back(o == Outcome::Success);
+            if self.recent.len() > 200 {
+                self.recent.pop_front();
+            }
+        }
+        Ok(())
+    }
+
+    /// One prioritized update.
+    fn learn(&mut self, run: &RunConfig, batch: &mut Batch, diag: &mut Diag) -> Result<(), TrainError> {
+        self.buffer
+            .sample_into(run.batch_size, beta_at(run, self.frames), &mut self.rng, batch)?;
+        let rep = self.learner.update(&batch.items, &batch.keys, &batch.weights)?;
+        self.buffer.update_priorities(&batch.keys, &rep.priorities)?;
+        diag.add(&rep);
+        self.updates_done += 1;
+        Ok(())
+    }
+
+    fn recent_success(&self) -> f64 {
+        self.recent.iter().filter(|&&s| s).count() as f64 / self.recent.len().max(1) as f64
+    }
+
+    fn progress(&self, diag: DiagMeans) -> Progress {
+        Progress {
+            frames: self.frames,
+            updates: self.learner.net.updates,
+            episodes: self.episodes,
+            recent_success: self.recent_success(),
+            rl_share: self.rl_steps as f64 / self.steps.max(1) as f64,
+            diag,
+        }
+    }
+
+    /// The stage at the current frame count: buffer and resume state first, then the learner's
+    /// files, `meta.json` last (it marks the stage whole).
+    fn write_stage(
+        &self,
+        run_dir: &Path,
+        run: &RunConfig,
+        scenario: &Config,
+        wall_s: f64,
+    ) -> Result<PathBuf, TrainError> {
+        let dir = stage_dir(run_dir, self.frames);
+        std::fs::create_dir_all(&dir).map_err(|source| TrainError::Io {
+            path: dir.display().to_string(),
+            source,
+        })?;
+        let pos = self.rng.get_word_pos();
+        let rs = ResumeState {
+            frames: self.frames,
+            episodes: self.episodes,
+            updates_done: self.updates_done,
+            sampler_word_pos: [(pos >> 64) as u64, pos as u64],
+            workers: self.workers.iter().map(Worker::state).collect(),
+            recent: self.recent.iter().copied().collect(),
+            rl_steps: self.rl_steps,
+            steps: self.steps,
+        };
+        write_atomic(&dir.join(BUFFER_FILE), &self.buffer.encode())?;
+        write_atomic(
+            &dir.join(RESUME_FILE),
+            &serde_json::to_vec(&rs).expect("resume state serialises"),
+        )?;
+        let meta = self.learner.stage_meta(
+            self.frames,
+            self.episodes,
+            self.wall_before + wall_s,
+            self.recent_success(),
+            run,
+            scenario,
+        );
+        self.learner.write_stage(&dir, &meta)?;
+        Ok(dir)
+    }
 }
 
 /// The run's training curve for appending: rows past `frames` (from a run that died after its

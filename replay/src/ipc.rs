@@ -7,6 +7,7 @@
 use crate::ingest::{clean_dead_nodes, service_names, IngestError, ServiceSizing, ACK_BUFFER};
 use crate::record::{Ack, Transition};
 use iceoryx2::prelude::*;
+use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
@@ -64,92 +65,101 @@ pub trait Sink {
     fn tick(&mut self, stats: &IpcStats);
 }
 
-/// Run the receive loop until `stop` is set, handing everything to `sink`.
-pub fn serve(
-    base: &str,
-    sizing: ServiceSizing,
-    stop: &AtomicBool,
-    sink: &mut impl Sink,
-) -> Result<IpcStats, IngestError> {
-    crate::ingest::quiet_iceoryx2_logs();
-    let (data, wake, ack_name) = service_names(base)?;
-    let mut stats = IpcStats {
-        dead_nodes_cleaned: clean_dead_nodes(),
-        ..Default::default()
-    };
-    let node = NodeBuilder::new()
-        .name(&NodeName::new("ubrl-replay").map_err(ipc)?)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .map_err(ipc)?;
-    let service = node
-        .service_builder(&data)
-        .publish_subscribe::<[Transition]>()
-        .enable_safe_overflow(false)
-        .max_publishers(sizing.max_publishers)
-        .max_subscribers(4)
-        .max_nodes(sizing.max_publishers + 8)
-        .subscriber_max_buffer_size(sizing.subscriber_buffer)
-        .history_size(0)
-        .open_or_create()
-        .map_err(ipc)?;
-    let event = node
-        .service_builder(&wake)
-        .event()
-        .max_notifiers(sizing.max_publishers)
-        .max_listeners(4)
-        .max_nodes(sizing.max_publishers + 8)
-        .open_or_create()
-        .map_err(ipc)?;
-    // Acknowledgements: latest value wins, so safe overflow is on and a slow actor never blocks us.
-    let ack_service = node
-        .service_builder(&ack_name)
-        .publish_subscribe::<[Ack]>()
-        .enable_safe_overflow(true)
-        .max_publishers(2)
-        .max_subscribers(sizing.max_publishers + 4)
-        .max_nodes(sizing.max_publishers + 8)
-        .subscriber_max_buffer_size(ACK_BUFFER)
-        .history_size(0)
-        .open_or_create()
-        .map_err(ipc)?;
-    let ack_publisher = ack_service
-        .publisher_builder()
-        .initial_max_slice_len(sizing.max_publishers * 4)
-        .allocation_strategy(AllocationStrategy::PowerOfTwo)
-        .create()
-        .map_err(ipc)?;
-    let send_acks = |list: Vec<Ack>| -> Result<(), IngestError> {
+type PubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>;
+
+/// The service side's iceoryx2 ports: the data subscriber, the wake-up listener and the
+/// acknowledgement publisher (the node and services live as long as they do).
+struct Ports {
+    subscriber: iceoryx2::port::subscriber::Subscriber<ipc::Service, [Transition], ()>,
+    listener: iceoryx2::port::listener::Listener<ipc::Service>,
+    acks: iceoryx2::port::publisher::Publisher<ipc::Service, [Ack], ()>,
+    _services: (
+        PubSub<[Transition]>,
+        iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+        PubSub<[Ack]>,
+    ),
+    _node: Node<ipc::Service>,
+}
+
+impl Ports {
+    /// Open (or create) the data, wake-up and acknowledgement services under `base`.
+    fn open(base: &str, sizing: ServiceSizing) -> Result<Ports, IngestError> {
+        let (data, wake, ack_name) = service_names(base)?;
+        let node = NodeBuilder::new()
+            .name(&NodeName::new("ubrl-replay").map_err(ipc)?)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(ipc)?;
+        let service = node
+            .service_builder(&data)
+            .publish_subscribe::<[Transition]>()
+            .enable_safe_overflow(false)
+            .max_publishers(sizing.max_publishers)
+            .max_subscribers(4)
+            .max_nodes(sizing.max_publishers + 8)
+            .subscriber_max_buffer_size(sizing.subscriber_buffer)
+            .history_size(0)
+            .open_or_create()
+            .map_err(ipc)?;
+        let event = node
+            .service_builder(&wake)
+            .event()
+            .max_notifiers(sizing.max_publishers)
+            .max_listeners(4)
+            .max_nodes(sizing.max_publishers + 8)
+            .open_or_create()
+            .map_err(ipc)?;
+        // Acknowledgements: latest value wins, so safe overflow is on and a slow actor never blocks us.
+        let ack_service = node
+            .service_builder(&ack_name)
+            .publish_subscribe::<[Ack]>()
+            .enable_safe_overflow(true)
+            .max_publishers(2)
+            .max_subscribers(sizing.max_publishers + 4)
+            .max_nodes(sizing.max_publishers + 8)
+            .subscriber_max_buffer_size(ACK_BUFFER)
+            .history_size(0)
+            .open_or_create()
+            .map_err(ipc)?;
+        let acks = ack_service
+            .publisher_builder()
+            .initial_max_slice_len(sizing.max_publishers * 4)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(ipc)?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(sizing.subscriber_buffer)
+            .create()
+            .map_err(ipc)?;
+        let listener = event.listener_builder().create().map_err(ipc)?;
+        Ok(Ports {
+            subscriber,
+            listener,
+            acks,
+            _services: (service, event, ack_service),
+            _node: node,
+        })
+    }
+
+    fn send_acks(&self, list: Vec<Ack>) -> Result<(), IngestError> {
         if list.is_empty() {
             return Ok(());
         }
-        let sample = ack_publisher.loan_slice_uninit(list.len()).map_err(ipc)?;
+        let sample = self.acks.loan_slice_uninit(list.len()).map_err(ipc)?;
         sample.write_from_slice(&list).send().map_err(ipc)?;
         Ok(())
-    };
-    let subscriber = service
-        .subscriber_builder()
-        .buffer_size(sizing.subscriber_buffer)
-        .create()
-        .map_err(ipc)?;
-    let listener = event.listener_builder().create().map_err(ipc)?;
-    let waitset = WaitSetBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
-        .map_err(ipc)?;
-    let _wake_guard = waitset.attach_notification(&listener).map_err(ipc)?;
-    let _tick_guard = waitset.attach_interval(Duration::from_millis(2)).map_err(ipc)?;
-    sink.ready();
-    let mut held: std::collections::VecDeque<Vec<Transition>> = Default::default();
-    let mut last_tick = Instant::now();
-    let mut last_clean = Instant::now();
-    while !stop.load(Ordering::Relaxed) {
-        waitset
-            .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_millis(50))
-            .map_err(ipc)?;
-        listener.try_wait(|_| {}).map_err(ipc)?;
-        'drain: loop {
-            // Held batches go in first, oldest first, as far as the rate limiter allows.
+    }
+
+    /// Take what is queued: held batches first (oldest first, as far as the rate limiter allows),
+    /// then new ones, until the queue is empty or `HOLD_SAMPLES` are held.
+    fn drain(
+        &self,
+        held: &mut VecDeque<Vec<Transition>>,
+        sink: &mut impl Sink,
+        stats: &mut IpcStats,
+    ) -> Result<(), IngestError> {
+        loop {
             while let Some(front) = held.front() {
                 if let Flow::Pause = sink.can_take() {
                     break;
@@ -159,38 +169,65 @@ pub fn serve(
             }
             if held.len() >= HOLD_SAMPLES {
                 std::thread::sleep(Duration::from_millis(1));
-                break 'drain;
+                return Ok(());
             }
-            match subscriber.receive().map_err(ipc)? {
-                Some(sample) => {
-                    stats.samples += 1;
-                    if held.is_empty() && matches!(sink.can_take(), Flow::Continue) {
-                        sink.ingest(&sample);
-                    } else {
-                        // The limiter holds inserts back. Keep receiving (and release the sample
-                        // slot) instead of leaving batches in the queue: the queue serves publishers
-                        // in a fixed order, so pausing there starved the later ones, whereas a FIFO of
-                        // held batches serves actors in the order they sent. The actors still wait:
-                        // a held batch is acknowledged only once it is ingested.
-                        held.push_back(sample.to_vec());
-                    }
+            let Some(sample) = self.subscriber.receive().map_err(ipc)? else {
+                if !held.is_empty() {
+                    std::thread::sleep(Duration::from_millis(1));
                 }
-                None => {
-                    if !held.is_empty() {
-                        std::thread::sleep(Duration::from_millis(1));
-                    }
-                    break 'drain;
-                }
+                return Ok(());
+            };
+            stats.samples += 1;
+            if held.is_empty() && matches!(sink.can_take(), Flow::Continue) {
+                sink.ingest(&sample);
+            } else {
+                // The limiter holds inserts back. Keep receiving (and release the sample slot)
+                // instead of leaving batches in the queue: the queue serves publishers in a fixed
+                // order, so pausing there starved the later ones, whereas a FIFO of held batches
+                // serves actors in the order they sent. The actors still wait: a held batch is
+                // acknowledged only once it is ingested.
+                held.push_back(sample.to_vec());
             }
         }
+    }
+}
+
+/// Run the receive loop until `stop` is set, handing everything to `sink`.
+pub fn serve(
+    base: &str,
+    sizing: ServiceSizing,
+    stop: &AtomicBool,
+    sink: &mut impl Sink,
+) -> Result<IpcStats, IngestError> {
+    crate::ingest::quiet_iceoryx2_logs();
+    let mut stats = IpcStats {
+        dead_nodes_cleaned: clean_dead_nodes(),
+        ..Default::default()
+    };
+    let ports = Ports::open(base, sizing)?;
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(ipc)?;
+    let _wake_guard = waitset.attach_notification(&ports.listener).map_err(ipc)?;
+    let _tick_guard = waitset.attach_interval(Duration::from_millis(2)).map_err(ipc)?;
+    sink.ready();
+    let mut held = VecDeque::new();
+    let (mut last_tick, mut last_clean) = (Instant::now(), Instant::now());
+    while !stop.load(Ordering::Relaxed) {
+        waitset
+            .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_millis(50))
+            .map_err(ipc)?;
+        ports.listener.try_wait(|_| {}).map_err(ipc)?;
+        ports.drain(&mut held, sink, &mut stats)?;
         let periodic = last_tick.elapsed() >= Duration::from_millis(100);
-        send_acks(sink.acks(periodic))?;
+        ports.send_acks(sink.acks(periodic))?;
         if last_clean.elapsed() >= Duration::from_secs(1) {
             // Publishers that died leave their nodes behind; remove them so their slots free up.
             stats.dead_nodes_cleaned += clean_dead_nodes();
             last_clean = Instant::now();
         }
-        if last_tick.elapsed() >= Duration::from_millis(100) {
+        if periodic {
             sink.tick(&stats);
             last_tick = Instant::now();
         }
@@ -200,6 +237,6 @@ pub fn serve(
     for b in held.drain(..) {
         sink.ingest(&b);
     }
-    send_acks(sink.acks(true))?;
+    ports.send_acks(sink.acks(true))?;
     Ok(stats)
 }

@@ -11,11 +11,13 @@
 //! measured variance across heads of an untrained ensemble's Q-values is far above σ_thres = 0.05
 //! (`untrained_heads_disagree` checks > 0.1).
 
+mod checkpoint;
+mod kernels;
+
 use crate::td;
-use candle_core::{DType, Device, Tensor};
+use kernels::{add_prior, head_backward, head_forward, infer_rows, sum_sq};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::collections::HashMap;
 
 #[derive(Debug, thiserror::Error)]
 pub enum NetError {
@@ -158,259 +160,6 @@ fn dims_h(cfg: &NetConfig, h: usize) -> [(usize, usize); LAYERS] {
     [(cfg.obs_dim, h), (h, h), (h, h), (h, cfg.n_actions)]
 }
 
-/// `q += scale * prior(x)` for inference (a no-op without a prior).
-fn add_prior(q: &mut [f32], prior: Option<&HeadParams>, cfg: &NetConfig, x: &[f32], n: usize) {
-    if let Some(p) = prior {
-        let pd = dims_h(cfg, cfg.prior_hidden);
-        let out = infer_rows(p, &pd, &cfg.input_affine, x, n);
-        for (qv, pv) in q.iter_mut().zip(out) {
-            *qv += cfg.prior_scale * pv;
-        }
-    }
-}
-
-/// `z + x·w`, fused where the CPU has FMA. Both inference kernels below accumulate through this one
-/// function, in input order, which is what makes them agree bit for bit.
-#[inline(always)]
-fn madd(x: f32, w: f32, z: f32) -> f32 {
-    if cfg!(target_feature = "fma") {
-        x.mul_add(w, z)
-    } else {
-        z + x * w
-    }
-}
-
-/// `z[r, cols] += x[r, :] · w[:, cols]` for one row, skipping zero inputs (the matrix-vector case:
-/// about half the hidden units are off after ReLU, and their weight rows need not be read).
-#[inline(always)]
-fn row_axpy(x: &[f32], w: &[f32], o: usize, cols: std::ops::Range<usize>, z: &mut [f32]) {
-    for (k, &xi) in x.iter().enumerate() {
-        if xi == 0.0 {
-            continue;
-        }
-        let wrow = &w[k * o + cols.start..k * o + cols.end];
-        for (zv, &wv) in z[cols.clone()].iter_mut().zip(wrow) {
-            *zv = madd(xi, wv, *zv);
-        }
-    }
-}
-
-/// `R` rows from `r0` times the weight columns `j0..j0 + C`, accumulated in registers.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn tile<const R: usize, const C: usize>(x: &[f32], r0: usize, i: usize, w: &[f32], o: usize, j0: usize, z: &mut [f32]) {
-    let mut acc = [[0f32; C]; R];
-    for k in 0..i {
-        let wk: &[f32; C] = w[k * o + j0..k * o + j0 + C].try_into().expect("tile width");
-        for (m, accm) in acc.iter_mut().enumerate() {
-            let xv = x[(r0 + m) * i + k];
-            for (a, &wv) in accm.iter_mut().zip(wk) {
-                *a = madd(xv, wv, *a);
-            }
-        }
-    }
-    for (m, accm) in acc.iter().enumerate() {
-        z[(r0 + m) * o + j0..(r0 + m) * o + j0 + C].copy_from_slice(accm);
-    }
-}
-
-/// One layer's product `z[r, o] = x[r, i] · w[i, o]` for inference, in register tiles of up to `R`
-/// rows × `C` outputs; a lone row and the columns past the last full tile go through [`row_axpy`].
-/// Every output is accumulated through [`madd`] over the inputs in order, and skipping a zero input
-/// is exact (`z + 0·w = z` for the finite, never negative-zero sums here), so every path, and every
-/// vector width, gives the same bits: a row's result does not depend on which rows share its batch.
-#[inline(always)]
-fn layer_tiled<const R: usize, const C: usize>(x: &[f32], r: usize, i: usize, w: &[f32], o: usize, z: &mut [f32]) {
-    if r == 1 {
-        return row_axpy(x, w, o, 0..o, z);
-    }
-    let full_cols = o - o % C;
-    // Column strips outside, row blocks inside: a strip of weights (i × C floats) stays in L1
-    // while every row block passes over it.
-    for j0 in (0..full_cols).step_by(C) {
-        let mut r0 = 0;
-        while r0 < r {
-            let rows = (r - r0).min(R);
-            match rows {
-                8.. => tile::<8, C>(x, r0, i, w, o, j0, z),
-                7 => tile::<7, C>(x, r0, i, w, o, j0, z),
-                6 => tile::<6, C>(x, r0, i, w, o, j0, z),
-                5 => tile::<5, C>(x, r0, i, w, o, j0, z),
-                4 => tile::<4, C>(x, r0, i, w, o, j0, z),
-                3 => tile::<3, C>(x, r0, i, w, o, j0, z),
-                2 => tile::<2, C>(x, r0, i, w, o, j0, z),
-                _ => row_axpy(&x[r0 * i..(r0 + 1) * i], w, o, j0..j0 + C, &mut z[r0 * o..(r0 + 1) * o]),
-            }
-            r0 += rows.min(8);
-        }
-    }
-    if full_cols < o {
-        for m in 0..r {
-            row_axpy(&x[m * i..(m + 1) * i], w, o, full_cols..o, &mut z[m * o..(m + 1) * o]);
-        }
-    }
-}
-
-/// [`layer_tiled`] for AVX-512: 32 registers hold 8 rows × 32 outputs.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn layer_avx512(x: &[f32], r: usize, i: usize, w: &[f32], o: usize, z: &mut [f32]) {
-    layer_tiled::<8, 32>(x, r, i, w, o, z)
-}
-
-/// One inference layer on the widest vectors this CPU has (the build targets AVX2; AVX-512 is
-/// picked at run time). FMA rounds the same at every width, so the choice never changes a result.
-fn infer_layer(x: &[f32], r: usize, i: usize, w: &[f32], o: usize, z: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    if cfg!(target_feature = "fma") && std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU supports AVX-512F, checked just above.
-        return unsafe { layer_avx512(x, r, i, w, o, z) };
-    }
-    // 6 rows × 16 outputs = 12 AVX accumulators, which with two weight vectors and a broadcast
-    // still fit the 16 registers.
-    layer_tiled::<6, 16>(x, r, i, w, o, z)
-}
-
-/// Inference forward pass of one head on `n` rows of `x`, returning `[n, A]` Q-values; a row's
-/// values are bit for bit the same alone or in a batch (see [`infer_layer`]), so an evaluation that
-/// steps many episodes in lockstep decides exactly as one episode at a time would. (Training uses
-/// the GEMM path of [`head_forward`], whose summation order depends on its blocking.)
-fn infer_rows(
-    p: &HeadParams,
-    d: &[(usize, usize); LAYERS],
-    affine: &[[f32; 2]; OBS_MAX],
-    x: &[f32],
-    n: usize,
-) -> Vec<f32> {
-    let mut cur = Vec::new();
-    map_input(affine, x, n, d[0].0, &mut cur);
-    let mut nxt = Vec::new();
-    for (l, &(i, o)) in d.iter().enumerate() {
-        nxt.clear();
-        nxt.resize(n * o, 0f32);
-        infer_layer(&cur, n, i, &p.w[l], o, &mut nxt);
-        bias_relu(&mut nxt, &p.b[l], l + 1 < LAYERS);
-        std::mem::swap(&mut cur, &mut nxt);
-    }
-    cur
-}
-
-/// The fixed input map `a·x + b` of every observation number, into `out`.
-fn map_input(affine: &[[f32; 2]; OBS_MAX], x: &[f32], n: usize, d0: usize, out: &mut Vec<f32>) {
-    out.clear();
-    out.extend(x[..n * d0].iter().enumerate().map(|(k, &v)| {
-        let [a, b] = affine[k % d0];
-        a * v + b
-    }));
-}
-
-/// Add the bias to every row of `z`, then ReLU for hidden layers (a select, so it vectorises).
-fn bias_relu(z: &mut [f32], bias: &[f32], relu: bool) {
-    for row in z.chunks_exact_mut(bias.len()) {
-        for (v, b) in row.iter_mut().zip(bias) {
-            let t = *v + b;
-            *v = if relu && t < 0.0 { 0.0 } else { t };
-        }
-    }
-}
-
-/// `c[m×n] = a[m×k]·b[k×n] (+ c if accumulate)`, with explicit strides so transposes cost nothing.
-#[allow(clippy::too_many_arguments)]
-fn gemm(
-    m: usize,
-    k: usize,
-    n: usize,
-    a: &[f32],
-    rsa: usize,
-    csa: usize,
-    b: &[f32],
-    rsb: usize,
-    csb: usize,
-    c: &mut [f32],
-) {
-    debug_assert!(c.len() >= m * n);
-    // SAFETY: the slices cover every element the strides address (checked by the callers' shapes),
-    // and `c` does not alias `a` or `b`.
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            rsa as isize,
-            csa as isize,
-            b.as_ptr(),
-            rsb as isize,
-            csb as isize,
-            0.0,
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        )
-    }
-}
-
-/// Training forward pass of one head on `n` rows of `x`; `acts[l]` receives layer l's input (for backward),
-/// the returned buffer holds the `[n, A]` Q-values.
-fn head_forward(
-    p: &HeadParams,
-    d: &[(usize, usize); LAYERS],
-    affine: &[[f32; 2]; OBS_MAX],
-    x: &[f32],
-    n: usize,
-    acts: &mut [Vec<f32>; LAYERS],
-) -> Vec<f32> {
-    map_input(affine, x, n, d[0].0, &mut acts[0]);
-    let mut out = Vec::new();
-    for l in 0..LAYERS {
-        let (i, o) = d[l];
-        let mut z = vec![0f32; n * o];
-        gemm(n, i, o, &acts[l], i, 1, &p.w[l], o, 1, &mut z);
-        bias_relu(&mut z, &p.b[l], l + 1 < LAYERS);
-        if l + 1 < LAYERS {
-            acts[l + 1] = z;
-        } else {
-            out = z;
-        }
-    }
-    out
-}
-
-/// Gradients of one head given dL/dQ `g: [n, A]` and the stored layer inputs.
-fn head_backward(
-    p: &HeadParams,
-    d: &[(usize, usize); LAYERS],
-    acts: &[Vec<f32>; LAYERS],
-    mut g: Vec<f32>,
-    n: usize,
-    grads: &mut HeadParams,
-) {
-    for l in (0..LAYERS).rev() {
-        let (i, o) = d[l];
-        // dW = acts[l]^T · g  ([i, n] · [n, o]); acts[l] is [n, i] row-major, read transposed.
-        gemm(i, n, o, &acts[l], 1, i, &g, o, 1, &mut grads.w[l]);
-        let gb = &mut grads.b[l];
-        gb.iter_mut().for_each(|v| *v = 0.0);
-        for row in g.chunks_exact(o) {
-            for (acc, v) in gb.iter_mut().zip(row) {
-                *acc += v;
-            }
-        }
-        if l > 0 {
-            // dX = g · W^T ([n, o] · [o, i]); W is [i, o] row-major, read transposed. Then ReLU mask.
-            let mut gx = vec![0f32; n * i];
-            gemm(n, o, i, &g, o, 1, &p.w[l], 1, o, &mut gx);
-            // A select, not a conditional store, so the loop vectorises (the branch mispredicted
-            // about half the time: which units are off is data).
-            for (v, a) in gx.iter_mut().zip(&acts[l]) {
-                *v = if *a <= 0.0 { 0.0 } else { *v };
-            }
-            g = gx;
-        }
-    }
-}
-
 /// Everything one head owns: online and target weights, Adam moments, scratch.
 #[derive(Clone, Debug)]
 struct Head {
@@ -422,6 +171,135 @@ struct Head {
     v: HeadParams,
     grads: HeadParams,
     acts: [Vec<f32>; LAYERS],
+}
+
+/// What every head's forward/backward pass of one step shares.
+struct Pass {
+    cfg: NetConfig,
+    mode: TargetMode,
+    bounds: [f32; 2],
+    discounts: Vec<f32>,
+    /// States then next states, row-major (Double and Bounded targets only).
+    both: Vec<f32>,
+}
+
+/// One Adam step's constants (bias correction folded into the step size).
+struct Adam {
+    lr_t: f32,
+    b1: f32,
+    b2: f32,
+    eps: f32,
+    /// Gradient-clip factor.
+    scale: f32,
+    tau: f32,
+}
+
+impl Adam {
+    fn at(tc: &TrainConfig, t: u64, scale: f32) -> Adam {
+        let t = t as i32;
+        Adam {
+            lr_t: (tc.lr * (1.0 - tc.adam_beta2.powi(t)).sqrt() / (1.0 - tc.adam_beta1.powi(t))) as f32,
+            b1: tc.adam_beta1 as f32,
+            b2: tc.adam_beta2 as f32,
+            eps: tc.adam_eps as f32,
+            scale,
+            tau: tc.target_tau as f32,
+        }
+    }
+}
+
+impl Head {
+    /// Forward, TD errors and backward for head `e`: its TD errors, loss and Σ gradient².
+    fn learn(&mut self, e: usize, pass: &Pass, batch: &TrainBatch) -> (Vec<f32>, f32, f64) {
+        let (cfg, bsz) = (&pass.cfg, batch.len());
+        let (d, a_n, affine) = (dims(cfg), cfg.n_actions, &cfg.input_affine);
+        // The states come first in `both`, so the stored layer inputs the backward pass reads
+        // are their rows.
+        let (mut q, mut qo) = match pass.mode {
+            TargetMode::Double | TargetMode::Bounded => {
+                let mut q = head_forward(&self.online, &d, affine, &pass.both, 2 * bsz, &mut self.acts);
+                let qo = q.split_off(bsz * a_n);
+                (q, Some(qo))
+            }
+            TargetMode::Baseline => (
+                head_forward(&self.online, &d, affine, &batch.states, bsz, &mut self.acts),
+                None,
+            ),
+        };
+        let mut scratch: [Vec<f32>; LAYERS] = Default::default();
+        let mut qt = head_forward(&self.target, &d, affine, &batch.next_states, bsz, &mut scratch);
+        // The prior is part of every Q the head reports (online and target alike); the
+        // gradient below flows only into the trained network.
+        if let Some(p) = self.prior.as_ref() {
+            let pd = dims_h(cfg, cfg.prior_hidden);
+            let ps = head_forward(p, &pd, affine, &batch.states, bsz, &mut scratch);
+            let pn = head_forward(p, &pd, affine, &batch.next_states, bsz, &mut scratch);
+            let k = cfg.prior_scale;
+            q.iter_mut().zip(&ps).for_each(|(v, p)| *v += k * p);
+            qt.iter_mut().zip(&pn).for_each(|(v, p)| *v += k * p);
+            if let Some(qo) = qo.as_mut() {
+                qo.iter_mut().zip(&pn).for_each(|(v, p)| *v += k * p);
+            }
+        }
+        let hq = td::HeadQ {
+            q: &q,
+            target_next: &qt,
+            online_next: qo.as_deref(),
+        };
+        let td::HeadLoss { tds, loss, grad: g } =
+            td::head_loss(e, a_n, pass.mode, pass.bounds, &pass.discounts, batch, &hq);
+        let acts = std::mem::take(&mut self.acts);
+        head_backward(&self.online, &d, &acts, g, bsz, &mut self.grads);
+        self.acts = acts;
+        let sq: f64 = self.grads.w.iter().chain(&self.grads.b).map(|g| sum_sq(g)).sum();
+        (tds, loss, sq)
+    }
+
+    /// Adam on the online weights with the clipped gradient, then target ← target + τ·(online − target).
+    fn adam(&mut self, a: &Adam) {
+        let Head {
+            online,
+            target,
+            m,
+            v,
+            grads,
+            ..
+        } = self;
+        for (((p, m), v), g) in online
+            .w
+            .iter_mut()
+            .chain(online.b.iter_mut())
+            .zip(m.w.iter_mut().chain(m.b.iter_mut()))
+            .zip(v.w.iter_mut().chain(v.b.iter_mut()))
+            .zip(grads.w.iter().chain(grads.b.iter()))
+        {
+            for (((p, m), v), g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+                let g = g * a.scale;
+                // Where a gradient is exactly zero (a dead unit) the moments decay
+                // geometrically through the subnormal floats, which x86 computes in microcode:
+                // in real training that made this loop three times slower than on random data.
+                // Below MOMENT_FLOOR a moment moves no weight (lr·m/(√v + ε) < 1e-25), so it
+                // is set to zero instead.
+                let mn = a.b1 * *m + (1.0 - a.b1) * g;
+                let vn = a.b2 * *v + (1.0 - a.b2) * g * g;
+                *m = if mn.abs() < MOMENT_FLOOR { 0.0 } else { mn };
+                *v = if vn < MOMENT_FLOOR { 0.0 } else { vn };
+                *p -= a.lr_t * *m / (v.sqrt() + a.eps);
+            }
+        }
+        if a.tau > 0.0 {
+            for (t, p) in target
+                .w
+                .iter_mut()
+                .chain(target.b.iter_mut())
+                .zip(online.w.iter().chain(&online.b))
+            {
+                for (t, p) in t.iter_mut().zip(p) {
+                    *t += a.tau * (p - *t);
+                }
+            }
+        }
+    }
 }
 
 /// One batch for a training step, column by column (row-major states).
@@ -474,21 +352,6 @@ pub struct Ensemble {
     pub train: TrainConfig,
     heads: Vec<Head>,
     pub updates: u64,
-}
-
-/// Σ v² over `v`, in 16 interleaved f32 lanes (vectorised; a single running f64 sum is a chain of
-/// dependent adds and cost about a tenth of an update), the lanes added in f64. Deterministic: the
-/// order depends only on the length.
-fn sum_sq(v: &[f32]) -> f64 {
-    let mut lanes = [0f32; 16];
-    let mut chunks = v.chunks_exact(16);
-    for c in &mut chunks {
-        for (l, x) in lanes.iter_mut().zip(c) {
-            *l += x * x;
-        }
-    }
-    let tail: f64 = chunks.remainder().iter().map(|&x| (x as f64) * (x as f64)).sum();
-    lanes.iter().map(|&l| l as f64).sum::<f64>() + tail
 }
 
 /// Adam moments smaller than this are zero (see the Adam loop in `Ensemble::step`).
@@ -626,79 +489,25 @@ impl Ensemble {
     /// One TD update on `batch`; returns the loss, new priorities and the pre-clip gradient norm.
     pub fn step(&mut self, batch: &TrainBatch) -> Result<StepReport, NetError> {
         use rayon::prelude::*;
-        let (a_n, bsz) = (self.cfg.n_actions, batch.len());
-        let d = dims(&self.cfg);
-        let (gamma, mode) = (self.train.gamma, self.train.target_mode);
-        let affine = self.cfg.input_affine;
-        let cfg = self.cfg;
-        let self_bounds = self.train.q_bounds;
-        // Phase 1 (parallel over heads): forward, TD errors, backward.
-        if !batch.horizons.is_empty() && batch.horizons.len() != bsz {
-            return Err(NetError::Config(format!(
-                "{} horizons for {bsz} transitions",
-                batch.horizons.len()
-            )));
-        }
-        let discounts = td::discounts(gamma, &batch.horizons, bsz);
-        if mode == TargetMode::Bounded && batch.next_allowed.len() != bsz {
-            return Err(NetError::Config(format!(
-                "the bounded target needs one allowed-action mask per transition, got {} for {bsz}",
-                batch.next_allowed.len()
-            )));
-        }
-        let both = match mode {
-            TargetMode::Double | TargetMode::Bounded => {
-                [batch.states.as_slice(), batch.next_states.as_slice()].concat()
-            }
-            TargetMode::Baseline => Vec::new(),
+        let bsz = batch.len();
+        self.check_batch(batch)?;
+        let pass = Pass {
+            cfg: self.cfg,
+            mode: self.train.target_mode,
+            bounds: self.train.q_bounds,
+            discounts: td::discounts(self.train.gamma, &batch.horizons, bsz),
+            // Double DQN runs the online network on states and next states in one pass.
+            both: match self.train.target_mode {
+                TargetMode::Double | TargetMode::Bounded => [batch.states.as_slice(), &batch.next_states].concat(),
+                TargetMode::Baseline => Vec::new(),
+            },
         };
+        // Phase 1 (parallel over heads): forward, TD errors, backward.
         let per_head: Vec<(Vec<f32>, f32, f64)> = self
             .heads
             .par_iter_mut()
             .enumerate()
-            .map(|(e, h)| {
-                // Double DQN runs the online network on states and next states in one pass (one
-                // packing of each weight matrix); the states come first, so the stored layer inputs
-                // the backward pass reads are their rows.
-                let (mut q, mut qo) = match mode {
-                    TargetMode::Double | TargetMode::Bounded => {
-                        let mut q = head_forward(&h.online, &d, &affine, &both, 2 * bsz, &mut h.acts);
-                        let qo = q.split_off(bsz * a_n);
-                        (q, Some(qo))
-                    }
-                    TargetMode::Baseline => (
-                        head_forward(&h.online, &d, &affine, &batch.states, bsz, &mut h.acts),
-                        None,
-                    ),
-                };
-                let mut scratch: [Vec<f32>; LAYERS] = Default::default();
-                let mut qt = head_forward(&h.target, &d, &affine, &batch.next_states, bsz, &mut scratch);
-                // The prior is part of every Q the head reports (online and target alike); the
-                // gradient below flows only into the trained network.
-                if let Some(p) = h.prior.as_ref() {
-                    let pd = dims_h(&cfg, cfg.prior_hidden);
-                    let ps = head_forward(p, &pd, &affine, &batch.states, bsz, &mut scratch);
-                    let pn = head_forward(p, &pd, &affine, &batch.next_states, bsz, &mut scratch);
-                    let k = cfg.prior_scale;
-                    q.iter_mut().zip(&ps).for_each(|(v, p)| *v += k * p);
-                    qt.iter_mut().zip(&pn).for_each(|(v, p)| *v += k * p);
-                    if let Some(qo) = qo.as_mut() {
-                        qo.iter_mut().zip(&pn).for_each(|(v, p)| *v += k * p);
-                    }
-                }
-                let hq = td::HeadQ {
-                    q: &q,
-                    target_next: &qt,
-                    online_next: qo.as_deref(),
-                };
-                let td::HeadLoss { tds, loss, grad: g } =
-                    td::head_loss(e, a_n, mode, self_bounds, &discounts, batch, &hq);
-                let acts = std::mem::take(&mut h.acts);
-                head_backward(&h.online, &d, &acts, g, bsz, &mut h.grads);
-                h.acts = acts;
-                let sq: f64 = h.grads.w.iter().chain(&h.grads.b).map(|g| sum_sq(g)).sum();
-                (tds, loss, sq)
-            })
+            .map(|(e, h)| h.learn(e, &pass, batch))
             .collect();
         let norm = per_head.iter().map(|p| p.2).sum::<f64>().sqrt();
         let scale = if norm > self.train.grad_clip {
@@ -706,58 +515,11 @@ impl Ensemble {
         } else {
             1.0
         };
-        // Phase 2 (parallel over heads): Adam.
-        let t = (self.updates + 1) as i32;
-        let tc = self.train;
-        let tau = tc.target_tau as f32;
-        let lr_t = (tc.lr * (1.0 - tc.adam_beta2.powi(t)).sqrt() / (1.0 - tc.adam_beta1.powi(t))) as f32;
-        let (b1, b2, eps) = (tc.adam_beta1 as f32, tc.adam_beta2 as f32, tc.adam_eps as f32);
-        self.heads.par_iter_mut().for_each(|h| {
-            let Head {
-                online,
-                target,
-                m,
-                v,
-                grads,
-                ..
-            } = h;
-            for (((p, m), v), g) in online
-                .w
-                .iter_mut()
-                .chain(online.b.iter_mut())
-                .zip(m.w.iter_mut().chain(m.b.iter_mut()))
-                .zip(v.w.iter_mut().chain(v.b.iter_mut()))
-                .zip(grads.w.iter().chain(grads.b.iter()))
-            {
-                for (((p, m), v), g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
-                    let g = g * scale;
-                    // Where a gradient is exactly zero (a dead unit) the moments decay
-                    // geometrically through the subnormal floats, which x86 computes in microcode:
-                    // in real training that made this loop three times slower than on random data.
-                    // Below MOMENT_FLOOR a moment moves no weight (lr·m/(√v + ε) < 1e-25), so it
-                    // is set to zero instead.
-                    let mn = b1 * *m + (1.0 - b1) * g;
-                    let vn = b2 * *v + (1.0 - b2) * g * g;
-                    *m = if mn.abs() < MOMENT_FLOOR { 0.0 } else { mn };
-                    *v = if vn < MOMENT_FLOOR { 0.0 } else { vn };
-                    *p -= lr_t * *m / (v.sqrt() + eps);
-                }
-            }
-            if tau > 0.0 {
-                for (t, p) in target
-                    .w
-                    .iter_mut()
-                    .chain(target.b.iter_mut())
-                    .zip(online.w.iter().chain(&online.b))
-                {
-                    for (t, p) in t.iter_mut().zip(p) {
-                        *t += tau * (p - *t);
-                    }
-                }
-            }
-        });
+        // Phase 2 (parallel over heads): Adam, then the Polyak target.
+        let adam = Adam::at(&self.train, self.updates + 1, scale);
+        self.heads.par_iter_mut().for_each(|h| h.adam(&adam));
         self.updates += 1;
-        if tau == 0.0 && self.updates.is_multiple_of(self.train.target_every) {
+        if adam.tau == 0.0 && self.updates.is_multiple_of(self.train.target_every) {
             for h in &mut self.heads {
                 h.target = h.online.clone();
             }
@@ -776,150 +538,22 @@ impl Ensemble {
         })
     }
 
-    /// All tensors by checkpoint name: `{online,target,adam_m,adam_v}.fc{1..4}.{weight,bias}`, weights
-    /// `[E, in, out]`, biases `[E, out]`; with a prior also `prior.fc{1..4}.*` (width `prior_hidden`).
-    pub fn tensors(&self) -> Result<HashMap<String, Tensor>, NetError> {
-        let d = dims(&self.cfg);
-        let e = self.cfg.heads;
-        let mut map = HashMap::new();
-        type Part = fn(&Head) -> &HeadParams;
-        let parts: [(&str, Part); 4] = [
-            ("online", |h| &h.online),
-            ("target", |h| &h.target),
-            ("adam_m", |h| &h.m),
-            ("adam_v", |h| &h.v),
-        ];
-        let pd = dims_h(&self.cfg, self.cfg.prior_hidden);
-        let prior: Option<(&str, Part)> =
-            (self.cfg.prior_scale > 0.0).then_some(("prior", |h: &Head| h.prior.as_ref().unwrap()));
-        for (prefix, get) in parts.into_iter().chain(prior) {
-            let d = if prefix == "prior" { &pd } else { &d };
-            for (l, &(i, o)) in d.iter().enumerate() {
-                let w: Vec<f32> = self.heads.iter().flat_map(|h| get(h).w[l].iter().copied()).collect();
-                let b: Vec<f32> = self.heads.iter().flat_map(|h| get(h).b[l].iter().copied()).collect();
-                map.insert(
-                    format!("{prefix}.fc{}.weight", l + 1),
-                    Tensor::from_vec(w, (e, i, o), &Device::Cpu)?,
-                );
-                map.insert(
-                    format!("{prefix}.fc{}.bias", l + 1),
-                    Tensor::from_vec(b, (e, o), &Device::Cpu)?,
-                );
-            }
+    /// The batch's optional columns must have one entry per transition where they are used.
+    fn check_batch(&self, batch: &TrainBatch) -> Result<(), NetError> {
+        let bsz = batch.len();
+        if !batch.horizons.is_empty() && batch.horizons.len() != bsz {
+            return Err(NetError::Config(format!(
+                "{} horizons for {bsz} transitions",
+                batch.horizons.len()
+            )));
         }
-        Ok(map)
-    }
-
-    /// Write weights, target and optimizer moments as one safetensors file (atomically).
-    pub fn save(&self, path: &std::path::Path) -> Result<(), NetError> {
-        let bad = |reason: String| NetError::Checkpoint {
-            path: path.display().to_string(),
-            reason,
-        };
-        let bytes = safetensors::serialize(self.tensors()?, None).map_err(|e| bad(e.to_string()))?;
-        files::write_atomic(path, &bytes).map_err(|e| bad(e.to_string()))
-    }
-
-    /// Load a file written by [`save`](Self::save); every tensor's presence, dtype and shape is checked
-    /// against `cfg` before anything is built.
-    pub fn load(
-        cfg: NetConfig,
-        train: TrainConfig,
-        updates: u64,
-        path: &std::path::Path,
-    ) -> Result<Ensemble, NetError> {
-        let p = path.display().to_string();
-        let bytes = std::fs::read(path).map_err(|e| NetError::Checkpoint {
-            path: p.clone(),
-            reason: e.to_string(),
-        })?;
-        Ensemble::from_bytes(cfg, train, updates, &bytes, Parts::All).map_err(|e| match e {
-            NetError::Checkpoint { reason, .. } => NetError::Checkpoint { path: p, reason },
-            e => e,
-        })
-    }
-
-    /// The online networks alone (`online.fc*`) as safetensors bytes: what an actor needs to act.
-    pub fn online_to_bytes(&self) -> Result<Vec<u8>, NetError> {
-        let map: Vec<(String, Tensor)> = self
-            .tensors()?
-            .into_iter()
-            .filter(|(k, _)| k.starts_with("online.") || k.starts_with("prior."))
-            .collect();
-        safetensors::serialize(map, None).map_err(|e| NetError::Checkpoint {
-            path: "<memory>".into(),
-            reason: e.to_string(),
-        })
-    }
-
-    /// Rebuild from safetensors bytes holding `parts`; shapes and dtypes are checked against `cfg`.
-    /// With [`Parts::Online`] the targets copy the online weights and the optimizer starts fresh.
-    pub fn from_bytes(
-        cfg: NetConfig,
-        train: TrainConfig,
-        updates: u64,
-        bytes: &[u8],
-        parts: Parts,
-    ) -> Result<Ensemble, NetError> {
-        let bad = |reason: String| NetError::Checkpoint {
-            path: "<memory>".into(),
-            reason,
-        };
-        let map = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)
-            .map_err(|e| bad(format!("not a readable safetensors file ({e})")))?;
-        let d = dims(&cfg);
-        let e = cfg.heads;
-        let mut net = Ensemble::build(cfg, train, None)?;
-        net.updates = updates;
-        let prefixes: &[(&str, usize)] = match parts {
-            Parts::All => &[("online", 0), ("target", 1), ("adam_m", 2), ("adam_v", 3)],
-            Parts::Online => &[("online", 0)],
-        };
-        let pd = dims_h(&cfg, cfg.prior_hidden);
-        let with_prior: &[(&str, usize)] = if cfg.prior_scale > 0.0 { &[("prior", 4)] } else { &[] };
-        for &(prefix, which) in prefixes.iter().chain(with_prior) {
-            let d = if which == 4 { &pd } else { &d };
-            for (l, &(i, o)) in d.iter().enumerate() {
-                for (kind, shape) in [("weight", vec![e, i, o]), ("bias", vec![e, o])] {
-                    let name = format!("{prefix}.fc{}.{kind}", l + 1);
-                    let t = map.get(&name).ok_or_else(|| bad(format!("missing tensor {name}")))?;
-                    if t.dims() != shape.as_slice() || t.dtype() != DType::F32 {
-                        return Err(bad(format!(
-                            "tensor {name} has shape {:?} ({:?}), expected {shape:?} (f32)",
-                            t.dims(),
-                            t.dtype()
-                        )));
-                    }
-                    let flat = t.flatten_all()?.to_vec1::<f32>()?;
-                    // A NaN or infinite weight would act silently (argmax over NaN is arbitrary).
-                    if let Some(k) = flat.iter().position(|v| !v.is_finite()) {
-                        return Err(bad(format!(
-                            "tensor {name} holds a non-finite value ({}) at index {k}",
-                            flat[k]
-                        )));
-                    }
-                    let per = flat.len() / e;
-                    for (h, chunk) in net.heads.iter_mut().zip(flat.chunks_exact(per)) {
-                        let hp = match which {
-                            0 => &mut h.online,
-                            1 => &mut h.target,
-                            2 => &mut h.m,
-                            3 => &mut h.v,
-                            _ => h.prior.as_mut().expect("build() makes priors when prior_scale > 0"),
-                        };
-                        let dst = if kind == "weight" { &mut hp.w[l] } else { &mut hp.b[l] };
-                        dst.copy_from_slice(chunk);
-                    }
-                }
-            }
+        if self.train.target_mode == TargetMode::Bounded && batch.next_allowed.len() != bsz {
+            return Err(NetError::Config(format!(
+                "the bounded target needs one allowed-action mask per transition, got {} for {bsz}",
+                batch.next_allowed.len()
+            )));
         }
-        if parts == Parts::Online {
-            for h in &mut net.heads {
-                // Adam moments stay as `build` made them: zero.
-                h.target = h.online.clone();
-            }
-        }
-        Ok(net)
+        Ok(())
     }
 
     /// Gradient of the last step (tests).

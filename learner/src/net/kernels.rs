@@ -1,0 +1,273 @@
+//! The ensemble's arithmetic: dense layers over `matrixmultiply` GEMMs (strided, so every
+//! transpose is free), a register-tiled inference path that gives each row the same bits alone or
+//! in a batch, forward and backward passes of one head, and a vectorised sum of squares.
+
+use super::{dims_h, HeadParams, NetConfig, LAYERS, OBS_MAX};
+
+/// `q += scale * prior(x)` for inference (a no-op without a prior).
+pub(super) fn add_prior(q: &mut [f32], prior: Option<&HeadParams>, cfg: &NetConfig, x: &[f32], n: usize) {
+    if let Some(p) = prior {
+        let pd = dims_h(cfg, cfg.prior_hidden);
+        let out = infer_rows(p, &pd, &cfg.input_affine, x, n);
+        for (qv, pv) in q.iter_mut().zip(out) {
+            *qv += cfg.prior_scale * pv;
+        }
+    }
+}
+
+/// `z + x·w`, fused where the CPU has FMA. Both inference kernels below accumulate through this one
+/// function, in input order, which is what makes them agree bit for bit.
+#[inline(always)]
+fn madd(x: f32, w: f32, z: f32) -> f32 {
+    if cfg!(target_feature = "fma") {
+        x.mul_add(w, z)
+    } else {
+        z + x * w
+    }
+}
+
+/// `z[r, cols] += x[r, :] · w[:, cols]` for one row, skipping zero inputs (the matrix-vector case:
+/// about half the hidden units are off after ReLU, and their weight rows need not be read).
+#[inline(always)]
+fn row_axpy(x: &[f32], w: &[f32], o: usize, cols: std::ops::Range<usize>, z: &mut [f32]) {
+    for (k, &xi) in x.iter().enumerate() {
+        if xi == 0.0 {
+            continue;
+        }
+        let wrow = &w[k * o + cols.start..k * o + cols.end];
+        for (zv, &wv) in z[cols.clone()].iter_mut().zip(wrow) {
+            *zv = madd(xi, wv, *zv);
+        }
+    }
+}
+
+/// `R` rows from `r0` times the weight columns `j0..j0 + C`, accumulated in registers.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn tile<const R: usize, const C: usize>(x: &[f32], r0: usize, i: usize, w: &[f32], o: usize, j0: usize, z: &mut [f32]) {
+    let mut acc = [[0f32; C]; R];
+    for k in 0..i {
+        let wk: &[f32; C] = w[k * o + j0..k * o + j0 + C].try_into().expect("tile width");
+        for (m, accm) in acc.iter_mut().enumerate() {
+            let xv = x[(r0 + m) * i + k];
+            for (a, &wv) in accm.iter_mut().zip(wk) {
+                *a = madd(xv, wv, *a);
+            }
+        }
+    }
+    for (m, accm) in acc.iter().enumerate() {
+        z[(r0 + m) * o + j0..(r0 + m) * o + j0 + C].copy_from_slice(accm);
+    }
+}
+
+/// One layer's product `z[r, o] = x[r, i] · w[i, o]` for inference, in register tiles of up to `R`
+/// rows × `C` outputs; a lone row and the columns past the last full tile go through [`row_axpy`].
+/// Every output is accumulated through [`madd`] over the inputs in order, and skipping a zero input
+/// is exact (`z + 0·w = z` for the finite, never negative-zero sums here), so every path, and every
+/// vector width, gives the same bits: a row's result does not depend on which rows share its batch.
+#[inline(always)]
+fn layer_tiled<const R: usize, const C: usize>(x: &[f32], r: usize, i: usize, w: &[f32], o: usize, z: &mut [f32]) {
+    if r == 1 {
+        return row_axpy(x, w, o, 0..o, z);
+    }
+    let full_cols = o - o % C;
+    // Column strips outside, row blocks inside: a strip of weights (i × C floats) stays in L1
+    // while every row block passes over it.
+    for j0 in (0..full_cols).step_by(C) {
+        let mut r0 = 0;
+        while r0 < r {
+            let rows = (r - r0).min(R);
+            match rows {
+                8.. => tile::<8, C>(x, r0, i, w, o, j0, z),
+                7 => tile::<7, C>(x, r0, i, w, o, j0, z),
+                6 => tile::<6, C>(x, r0, i, w, o, j0, z),
+                5 => tile::<5, C>(x, r0, i, w, o, j0, z),
+                4 => tile::<4, C>(x, r0, i, w, o, j0, z),
+                3 => tile::<3, C>(x, r0, i, w, o, j0, z),
+                2 => tile::<2, C>(x, r0, i, w, o, j0, z),
+                _ => row_axpy(&x[r0 * i..(r0 + 1) * i], w, o, j0..j0 + C, &mut z[r0 * o..(r0 + 1) * o]),
+            }
+            r0 += rows.min(8);
+        }
+    }
+    if full_cols < o {
+        for m in 0..r {
+            row_axpy(&x[m * i..(m + 1) * i], w, o, full_cols..o, &mut z[m * o..(m + 1) * o]);
+        }
+    }
+}
+
+/// [`layer_tiled`] for AVX-512: 32 registers hold 8 rows × 32 outputs.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn layer_avx512(x: &[f32], r: usize, i: usize, w: &[f32], o: usize, z: &mut [f32]) {
+    layer_tiled::<8, 32>(x, r, i, w, o, z)
+}
+
+/// One inference layer on the widest vectors this CPU has (the build targets AVX2; AVX-512 is
+/// picked at run time). FMA rounds the same at every width, so the choice never changes a result.
+fn infer_layer(x: &[f32], r: usize, i: usize, w: &[f32], o: usize, z: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if cfg!(target_feature = "fma") && std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU supports AVX-512F, checked just above.
+        return unsafe { layer_avx512(x, r, i, w, o, z) };
+    }
+    // 6 rows × 16 outputs = 12 AVX accumulators, which with two weight vectors and a broadcast
+    // still fit the 16 registers.
+    layer_tiled::<6, 16>(x, r, i, w, o, z)
+}
+
+/// Inference forward pass of one head on `n` rows of `x`, returning `[n, A]` Q-values; a row's
+/// values are bit for bit the same alone or in a batch (see [`infer_layer`]), so an evaluation that
+/// steps many episodes in lockstep decides exactly as one episode at a time would. (Training uses
+/// the GEMM path of [`head_forward`], whose summation order depends on its blocking.)
+pub(super) fn infer_rows(
+    p: &HeadParams,
+    d: &[(usize, usize); LAYERS],
+    affine: &[[f32; 2]; OBS_MAX],
+    x: &[f32],
+    n: usize,
+) -> Vec<f32> {
+    let mut cur = Vec::new();
+    map_input(affine, x, n, d[0].0, &mut cur);
+    let mut nxt = Vec::new();
+    for (l, &(i, o)) in d.iter().enumerate() {
+        nxt.clear();
+        nxt.resize(n * o, 0f32);
+        infer_layer(&cur, n, i, &p.w[l], o, &mut nxt);
+        bias_relu(&mut nxt, &p.b[l], l + 1 < LAYERS);
+        std::mem::swap(&mut cur, &mut nxt);
+    }
+    cur
+}
+
+/// The fixed input map `a·x + b` of every observation number, into `out`.
+fn map_input(affine: &[[f32; 2]; OBS_MAX], x: &[f32], n: usize, d0: usize, out: &mut Vec<f32>) {
+    out.clear();
+    out.extend(x[..n * d0].iter().enumerate().map(|(k, &v)| {
+        let [a, b] = affine[k % d0];
+        a * v + b
+    }));
+}
+
+/// Add the bias to every row of `z`, then ReLU for hidden layers (a select, so it vectorises).
+fn bias_relu(z: &mut [f32], bias: &[f32], relu: bool) {
+    for row in z.chunks_exact_mut(bias.len()) {
+        for (v, b) in row.iter_mut().zip(bias) {
+            let t = *v + b;
+            *v = if relu && t < 0.0 { 0.0 } else { t };
+        }
+    }
+}
+
+/// `c[m×n] = a[m×k]·b[k×n] (+ c if accumulate)`, with explicit strides so transposes cost nothing.
+#[allow(clippy::too_many_arguments)]
+fn gemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f32],
+    rsa: usize,
+    csa: usize,
+    b: &[f32],
+    rsb: usize,
+    csb: usize,
+    c: &mut [f32],
+) {
+    debug_assert!(c.len() >= m * n);
+    // SAFETY: the slices cover every element the strides address (checked by the callers' shapes),
+    // and `c` does not alias `a` or `b`.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.as_ptr(),
+            rsa as isize,
+            csa as isize,
+            b.as_ptr(),
+            rsb as isize,
+            csb as isize,
+            0.0,
+            c.as_mut_ptr(),
+            n as isize,
+            1,
+        )
+    }
+}
+
+/// Training forward pass of one head on `n` rows of `x`; `acts[l]` receives layer l's input (for backward),
+/// the returned buffer holds the `[n, A]` Q-values.
+pub(super) fn head_forward(
+    p: &HeadParams,
+    d: &[(usize, usize); LAYERS],
+    affine: &[[f32; 2]; OBS_MAX],
+    x: &[f32],
+    n: usize,
+    acts: &mut [Vec<f32>; LAYERS],
+) -> Vec<f32> {
+    map_input(affine, x, n, d[0].0, &mut acts[0]);
+    let mut out = Vec::new();
+    for l in 0..LAYERS {
+        let (i, o) = d[l];
+        let mut z = vec![0f32; n * o];
+        gemm(n, i, o, &acts[l], i, 1, &p.w[l], o, 1, &mut z);
+        bias_relu(&mut z, &p.b[l], l + 1 < LAYERS);
+        if l + 1 < LAYERS {
+            acts[l + 1] = z;
+        } else {
+            out = z;
+        }
+    }
+    out
+}
+
+/// Gradients of one head given dL/dQ `g: [n, A]` and the stored layer inputs.
+pub(super) fn head_backward(
+    p: &HeadParams,
+    d: &[(usize, usize); LAYERS],
+    acts: &[Vec<f32>; LAYERS],
+    mut g: Vec<f32>,
+    n: usize,
+    grads: &mut HeadParams,
+) {
+    for l in (0..LAYERS).rev() {
+        let (i, o) = d[l];
+        // dW = acts[l]^T · g  ([i, n] · [n, o]); acts[l] is [n, i] row-major, read transposed.
+        gemm(i, n, o, &acts[l], 1, i, &g, o, 1, &mut grads.w[l]);
+        let gb = &mut grads.b[l];
+        gb.iter_mut().for_each(|v| *v = 0.0);
+        for row in g.chunks_exact(o) {
+            for (acc, v) in gb.iter_mut().zip(row) {
+                *acc += v;
+            }
+        }
+        if l > 0 {
+            // dX = g · W^T ([n, o] · [o, i]); W is [i, o] row-major, read transposed. Then ReLU mask.
+            let mut gx = vec![0f32; n * i];
+            gemm(n, o, i, &g, o, 1, &p.w[l], 1, o, &mut gx);
+            // A select, not a conditional store, so the loop vectorises (the branch mispredicted
+            // about half the time: which units are off is data).
+            for (v, a) in gx.iter_mut().zip(&acts[l]) {
+                *v = if *a <= 0.0 { 0.0 } else { *v };
+            }
+            g = gx;
+        }
+    }
+}
+
+/// Σ v² over `v`, in 16 interleaved f32 lanes (vectorised; a single running f64 sum is a chain of
+/// dependent adds and cost about a tenth of an update), the lanes added in f64. Deterministic: the
+/// order depends only on the length.
+pub(super) fn sum_sq(v: &[f32]) -> f64 {
+    let mut lanes = [0f32; 16];
+    let mut chunks = v.chunks_exact(16);
+    for c in &mut chunks {
+        for (l, x) in lanes.iter_mut().zip(c) {
+            *l += x * x;
+        }
+    }
+    let tail: f64 = chunks.remainder().iter().map(|&x| (x as f64) * (x as f64)).sum();
+    lanes.iter().map(|&l| l as f64).sum::<f64>() + tail
+}
