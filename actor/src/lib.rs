@@ -7,6 +7,7 @@
 //! The actor needs no config files: the learner's weight messages carry the run and scenario
 //! configs, so the two cannot disagree. It acts with the configs of the first message it receives.
 
+use learner::config::RunConfig;
 use learner::rollout::{Model, Worker};
 use learner::weights::RunConfigs;
 use proto::learner::learner_client::LearnerClient;
@@ -192,38 +193,12 @@ fn act(
     counters: &Counters,
     shutdown: &AtomicBool,
 ) -> Result<ActorSummary, ActorError> {
-    // Wait for the first weights: they bring the configs.
-    let t0 = Instant::now();
-    while latest.seq.load(Ordering::Acquire) == 0 {
-        if shutdown.load(Ordering::Relaxed) {
-            return Ok(ActorSummary {
-                stopped_by: "signal before the first weights".into(),
-                ..Default::default()
-            });
-        }
-        if t0.elapsed() > opts.connect_timeout {
-            return Err(ActorError::NoLearner {
-                addr: opts.learner.clone(),
-                secs: opts.connect_timeout.as_secs_f64(),
-                last: latest.last_error.lock().unwrap().clone(),
-            });
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let configs = latest
-        .configs
-        .lock()
-        .unwrap()
-        .take()
-        .expect("configs arrive with the first weights");
-    let (run, sc) = (configs.run, Scenario::new(configs.scenario));
-    let mut seen = latest.seq.load(Ordering::Acquire);
-    let mut model = latest
-        .model
-        .lock()
-        .unwrap()
-        .clone()
-        .expect("a model arrives with its seq");
+    let Some((run, sc, mut model, mut seen)) = first_weights(opts, latest, shutdown)? else {
+        return Ok(ActorSummary {
+            stopped_by: "signal before the first weights".into(),
+            ..Default::default()
+        });
+    };
     let seed = opts
         .seed
         .unwrap_or_else(|| run.seed ^ model.version.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xac7);
@@ -272,13 +247,7 @@ fn act(
         pending.extend(out.transitions);
         summary.frames += 1;
         if let Some(o) = out.outcome {
-            summary.episodes += 1;
-            summary.successes += (o == Outcome::Success) as u64;
-            recent.push_back(o == Outcome::Success);
-            if recent.len() > 100 {
-                recent.pop_front();
-            }
-            *counters.recent.lock().unwrap() = (recent.iter().filter(|&&x| x).count() as u32, recent.len() as u32);
+            record_outcome(o, &mut summary, &mut recent, counters);
         }
         let due = pending.len() >= opts.batch || out.outcome.is_some();
         if due && !deliver_all(&mut sink, &mut pending, opts, || stop_reason(0).is_some())? {
@@ -289,10 +258,75 @@ fn act(
         counters.successes.store(summary.successes, Ordering::Relaxed);
         counters.version.store(model.version, Ordering::Relaxed);
     };
+    let undelivered = finish(&mut sink, &mut pending, worker.flush(), opts, latest)?;
+    summary.undelivered = undelivered;
+    summary.last_version = model.version;
+    summary.stopped_by = stopped_by.into();
+    Ok(summary)
+}
+
+/// The run, the scenario, the model and the weights sequence number an actor starts from.
+type FirstWeights = (RunConfig, Scenario, Arc<Model>, u64);
+
+/// Wait for the first weights (they bring the configs); `None` if a signal came first.
+fn first_weights(
+    opts: &ActorOptions,
+    latest: &Latest,
+    shutdown: &AtomicBool,
+) -> Result<Option<FirstWeights>, ActorError> {
+    let t0 = Instant::now();
+    while latest.seq.load(Ordering::Acquire) == 0 {
+        if shutdown.load(Ordering::Relaxed) {
+            return Ok(None);
+        }
+        if t0.elapsed() > opts.connect_timeout {
+            return Err(ActorError::NoLearner {
+                addr: opts.learner.clone(),
+                secs: opts.connect_timeout.as_secs_f64(),
+                last: latest.last_error.lock().unwrap().clone(),
+            });
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let configs = latest
+        .configs
+        .lock()
+        .unwrap()
+        .take()
+        .expect("configs arrive with the first weights");
+    let seen = latest.seq.load(Ordering::Acquire);
+    let model = latest
+        .model
+        .lock()
+        .unwrap()
+        .clone()
+        .expect("a model arrives with its seq");
+    Ok(Some((configs.run, Scenario::new(configs.scenario), model, seen)))
+}
+
+/// Count a finished episode, and publish the last 100 episodes' successes for the reports.
+fn record_outcome(o: Outcome, summary: &mut ActorSummary, recent: &mut VecDeque<bool>, counters: &Counters) {
+    summary.episodes += 1;
+    summary.successes += (o == Outcome::Success) as u64;
+    recent.push_back(o == Outcome::Success);
+    if recent.len() > 100 {
+        recent.pop_front();
+    }
+    *counters.recent.lock().unwrap() = (recent.iter().filter(|&&x| x).count() as u32, recent.len() as u32);
+}
+
+/// Deliver what is left when the loop ends (with `tail`, the unfinished episode's n-step window,
+/// spanning to its latest decision) and flush shared memory. Returns the transitions not taken.
+fn finish(
+    sink: &mut Sink,
+    pending: &mut Vec<Transition>,
+    tail: Vec<Transition>,
+    opts: &ActorOptions,
+    latest: &Latest,
+) -> Result<u64, ActorError> {
     let budget_done = || latest.stop.load(Ordering::Relaxed);
-    // The n-step window of the unfinished episode, spanning to its latest decision.
-    pending.extend(worker.flush());
-    deliver_all(&mut sink, &mut pending, opts, budget_done)?;
+    pending.extend(tail);
+    deliver_all(sink, pending, opts, budget_done)?;
     let mut undelivered = pending.len() as u64;
     // What still sits in shared memory: once the budget is reached the service's rate limit no
     // longer takes data, so a short flush reports the remainder rather than hiding it.
@@ -309,10 +343,7 @@ fn act(
     if undelivered > 0 {
         tracing::info!("{undelivered} transitions collected after the budget were not taken by the service");
     }
-    summary.undelivered = undelivered;
-    summary.last_version = model.version;
-    summary.stopped_by = stopped_by.into();
-    Ok(summary)
+    Ok(undelivered)
 }
 
 fn connect_sink(opts: &ActorOptions) -> Result<Sink, ActorError> {

@@ -266,28 +266,7 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     let sc = load_scenario(cli.config.as_deref())?;
     match cli.cmd {
-        Cmd::Baseline { paired, policy, json } => {
-            let (episodes, seed, threads) = paired.checked(&sc)?;
-            let name = match policy {
-                RulePolicy::Baseline => "baseline",
-                RulePolicy::Oracle => "oracle",
-                RulePolicy::Gap => "gap",
-            };
-            let pb = progress(episodes, name);
-            let t0 = Instant::now();
-            let results = match policy {
-                RulePolicy::Baseline => run_parallel(&sc, seed, episodes, threads, || sim::Baseline, || pb.inc(1)),
-                RulePolicy::Oracle => run_parallel(&sc, seed, episodes, threads, || sim::Oracle, || pb.inc(1)),
-                RulePolicy::Gap => run_parallel(&sc, seed, episodes, threads, sim::GapRule::default, || pb.inc(1)),
-            };
-            pb.finish_and_clear();
-            let report = Report::new(name, seed, &results, t0.elapsed().as_secs_f64()).grouped(&sc, &results);
-            print!("{}", report.render());
-            if let Some(p) = json {
-                write_json(&p, &report)?;
-                println!("wrote {}", p.display());
-            }
-        }
+        Cmd::Baseline { paired, policy, json } => baseline(&sc, paired, policy, json)?,
         Cmd::Trajectories { seed, step, json } => {
             let dump = eval::dump_trajectories(&sc, seed, step)?;
             write_json(&json, &dump)?;
@@ -306,26 +285,7 @@ fn main() -> Result<()> {
             ubrl,
             json,
             world,
-        } => {
-            let world = eval::World::parse(&world).map_err(anyhow::Error::msg)?;
-            let (episodes, seed, threads) = paired.checked(&run_scenario(&run, world)?)?;
-            let params = ubrl.params();
-            let rows = eval::stages::evaluate(&run, world, episodes, seed, threads, params, |what| {
-                progress(episodes, what)
-            })?;
-            print!("{}", eval::stages::render(&rows));
-            let wrote = eval::outputs::stages(&run, world, json, &rows)?;
-            let secs: Vec<f64> = rows.iter().filter_map(|r| r.eval_seconds).collect();
-            if !secs.is_empty() {
-                println!(
-                    "DRL + UBRL per stage: {:.1} s on average over {} episodes each ({threads} threads); baseline once: {:.1} s",
-                    secs.iter().sum::<f64>() / secs.len() as f64,
-                    episodes,
-                    rows[0].baseline.wall_time_s
-                );
-            }
-            println!("{wrote}");
-        }
+        } => stages(&run, paired, ubrl, json, &world)?,
         Cmd::Sweep {
             run,
             stage,
@@ -384,23 +344,7 @@ fn main() -> Result<()> {
             policy,
             ubrl,
             out,
-        } => {
-            let dir = eval::sweep::resolve_stages(&run, &[stage])?.remove(0);
-            let (name, st) = eval::load_stage(&dir)?;
-            let rec = eval::render::record(&st, &name, seed, policy, ubrl.params())?;
-            let sc = sim::Scenario::new(st.meta.scenario.clone());
-            eval::write_atomic(&out, eval::render::svg(&rec, &sc.map).as_bytes())?;
-            let json = out.with_extension("json");
-            write_json(&json, &rec)?;
-            let rl = rec.frames.iter().filter(|f| f.rl).count();
-            println!(
-                "seed {seed}: {} after {} decisions ({rl} by the RL branch); wrote {} and {}",
-                rec.outcome,
-                rec.frames.len(),
-                out.display(),
-                json.display()
-            );
-        }
+        } => render(&run, stage, seed, policy, ubrl, &out)?,
         Cmd::Q { run, stage, obs, json } => {
             let dir = eval::sweep::resolve_stages(&run, &[stage])?.remove(0);
             let d = eval::q::q_at(&dir, &obs)?;
@@ -429,20 +373,99 @@ fn main() -> Result<()> {
             eval::write_atomic(&out, lib.to_toml().as_bytes())?;
             println!("{} cases ({}); wrote {}", lib.cases.len(), lib.name, out.display());
         }
-        Cmd::Bench { seconds, json } => {
-            if !(seconds.is_finite() && seconds > 0.0) {
-                bail!("--seconds must be positive, got {seconds}");
-            }
-            let b = eval::bench_decisions(&sc, seconds);
-            println!(
-                "baseline decisions: {:.0} per second on one thread ({} decisions, {} episodes, {:.2} s)",
-                b.decisions_per_s, b.decisions, b.episodes, b.seconds
-            );
-            if let Some(p) = json {
-                write_json(&p, &b)?;
-                println!("wrote {}", p.display());
-            }
-        }
+        Cmd::Bench { seconds, json } => bench(&sc, seconds, json)?,
+    }
+    Ok(())
+}
+
+/// `eval baseline`: a rule policy on the paired seeds.
+fn baseline(sc: &sim::Scenario, paired: PairedArgs, policy: RulePolicy, json: Option<PathBuf>) -> Result<()> {
+    let (episodes, seed, threads) = paired.checked(sc)?;
+    let name = match policy {
+        RulePolicy::Baseline => "baseline",
+        RulePolicy::Oracle => "oracle",
+        RulePolicy::Gap => "gap",
+    };
+    let pb = progress(episodes, name);
+    let t0 = Instant::now();
+    let results = match policy {
+        RulePolicy::Baseline => run_parallel(sc, seed, episodes, threads, || sim::Baseline, || pb.inc(1)),
+        RulePolicy::Oracle => run_parallel(sc, seed, episodes, threads, || sim::Oracle, || pb.inc(1)),
+        RulePolicy::Gap => run_parallel(sc, seed, episodes, threads, sim::GapRule::default, || pb.inc(1)),
+    };
+    pb.finish_and_clear();
+    let report = Report::new(name, seed, &results, t0.elapsed().as_secs_f64()).grouped(sc, &results);
+    print!("{}", report.render());
+    if let Some(p) = json {
+        write_json(&p, &report)?;
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+/// `eval stages`: baseline, DRL and UBRL at every stage of a run, paired.
+fn stages(run: &Path, paired: PairedArgs, ubrl: UbrlArgs, json: Option<PathBuf>, world: &str) -> Result<()> {
+    let world = eval::World::parse(world).map_err(anyhow::Error::msg)?;
+    let (episodes, seed, threads) = paired.checked(&run_scenario(run, world)?)?;
+    let params = ubrl.params();
+    let rows = eval::stages::evaluate(run, world, episodes, seed, threads, params, |what| {
+        progress(episodes, what)
+    })?;
+    print!("{}", eval::stages::render(&rows));
+    let wrote = eval::outputs::stages(run, world, json, &rows)?;
+    let secs: Vec<f64> = rows.iter().filter_map(|r| r.eval_seconds).collect();
+    if !secs.is_empty() {
+        println!(
+            "DRL + UBRL per stage: {:.1} s on average over {} episodes each ({threads} threads); baseline once: {:.1} s",
+            secs.iter().sum::<f64>() / secs.len() as f64,
+            episodes,
+            rows[0].baseline.wall_time_s
+        );
+    }
+    println!("{wrote}");
+    Ok(())
+}
+
+/// `eval render`: one episode of a stage as an SVG storyboard and its JSON record.
+fn render(
+    run: &Path,
+    stage: String,
+    seed: u64,
+    policy: eval::render::RenderPolicy,
+    ubrl: UbrlArgs,
+    out: &Path,
+) -> Result<()> {
+    let dir = eval::sweep::resolve_stages(run, &[stage])?.remove(0);
+    let (name, st) = eval::load_stage(&dir)?;
+    let rec = eval::render::record(&st, &name, seed, policy, ubrl.params())?;
+    let sc = sim::Scenario::new(st.meta.scenario.clone());
+    eval::write_atomic(out, eval::render::svg(&rec, &sc.map).as_bytes())?;
+    let json = out.with_extension("json");
+    write_json(&json, &rec)?;
+    let rl = rec.frames.iter().filter(|f| f.rl).count();
+    println!(
+        "seed {seed}: {} after {} decisions ({rl} by the RL branch); wrote {} and {}",
+        rec.outcome,
+        rec.frames.len(),
+        out.display(),
+        json.display()
+    );
+    Ok(())
+}
+
+/// `eval bench`: baseline decisions per second on one thread.
+fn bench(sc: &sim::Scenario, seconds: f64, json: Option<PathBuf>) -> Result<()> {
+    if !(seconds.is_finite() && seconds > 0.0) {
+        bail!("--seconds must be positive, got {seconds}");
+    }
+    let b = eval::bench_decisions(sc, seconds);
+    println!(
+        "baseline decisions: {:.0} per second on one thread ({} decisions, {} episodes, {:.2} s)",
+        b.decisions_per_s, b.decisions, b.episodes, b.seconds
+    );
+    if let Some(p) = json {
+        write_json(&p, &b)?;
+        println!("wrote {}", p.display());
     }
     Ok(())
 }

@@ -168,59 +168,7 @@ fn main() -> Result<()> {
             actors,
             resume,
             stop_at,
-        } => {
-            let (dir, mut rc, sc) = cfg.load(resume)?;
-            if let Some(v) = actors {
-                rc.actors = v;
-            }
-            let pb = indicatif::ProgressBar::new(rc.frames);
-            pb.set_style(
-                indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} frames {per_sec} eta {eta} | {msg}")
-                    .unwrap(),
-            );
-            let t0 = Instant::now();
-            let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-            let stages = learner::train::train(
-                &sc,
-                &rc,
-                &dir,
-                learner::train::TrainOptions { resume, stop_at },
-                |p| {
-                    if !tty && p.frames.is_multiple_of(10_000) {
-                        eprintln!(
-                            "frames {} updates {} episodes {} recent success {:.1}% RL acting {:.1}% IS weight {:.3} grad {:.1e} |TD| {:.3} ({:.0} s)",
-                            p.frames,
-                            p.updates,
-                            p.episodes,
-                            100.0 * p.recent_success,
-                            100.0 * p.rl_share,
-                            p.diag.mean_weight,
-                            p.diag.grad_norm,
-                            p.diag.mean_abs_td,
-                            t0.elapsed().as_secs_f64()
-                        );
-                    }
-                    pb.set_position(p.frames);
-                    pb.set_message(format!(
-                        "{} updates ({:.0}/s), {} episodes, recent success {:.1}%, RL acting {:.1}%",
-                        p.updates,
-                        p.updates as f64 / t0.elapsed().as_secs_f64(),
-                        p.episodes,
-                        100.0 * p.recent_success,
-                        100.0 * p.rl_share
-                    ));
-                },
-            )?;
-            pb.finish();
-            println!(
-                "trained {} frames in {:.1} s; {} stages under {}",
-                rc.frames,
-                t0.elapsed().as_secs_f64(),
-                stages.len(),
-                dir.join("stages").display()
-            );
-            Ok(())
-        }
+        } => train(cfg, actors, resume, stop_at),
         Cmd::Serve {
             cfg,
             replay,
@@ -229,7 +177,6 @@ fn main() -> Result<()> {
             publish_every_ms,
             replay_timeout,
         } => {
-            cli::init_tracing();
             let opts = learner::serve::ServeOptions {
                 replay,
                 replay_token: auth.token.clone(),
@@ -239,52 +186,7 @@ fn main() -> Result<()> {
                 replay_timeout: Duration::from_secs_f64(replay_timeout),
                 ..Default::default()
             };
-            // Refuse bad options before anything is created on disk.
-            opts.validate()?;
-            let (dir, rc, sc) = cfg.load(true)?;
-            let stop = Arc::new(AtomicBool::new(false));
-            for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-                signal_hook::flag::register(sig, stop.clone()).context("installing signal handlers")?;
-            }
-            let t0 = Instant::now();
-            let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-            let mut last_line = Instant::now();
-            let running = learner::serve::start(&sc, &rc, &dir, &opts, stop).context("learner")?;
-            // Scripts wait for this line before starting actors.
-            println!("learner listening on {}", running.addr());
-            let stages = running
-                .run(|p| {
-                    let line = format!(
-                        "frames {}/{} ({:.0}/s) | updates {} ({:.0}/s) | version lag {} | recent success {} | {} actors | IS weight {:.3} grad {:.1e}",
-                        p.frames,
-                        p.frames_budget,
-                        p.frames_per_s,
-                        p.updates,
-                        p.updates_per_s,
-                        p.max_lag().map_or("-".into(), |l| l.to_string()),
-                        p.recent_success().map_or("-".into(), |s| format!("{:.1}%", 100.0 * s)),
-                        p.actors.len(),
-                        p.diag.mean_weight,
-                        p.diag.grad_norm
-                    );
-                    if tty {
-                        eprint!("\r\x1b[2K{line}");
-                    } else if last_line.elapsed() >= Duration::from_secs(2) {
-                        last_line = Instant::now();
-                        eprintln!("{line}");
-                    }
-                })
-                .context("learner")?;
-            if tty {
-                eprintln!();
-            }
-            println!(
-                "learner done in {:.1} s: {} stages under {}",
-                t0.elapsed().as_secs_f64(),
-                stages.len(),
-                dir.join("stages").display()
-            );
-            Ok(())
+            serve(cfg, opts)
         }
         Cmd::ReplayConfig { cfg } => {
             cli::default_sigpipe();
@@ -317,4 +219,103 @@ fn main() -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// `learner train`: single-process training with a progress bar (a log line every 10k frames off a terminal).
+fn train(cfg: RunArgs, actors: Option<usize>, resume: bool, stop_at: Option<u64>) -> Result<()> {
+    let (dir, mut rc, sc) = cfg.load(resume)?;
+    if let Some(v) = actors {
+        rc.actors = v;
+    }
+    let pb = indicatif::ProgressBar::new(rc.frames);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} frames {per_sec} eta {eta} | {msg}").unwrap(),
+    );
+    let t0 = Instant::now();
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let stages = learner::train::train(&sc, &rc, &dir, learner::train::TrainOptions { resume, stop_at }, |p| {
+        if !tty && p.frames.is_multiple_of(10_000) {
+            eprintln!(
+                    "frames {} updates {} episodes {} recent success {:.1}% RL acting {:.1}% IS weight {:.3} grad {:.1e} |TD| {:.3} ({:.0} s)",
+                    p.frames,
+                    p.updates,
+                    p.episodes,
+                    100.0 * p.recent_success,
+                    100.0 * p.rl_share,
+                    p.diag.mean_weight,
+                    p.diag.grad_norm,
+                    p.diag.mean_abs_td,
+                    t0.elapsed().as_secs_f64()
+                );
+        }
+        pb.set_position(p.frames);
+        pb.set_message(format!(
+            "{} updates ({:.0}/s), {} episodes, recent success {:.1}%, RL acting {:.1}%",
+            p.updates,
+            p.updates as f64 / t0.elapsed().as_secs_f64(),
+            p.episodes,
+            100.0 * p.recent_success,
+            100.0 * p.rl_share
+        ));
+    })?;
+    pb.finish();
+    println!(
+        "trained {} frames in {:.1} s; {} stages under {}",
+        rc.frames,
+        t0.elapsed().as_secs_f64(),
+        stages.len(),
+        dir.join("stages").display()
+    );
+    Ok(())
+}
+
+/// `learner serve`: the distributed learner until its budget (or SIGINT/SIGTERM).
+fn serve(cfg: RunArgs, opts: learner::serve::ServeOptions) -> Result<()> {
+    cli::init_tracing();
+    // Refuse bad options before anything is created on disk.
+    opts.validate()?;
+    let (dir, rc, sc) = cfg.load(true)?;
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, stop.clone()).context("installing signal handlers")?;
+    }
+    let t0 = Instant::now();
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let mut last_line = Instant::now();
+    let running = learner::serve::start(&sc, &rc, &dir, &opts, stop).context("learner")?;
+    // Scripts wait for this line before starting actors.
+    println!("learner listening on {}", running.addr());
+    let stages = running
+        .run(|p| {
+            let line = format!(
+                "frames {}/{} ({:.0}/s) | updates {} ({:.0}/s) | version lag {} | recent success {} | {} actors | IS weight {:.3} grad {:.1e}",
+                p.frames,
+                p.frames_budget,
+                p.frames_per_s,
+                p.updates,
+                p.updates_per_s,
+                p.max_lag().map_or("-".into(), |l| l.to_string()),
+                p.recent_success().map_or("-".into(), |s| format!("{:.1}%", 100.0 * s)),
+                p.actors.len(),
+                p.diag.mean_weight,
+                p.diag.grad_norm
+            );
+            if tty {
+                eprint!("\r\x1b[2K{line}");
+            } else if last_line.elapsed() >= Duration::from_secs(2) {
+                last_line = Instant::now();
+                eprintln!("{line}");
+            }
+        })
+        .context("learner")?;
+    if tty {
+        eprintln!();
+    }
+    println!(
+        "learner done in {:.1} s: {} stages under {}",
+        t0.elapsed().as_secs_f64(),
+        stages.len(),
+        dir.join("stages").display()
+    );
+    Ok(())
 }

@@ -14,7 +14,34 @@ pub fn run(json: Option<PathBuf>, stored: usize, per_actor: u64, actors: u32) ->
     if stored < 64 {
         bail!("--stored must be at least 64");
     }
-    // ---- buffer: inserts in chunks of 64 with priorities (as cpprb_bench.py does) ----
+    let (inserts_per_s, sample_update) = buffer(stored)?;
+    let rt = tokio::runtime::Runtime::new()?;
+    let total = per_actor * actors as u64;
+    let (running, ingest_rate, ingest_lost) = ingest(&rt, per_actor, actors)?;
+    let (p50, p99) = grpc(&rt, &running.grpc_addr.to_string())?;
+    rt.block_on(running.shutdown())?;
+    if let Some(p) = json {
+        let v = serde_json::json!({
+            "sample_update_batches_per_s": sample_update,
+            "inserts_per_s": inserts_per_s,
+            "stored": stored,
+            "ingest_transitions_per_s": ingest_rate,
+            "ingest_lost": ingest_lost,
+            "ingest_actors": actors,
+            "ingest_transitions": total,
+            "grpc_sample64_p50_us": p50,
+            "grpc_sample64_p99_us": p99,
+        });
+        std::fs::write(&p, serde_json::to_vec_pretty(&v)?).with_context(|| format!("writing {}", p.display()))?;
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+/// The buffer alone: inserts in chunks of 64, then sample(64) + update at `stored` items.
+/// Returns (inserts/s, batches/s).
+fn buffer(stored: usize) -> Result<(f64, f64)> {
+    // Inserts with priorities, as cpprb_bench.py does.
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut buf = PrioritizedBuffer::new(BufferConfig {
         capacity: stored,
@@ -39,7 +66,6 @@ pub fn run(json: Option<PathBuf>, stored: usize, per_actor: u64, actors: u32) ->
     }
     println!("buffer insert (chunks of 64): {inserts_per_s:.0} transitions/s");
 
-    // ---- buffer: sample(64) + update(64) at `stored` ----
     let mut batch = Batch::default();
     let mut prios = vec![0f32; 64];
     for _ in 0..1000 {
@@ -62,10 +88,13 @@ pub fn run(json: Option<PathBuf>, stored: usize, per_actor: u64, actors: u32) ->
         "buffer sample(64)+update at {} stored: {sample_update:.0} batches/s",
         buf.len()
     );
-    drop(buf);
 
-    // ---- ingest: `actors` synthetic actor processes -> service -> buffer ----
-    let rt = tokio::runtime::Runtime::new()?;
+    Ok((inserts_per_s, sample_update))
+}
+
+/// `actors` synthetic actor processes → iceoryx2 → a service started here. Returns the running
+/// service, the ingest rate and the transitions lost.
+fn ingest(rt: &tokio::runtime::Runtime, per_actor: u64, actors: u32) -> Result<(service::Running, f64, u64)> {
     let name = format!("ubrl/bench/{}", std::process::id());
     let total = per_actor * actors as u64;
     let cfg = ServeConfig {
@@ -114,11 +143,13 @@ pub fn run(json: Option<PathBuf>, stored: usize, per_actor: u64, actors: u32) ->
     if !ok {
         bail!("a synthetic actor failed");
     }
+    Ok((running, ingest_rate, ingest_lost))
+}
 
-    // ---- gRPC Sample round trips over loopback ----
-    let addr = running.grpc_addr.to_string();
+/// gRPC Sample(64) round trips over loopback: (p50, p99) in µs.
+fn grpc(rt: &tokio::runtime::Runtime, addr: &str) -> Result<(f64, f64)> {
     let (p50, p99) = rt.block_on(async {
-        let mut c = replay::client::connect(&addr, None).await?;
+        let mut c = replay::client::connect(addr, None).await?;
         let mut lat = Vec::with_capacity(3000);
         for i in 0..3200 {
             let t = Instant::now();
@@ -139,22 +170,5 @@ pub fn run(json: Option<PathBuf>, stored: usize, per_actor: u64, actors: u32) ->
         anyhow::Ok((lat[lat.len() / 2], lat[lat.len() * 99 / 100]))
     })?;
     println!("grpc Sample(64) round trip: p50 {p50:.0} us, p99 {p99:.0} us");
-    rt.block_on(running.shutdown())?;
-
-    if let Some(p) = json {
-        let v = serde_json::json!({
-            "sample_update_batches_per_s": sample_update,
-            "inserts_per_s": inserts_per_s,
-            "stored": stored,
-            "ingest_transitions_per_s": ingest_rate,
-            "ingest_lost": ingest_lost,
-            "ingest_actors": actors,
-            "ingest_transitions": total,
-            "grpc_sample64_p50_us": p50,
-            "grpc_sample64_p99_us": p99,
-        });
-        std::fs::write(&p, serde_json::to_vec_pretty(&v)?).with_context(|| format!("writing {}", p.display()))?;
-        println!("wrote {}", p.display());
-    }
-    Ok(())
+    Ok((p50, p99))
 }
