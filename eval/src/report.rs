@@ -383,6 +383,8 @@ pub fn write(run: &Path) -> Result<std::path::PathBuf> {
     let p: Option<Sweep> = read(&run.join("sweep_p_thres.json"))?;
     let n: Option<Sweep> = read(&run.join("sweep_n_thres.json"))?;
     let cases: Option<Cases> = read(&run.join("cases.json"))?;
+    let calib: Option<Vec<crate::calibrate::CalibRow>> = read(&run.join("calibrate.json"))?;
+    let dev: Option<crate::deviations::Deviations> = read(&run.join("deviations.json"))?;
     let cl = claims(stages.as_deref(), p.as_ref(), n.as_ref(), cases.as_ref());
     let mut s = format!("# UBRL reproduction report: `{}`\n\n", run.display());
     s += "Every number below was measured from this run's stage checkpoints by `eval`; the paired\n";
@@ -399,151 +401,175 @@ pub fn write(run: &Path) -> Result<std::path::PathBuf> {
         );
     }
     if let Some(rows) = &stages {
-        let ok: Vec<&StageRow> = rows.iter().filter(|r| r.error.is_none()).collect();
-        if let (Some(f), Some(l)) = (ok.first(), ok.last()) {
-            let cross = ok
-                .iter()
-                .find(|r| r.drl.as_ref().unwrap().success.rate >= r.baseline.success.rate)
-                .map(|r| format!("{} frames", r.frames))
-                .unwrap_or_else(|| "never (at no evaluated stage)".to_string());
-            s += &format!(
-                "\n## Headline\n\n- baseline: {} ({} episodes)\n- UBRL: {} at the first stage ({} frames), {} at the last ({} frames)\n- DRL: {} → {}; first stage where DRL reaches the baseline: {}\n",
-                pct(f.baseline.success.rate),
-                f.baseline.episodes,
-                pct(f.ubrl.as_ref().unwrap().success.rate),
-                f.frames,
-                pct(l.ubrl.as_ref().unwrap().success.rate),
-                l.frames,
-                pct(f.drl.as_ref().unwrap().success.rate),
-                pct(l.drl.as_ref().unwrap().success.rate),
-                cross
-            );
-        }
-        s += "\n## Stages\n\n![success per stage](stages.png)\n\n| frames | baseline | DRL | UBRL | UBRL − baseline (one-sided 95% lower bound) | p (UBRL worse) | DRL activation |\n|---|---|---|---|---|---|---|\n";
-        for r in rows {
-            match (&r.drl, &r.ubrl, r.ubrl_vs_baseline) {
-                (Some(d), Some(u), Some(pd)) => {
-                    let c = |x: &crate::Report| {
-                        format!(
-                            "{} [{:.1}, {:.1}]",
-                            pct(x.success.rate),
-                            100.0 * x.success.lo95,
-                            100.0 * x.success.hi95
-                        )
-                    };
-                    s += &format!(
-                        "| {} | {} | {} | {} | {:+.1} pp ({:+.1}) | {:.3} | {} |\n",
-                        r.frames,
-                        c(&r.baseline),
-                        c(d),
-                        c(u),
-                        100.0 * pd.diff,
-                        100.0 * pd.lo95_one_sided,
-                        pd.p_worse,
-                        pct(r.ubrl_rl_share.unwrap_or(0.0))
-                    );
-                }
-                _ => {
-                    s += &format!(
-                        "| {} | not evaluated: {} | | | | | |\n",
-                        r.stage,
-                        r.error.as_deref().unwrap_or("?")
-                    )
-                }
-            }
-        }
-    }
-    if let Some(rows) = &stages {
+        s += &stages_section(rows);
         s += &groups_section(rows);
     }
     s += &held_out_section(run)?;
     for (sw, name) in [(&p, "p_thres"), (&n, "n_thres")] {
-        if let Some(sw) = sw {
-            s += &format!(
-                "\n## {name} sweep\n\n![success vs {name}](sweep_{name}.png) ![activation vs {name}](sweep_{name}_activation.png)\n\n| stage | {name} | UBRL success | UBRL − baseline | DRL activation | = baseline |\n|---|---|---|---|---|---|\n"
-            );
-            for r in &sw.rows {
-                s += &format!(
-                    "| {} | {} | {} | {:+.1} pp | {} | {} |\n",
-                    r.frames,
-                    r.value,
-                    pct(r.ubrl.success.rate),
-                    100.0 * r.vs_baseline.diff,
-                    pct(r.rl_share),
-                    if r.identical_to_baseline { "yes" } else { "no" }
-                );
-            }
-        }
+        s += &sw.as_ref().map(|sw| sweep_section(sw, name)).unwrap_or_default();
     }
-    if let Some(c) = &cases {
-        s += "\n## Uncertainty of example cases\n\n![variance](cases_variance.png) ![counts](cases_counts.png)\n\n";
-        for k in &c.cases {
-            s += &format!("![{} case](cases_q_{}.png) ", k.name, k.name);
-        }
-        s += "\n\n| case | seed | decision | action | outcome (true value) | N_t (last stage) | mean Q | variance |\n|---|---|---|---|---|---|---|---|\n";
-        for k in &c.cases {
-            let l = k.stages.last().unwrap();
-            s += &format!(
-                "| {} | {} | {} | {} | {} ({}) | {} | {:.3} | {:.5} |\n",
-                k.name,
-                k.pair.seed,
-                k.pair.step,
-                k.pair.action,
-                k.pair.outcome,
-                k.pair.true_value,
-                l.count,
-                l.mean,
-                l.variance
-            );
-        }
-    }
-    let calib: Option<Vec<crate::calibrate::CalibRow>> = read(&run.join("calibrate.json"))?;
-    if let Some(rows) = &calib {
-        s += "\n## Q calibration\n\nMean Q of the action taken against the discounted return that followed \
-              (`eval calibrate`), along baseline-driven and DRL-driven episodes.\n\n\
-              ![reliability at the last stage](calibrate.png)\n\n\
-              | frames | target | driver | success | mean Q | mean return | bias | RMSE | correlation |\n\
-              |---|---|---|---|---|---|---|---|---|\n";
-        for r in rows {
-            for c in [&r.baseline, &r.drl] {
-                s += &format!(
-                    "| {} | {} | {} | {} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} |\n",
-                    r.frames,
-                    r.target_mode,
-                    c.policy.name(),
-                    pct(c.success_rate),
-                    c.mean_q,
-                    c.mean_return,
-                    c.bias,
-                    c.rmse,
-                    c.corr
-                );
-            }
-        }
-    }
-    let dev: Option<crate::deviations::Deviations> = read(&run.join("deviations.json"))?;
-    if let Some(d) = &dev {
-        s += &format!(
-            "\n## One deviation\n\nAt stage {} ({} frames), every {} decisions of {} baseline episodes, each \
-             action taken once and the baseline followed to the end (`eval deviations`): the heads' mean Q \
-             against that sampled return.\n\n\
-             | group | pairs | mean Q | sampled return | bias | correlation |\n|---|---|---|---|---|---|\n",
-            d.stage, d.frames, d.every, d.episodes
-        );
-        for g in &d.groups {
-            s += &format!(
-                "| {} | {} | {:.3} | {:.3} | {:+.3} | {:.2} |\n",
-                g.name, g.pairs, g.mean_q, g.mean_return, g.bias, g.corr
-            );
-        }
-        s += &format!(
-            "\nMean Q prefers another action than the baseline's at {} of {} states; that action's sampled \
-             return is higher at {}, equal at {} and lower at {} (mean difference {:+.4}).\n",
-            d.q_prefers_deviation, d.states, d.truly_better, d.equal, d.truly_worse, d.mean_gain
-        );
-    }
+    s += &cases.as_ref().map(cases_section).unwrap_or_default();
+    s += &calib.as_deref().map(calibration_section).unwrap_or_default();
+    s += &dev.as_ref().map(deviations_section).unwrap_or_default();
     let path = run.join("REPORT.md");
     crate::write_atomic(&path, s.as_bytes())?;
     crate::write_atomic(&run.join("claims.json"), &serde_json::to_vec_pretty(&cl)?)?;
     Ok(path)
+}
+
+/// The headline figures and the table of every stage.
+fn stages_section(rows: &[StageRow]) -> String {
+    let mut s = String::new();
+    let ok: Vec<&StageRow> = rows.iter().filter(|r| r.error.is_none()).collect();
+    if let (Some(f), Some(l)) = (ok.first(), ok.last()) {
+        let cross = ok
+            .iter()
+            .find(|r| r.drl.as_ref().unwrap().success.rate >= r.baseline.success.rate)
+            .map(|r| format!("{} frames", r.frames))
+            .unwrap_or_else(|| "never (at no evaluated stage)".to_string());
+        s += &format!(
+            "\n## Headline\n\n- baseline: {} ({} episodes)\n- UBRL: {} at the first stage ({} frames), {} at the last ({} frames)\n- DRL: {} → {}; first stage where DRL reaches the baseline: {}\n",
+            pct(f.baseline.success.rate),
+            f.baseline.episodes,
+            pct(f.ubrl.as_ref().unwrap().success.rate),
+            f.frames,
+            pct(l.ubrl.as_ref().unwrap().success.rate),
+            l.frames,
+            pct(f.drl.as_ref().unwrap().success.rate),
+            pct(l.drl.as_ref().unwrap().success.rate),
+            cross
+        );
+    }
+    s += "\n## Stages\n\n![success per stage](stages.png)\n\n| frames | baseline | DRL | UBRL | UBRL − baseline (one-sided 95% lower bound) | p (UBRL worse) | DRL activation |\n|---|---|---|---|---|---|---|\n";
+    for r in rows {
+        match (&r.drl, &r.ubrl, r.ubrl_vs_baseline) {
+            (Some(d), Some(u), Some(pd)) => {
+                let c = |x: &crate::Report| {
+                    format!(
+                        "{} [{:.1}, {:.1}]",
+                        pct(x.success.rate),
+                        100.0 * x.success.lo95,
+                        100.0 * x.success.hi95
+                    )
+                };
+                s += &format!(
+                    "| {} | {} | {} | {} | {:+.1} pp ({:+.1}) | {:.3} | {} |\n",
+                    r.frames,
+                    c(&r.baseline),
+                    c(d),
+                    c(u),
+                    100.0 * pd.diff,
+                    100.0 * pd.lo95_one_sided,
+                    pd.p_worse,
+                    pct(r.ubrl_rl_share.unwrap_or(0.0))
+                );
+            }
+            _ => {
+                s += &format!(
+                    "| {} | not evaluated: {} | | | | | |\n",
+                    r.stage,
+                    r.error.as_deref().unwrap_or("?")
+                )
+            }
+        }
+    }
+    s
+}
+
+/// A threshold sweep: UBRL success and DRL activation per value.
+fn sweep_section(sw: &Sweep, name: &str) -> String {
+    let mut s = String::new();
+    s += &format!(
+        "\n## {name} sweep\n\n![success vs {name}](sweep_{name}.png) ![activation vs {name}](sweep_{name}_activation.png)\n\n| stage | {name} | UBRL success | UBRL − baseline | DRL activation | = baseline |\n|---|---|---|---|---|---|\n"
+    );
+    for r in &sw.rows {
+        s += &format!(
+            "| {} | {} | {} | {:+.1} pp | {} | {} |\n",
+            r.frames,
+            r.value,
+            pct(r.ubrl.success.rate),
+            100.0 * r.vs_baseline.diff,
+            pct(r.rl_share),
+            if r.identical_to_baseline { "yes" } else { "no" }
+        );
+    }
+
+    s
+}
+
+/// The example state–action pairs: counts, mean Q and variance.
+fn cases_section(c: &Cases) -> String {
+    let mut s = String::new();
+    s += "\n## Uncertainty of example cases\n\n![variance](cases_variance.png) ![counts](cases_counts.png)\n\n";
+    for k in &c.cases {
+        s += &format!("![{} case](cases_q_{}.png) ", k.name, k.name);
+    }
+    s += "\n\n| case | seed | decision | action | outcome (true value) | N_t (last stage) | mean Q | variance |\n|---|---|---|---|---|---|---|---|\n";
+    for k in &c.cases {
+        let l = k.stages.last().unwrap();
+        s += &format!(
+            "| {} | {} | {} | {} | {} ({}) | {} | {:.3} | {:.5} |\n",
+            k.name,
+            k.pair.seed,
+            k.pair.step,
+            k.pair.action,
+            k.pair.outcome,
+            k.pair.true_value,
+            l.count,
+            l.mean,
+            l.variance
+        );
+    }
+    s
+}
+
+/// Mean Q against the discounted return that followed.
+fn calibration_section(rows: &[crate::calibrate::CalibRow]) -> String {
+    let mut s = String::new();
+    s += "\n## Q calibration\n\nMean Q of the action taken against the discounted return that followed \
+          (`eval calibrate`), along baseline-driven and DRL-driven episodes.\n\n\
+          ![reliability at the last stage](calibrate.png)\n\n\
+          | frames | target | driver | success | mean Q | mean return | bias | RMSE | correlation |\n\
+          |---|---|---|---|---|---|---|---|---|\n";
+    for r in rows {
+        for c in [&r.baseline, &r.drl] {
+            s += &format!(
+                "| {} | {} | {} | {} | {:.3} | {:.3} | {:+.3} | {:.3} | {:.2} |\n",
+                r.frames,
+                r.target_mode,
+                c.policy.name(),
+                pct(c.success_rate),
+                c.mean_q,
+                c.mean_return,
+                c.bias,
+                c.rmse,
+                c.corr
+            );
+        }
+    }
+    s
+}
+
+/// One deviation from the baseline: mean Q against the sampled return.
+fn deviations_section(d: &crate::deviations::Deviations) -> String {
+    let mut s = String::new();
+    s += &format!(
+        "\n## One deviation\n\nAt stage {} ({} frames), every {} decisions of {} baseline episodes, each \
+         action taken once and the baseline followed to the end (`eval deviations`): the heads' mean Q \
+         against that sampled return.\n\n\
+         | group | pairs | mean Q | sampled return | bias | correlation |\n|---|---|---|---|---|---|\n",
+        d.stage, d.frames, d.every, d.episodes
+    );
+    for g in &d.groups {
+        s += &format!(
+            "| {} | {} | {:.3} | {:.3} | {:+.3} | {:.2} |\n",
+            g.name, g.pairs, g.mean_q, g.mean_return, g.bias, g.corr
+        );
+    }
+    s += &format!(
+        "\nMean Q prefers another action than the baseline's at {} of {} states; that action's sampled \
+         return is higher at {}, equal at {} and lower at {} (mean difference {:+.4}).\n",
+        d.q_prefers_deviation, d.states, d.truly_better, d.equal, d.truly_worse, d.mean_gain
+    );
+    s
 }

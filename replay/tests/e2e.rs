@@ -405,7 +405,16 @@ fn garbage_is_rejected_counted_and_survived() {
             matches!(e.code(), proto::tonic::Code::OutOfRange | proto::tonic::Code::Internal),
             "{e}"
         );
-        let s = c.stats(StatsRequest {}).await.unwrap().into_inner();
+        // The client can see the refusal (the server resetting the stream) before the handler has
+        // read its broken stream and counted it: wait for the count, briefly.
+        let mut s = c.stats(StatsRequest {}).await.unwrap().into_inner();
+        for _ in 0..100 {
+            if s.refused_calls["broken_push_stream"] > 0 {
+                break;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+            s = c.stats(StatsRequest {}).await.unwrap().into_inner();
+        }
         assert_eq!(s.refused_calls["unauthenticated"], 2, "{s:?}");
         assert_eq!(s.refused_calls["invalid_sample_request"], 1, "{s:?}");
         assert_eq!(s.refused_calls["invalid_priority_update"], 1, "{s:?}");

@@ -130,7 +130,7 @@ fn tonic_and_prost_stay_in_the_grpc_modules() {
         "replay/src/service.rs",
         "replay/src/client.rs",
         "replay/src/wire.rs",
-        "learner/src/serve.rs",
+        "learner/src/serve/rpc.rs",
         "actor/src/lib.rs",
         // Tests talk to the services as independent clients would.
         "replay/tests/",
