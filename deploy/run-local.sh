@@ -12,6 +12,8 @@
 # frames, 300 evaluation episodes, run "open". N = 2 actors.
 # Ports: UBRL_REPLAY_PORT (50051), UBRL_LEARNER_PORT (50052); iceoryx2 service: UBRL_IPC_SERVICE;
 # output under UBRL_RUNS_DIR (runs); UBRL_BIN_DIR runs prebuilt binaries instead of building.
+# Watching: TensorBoard curves under RUN/tb (learner, actor-K, eval); Prometheus metrics of the
+# replay service and the learner on free loopback ports (printed), UBRL_METRICS=off for none.
 set -euo pipefail
 
 cd "$(dirname "$0")/.."
@@ -37,7 +39,7 @@ while [[ $# -gt 0 ]]; do
     --stage-every) STAGE_EVERY=$2; shift 2 ;;
     --config) CONFIG=(--config "$2"); shift 2 ;;
     --scenario-config) SCENARIO=(--scenario-config "$2"); shift 2 ;;
-    -h|--help) sed -n '2,14p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,16p' "$0"; exit 0 ;;
     *) echo "run-local.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -54,6 +56,8 @@ REPLAY_PORT=${UBRL_REPLAY_PORT:-50051}
 LEARNER_PORT=${UBRL_LEARNER_PORT:-50052}
 IPC=${UBRL_IPC_SERVICE:-ubrl/replay/transitions/v1}
 RUNS_DIR=${UBRL_RUNS_DIR:-runs}
+METRICS=()
+[[ ${UBRL_METRICS:-on} != off ]] && METRICS=(--metrics 127.0.0.1:0)
 RUN_DIR=$RUNS_DIR/$RUN
 LOGS=$RUN_DIR/logs
 
@@ -108,23 +112,25 @@ else
   RCFG=$LOGS/replay.toml
   "$BIN/learner" replay-config --run "$RUN" --runs-dir "$RUNS_DIR" --frames "$FRAMES" "${CONFIG[@]}" "${SCENARIO[@]}" >"$RCFG"
   "$BIN/replay" serve --config "$RCFG" --grpc-addr "127.0.0.1:$REPLAY_PORT" --ipc-service "$IPC" \
-    >"$LOGS/replay.log" 2>&1 &
+    "${METRICS[@]}" >"$LOGS/replay.log" 2>&1 &
   PIDS+=($!)
   wait_for "$LOGS/replay.log" "replay ready" 30 "${PIDS[0]}" "$LOGS/replay.log"
 
   "$BIN/learner" serve --run "$RUN" --runs-dir "$RUNS_DIR" --frames "$FRAMES" --stage-every "$STAGE_EVERY" \
-    --replay "127.0.0.1:$REPLAY_PORT" --listen "127.0.0.1:$LEARNER_PORT" "${CONFIG[@]}" "${SCENARIO[@]}" \
-    >"$LOGS/learner.log" 2>"$LOGS/learner.err" &
+    --replay "127.0.0.1:$REPLAY_PORT" --listen "127.0.0.1:$LEARNER_PORT" "${METRICS[@]}" "${CONFIG[@]}" \
+    "${SCENARIO[@]}" >"$LOGS/learner.log" 2>"$LOGS/learner.err" &
   LEARNER=$!
   PIDS+=($LEARNER)
   wait_for "$LOGS/learner.log" "learner listening" 60 "$LEARNER" "$LOGS/learner.err"
 
   for i in $(seq 0 $(( N - 1 ))); do
     "$BIN/actor" --id "$i" --learner "127.0.0.1:$LEARNER_PORT" --ipc-service "$IPC" \
-      >"$LOGS/actor-$i.log" 2>&1 &
+      --tb-dir "$RUN_DIR/tb/actor-$i" >"$LOGS/actor-$i.log" 2>&1 &
     PIDS+=($!)
   done
   echo "training $RUN (preset $PRESET): $N actors, $FRAMES frames, a stage every $STAGE_EVERY (logs in $LOGS)"
+  echo "curves: tensorboard --logdir $RUN_DIR/tb"
+  grep -h "metrics on" "$LOGS/replay.log" "$LOGS/learner.log" || true
 
   # One progress line: the learner writes it (frames, frames/s, updates/s, version lag, success).
   last=""

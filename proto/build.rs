@@ -2,7 +2,11 @@
 //! tonic clients and servers from the resulting FileDescriptorSet.
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let protos = ["protos/replay.proto", "protos/learner.proto"];
+    let protos = [
+        "protos/replay.proto",
+        "protos/learner.proto",
+        "protos/tensorboard.proto",
+    ];
     for p in protos {
         println!("cargo:rerun-if-changed={p}");
     }

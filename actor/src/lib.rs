@@ -7,6 +7,8 @@
 //! The actor needs no config files: the learner's weight messages carry the run and scenario
 //! configs, so the two cannot disagree. It acts with the configs of the first message it receives.
 
+pub mod curves;
+
 use learner::config::RunConfig;
 use learner::rollout::{Model, Worker};
 use learner::weights::RunConfigs;
@@ -36,6 +38,8 @@ pub enum ActorError {
     Runtime(std::io::Error),
     #[error("acting failed: {0}")]
     Net(#[from] learner::net::NetError),
+    #[error("tensorboard curve: {0}")]
+    Curve(#[from] proto::tfevents::TfEventsError),
 }
 
 /// How transitions reach the replay service.
@@ -64,10 +68,20 @@ pub struct ActorOptions {
     pub seed: Option<u64>,
     /// Stop after this many frames (tests); default: when the learner says the budget is reached.
     pub max_frames: Option<u64>,
+    /// Write the actor's TensorBoard curve into this folder (`runs/NAME/tb/actor-K`).
+    pub tb_dir: Option<std::path::PathBuf>,
+    /// Episodes per curve point.
+    pub tb_window: u32,
 }
 
 impl ActorOptions {
     pub fn validate(&self) -> Result<(), ActorError> {
+        if self.tb_window == 0 || self.tb_window > 100_000 {
+            return Err(ActorError::Config(format!(
+                "tb_window must be in 1..=100000 episodes, got {}",
+                self.tb_window
+            )));
+        }
         if self.batch == 0 || self.batch > 4096 {
             return Err(ActorError::Config(format!(
                 "batch must be in 1..=4096, got {}",
@@ -207,6 +221,12 @@ fn act(
     let mut pending: Vec<Transition> = Vec::with_capacity(opts.batch);
     let mut recent: VecDeque<bool> = VecDeque::new();
     let mut summary = ActorSummary::default();
+    let mut tb = opts
+        .tb_dir
+        .as_deref()
+        .map(|d| curves::ActorTb::create(d, opts.id, opts.tb_window))
+        .transpose()?;
+    let mut ep_len = 0u64;
     let stop_reason = |frames: u64| {
         if shutdown.load(Ordering::Relaxed) {
             Some("signal")
@@ -246,8 +266,27 @@ fn act(
         )?;
         pending.extend(out.transitions);
         summary.frames += 1;
+        ep_len += 1;
+        if let Some(c) = tb.as_mut() {
+            c.decision(out.branch != learner::ubrl::ExploreBranch::Baseline);
+        }
         if let Some(o) = out.outcome {
             record_outcome(o, &mut summary, &mut recent, counters);
+            if let Some(c) = tb.as_mut() {
+                let newest = latest
+                    .model
+                    .lock()
+                    .unwrap()
+                    .as_ref()
+                    .map_or(model.version, |m| m.version);
+                let frames = latest.frames.load(Ordering::Relaxed);
+                if let Err(e) = c.episode(o, ep_len, frames, (model.version, newest)) {
+                    // The curve is an aid; collecting goes on without it.
+                    tracing::error!("actor {}: tensorboard curve stopped: {e}", opts.id);
+                    tb = None;
+                }
+            }
+            ep_len = 0;
         }
         let due = pending.len() >= opts.batch || out.outcome.is_some();
         if due && !deliver_all(&mut sink, &mut pending, opts, || stop_reason(0).is_some())? {

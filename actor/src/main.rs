@@ -42,6 +42,12 @@ struct Cli {
     /// Stop after this many frames (default: when the learner reaches its budget).
     #[arg(long)]
     max_frames: Option<u64>,
+    /// Write this actor's TensorBoard curve here (deploy/run-local.sh uses runs/NAME/tb/actor-K).
+    #[arg(long)]
+    tb_dir: Option<std::path::PathBuf>,
+    /// Episodes per curve point.
+    #[arg(long, default_value_t = actor::curves::DEFAULT_WINDOW)]
+    tb_window: u32,
 }
 
 fn main() -> Result<()> {
@@ -65,6 +71,8 @@ fn main() -> Result<()> {
         replay_timeout: Duration::from_secs_f64(cli.replay_timeout),
         seed: cli.seed,
         max_frames: cli.max_frames,
+        tb_dir: cli.tb_dir,
+        tb_window: cli.tb_window,
     };
     let shutdown = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {

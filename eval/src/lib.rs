@@ -3,6 +3,7 @@
 
 pub mod calibrate;
 pub mod cases;
+pub mod curves;
 pub mod deviations;
 pub mod outputs;
 pub mod plot;

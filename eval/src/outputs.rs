@@ -33,7 +33,14 @@ pub fn stages(run: &Path, world: crate::World, out: Option<PathBuf>, rows: &[Sta
     crate::write_atomic(&csv, crate::stages::csv(rows).as_bytes())?;
     let png = out.with_extension("png");
     plot_or_warn(&png, &crate::stages::chart(rows));
-    Ok(format!("wrote {}, {}, {}", out.display(), csv.display(), png.display()))
+    let tb = crate::curves::stages(run, world, rows)?;
+    Ok(format!(
+        "wrote {}, {}, {} and the TensorBoard curve {}",
+        out.display(),
+        csv.display(),
+        png.display(),
+        tb.display()
+    ))
 }
 
 /// `eval sweep`: `RUN/sweep_<param>.{json,csv,png}` and `RUN/sweep_<param>_activation.png`.

@@ -13,6 +13,7 @@ pub mod rollout;
 pub mod serve;
 pub mod stage;
 pub mod td;
+pub mod telemetry;
 pub mod train;
 pub mod ubrl;
 pub mod weights;

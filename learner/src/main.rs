@@ -110,6 +110,9 @@ enum Cmd {
         /// Stop after the stage at this many frames (schedules still follow the full budget).
         #[arg(long)]
         stop_at: Option<u64>,
+        /// A TensorBoard point (runs/NAME/tb/learner) every this many updates; 0 = no curves.
+        #[arg(long, default_value_t = learner::telemetry::DEFAULT_EVERY)]
+        tb_every: u64,
     },
     /// The distributed learner: samples from the replay service, trains, streams weights to actors,
     /// writes stages, resumes from the latest stage, stops at the frame budget.
@@ -130,6 +133,13 @@ enum Cmd {
         /// Give up after the replay service has been unreachable this long (seconds).
         #[arg(long, default_value_t = 60.0)]
         replay_timeout: f64,
+        /// A TensorBoard point (runs/NAME/tb/learner) every this many updates; 0 = no curves.
+        #[arg(long, default_value_t = learner::telemetry::DEFAULT_EVERY)]
+        tb_every: u64,
+        /// Serve Prometheus metrics at http://ADDR/metrics (off unless given; non-loopback needs
+        /// --token, which every scrape must then present).
+        #[arg(long)]
+        metrics: Option<std::net::SocketAddr>,
     },
     /// Print the replay service config (TOML) a distributed run needs: the run's capacity and α,
     /// and a samples-per-insert limit equal to replay_ratio × batch_size so actors cannot outrun
@@ -168,7 +178,16 @@ fn main() -> Result<()> {
             actors,
             resume,
             stop_at,
-        } => train(cfg, actors, resume, stop_at),
+            tb_every,
+        } => train(
+            cfg,
+            actors,
+            learner::train::TrainOptions {
+                resume,
+                stop_at,
+                tb_every,
+            },
+        ),
         Cmd::Serve {
             cfg,
             replay,
@@ -176,6 +195,8 @@ fn main() -> Result<()> {
             auth,
             publish_every_ms,
             replay_timeout,
+            tb_every,
+            metrics,
         } => {
             let opts = learner::serve::ServeOptions {
                 replay,
@@ -184,6 +205,8 @@ fn main() -> Result<()> {
                 token: auth.token,
                 publish_every: Duration::from_millis(publish_every_ms),
                 replay_timeout: Duration::from_secs_f64(replay_timeout),
+                tb_every,
+                metrics,
                 ..Default::default()
             };
             serve(cfg, opts)
@@ -222,8 +245,8 @@ fn main() -> Result<()> {
 }
 
 /// `learner train`: single-process training with a progress bar (a log line every 10k frames off a terminal).
-fn train(cfg: RunArgs, actors: Option<usize>, resume: bool, stop_at: Option<u64>) -> Result<()> {
-    let (dir, mut rc, sc) = cfg.load(resume)?;
+fn train(cfg: RunArgs, actors: Option<usize>, opts: learner::train::TrainOptions) -> Result<()> {
+    let (dir, mut rc, sc) = cfg.load(opts.resume)?;
     if let Some(v) = actors {
         rc.actors = v;
     }
@@ -233,7 +256,7 @@ fn train(cfg: RunArgs, actors: Option<usize>, resume: bool, stop_at: Option<u64>
     );
     let t0 = Instant::now();
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let stages = learner::train::train(&sc, &rc, &dir, learner::train::TrainOptions { resume, stop_at }, |p| {
+    let stages = learner::train::train(&sc, &rc, &dir, opts, |p| {
         if !tty && p.frames.is_multiple_of(10_000) {
             eprintln!(
                     "frames {} updates {} episodes {} recent success {:.1}% RL acting {:.1}% IS weight {:.3} grad {:.1e} |TD| {:.3} ({:.0} s)",
@@ -285,6 +308,9 @@ fn serve(cfg: RunArgs, opts: learner::serve::ServeOptions) -> Result<()> {
     let running = learner::serve::start(&sc, &rc, &dir, &opts, stop).context("learner")?;
     // Scripts wait for this line before starting actors.
     println!("learner listening on {}", running.addr());
+    if let Some(m) = running.metrics_addr() {
+        println!("learner metrics on http://{m}/metrics");
+    }
     let stages = running
         .run(|p| {
             let line = format!(

@@ -123,6 +123,22 @@ pub fn priorities(tds: &[&[f32]], masks: &[u16]) -> Vec<f32> {
         .collect()
 }
 
+/// Mean of `q[head][i]` over heads and rows, and the mean over rows of the variance across heads
+/// (population variance, as the UBRL rule's σ²).
+pub fn mean_and_head_variance(q: &[&[f32]]) -> (f32, f32) {
+    let (e, n) = (q.len(), q.first().map_or(0, |h| h.len()));
+    if e == 0 || n == 0 {
+        return (0.0, 0.0);
+    }
+    let (mut sum, mut var) = (0f64, 0f64);
+    for i in 0..n {
+        let m = q.iter().map(|h| h[i] as f64).sum::<f64>() / e as f64;
+        sum += m;
+        var += q.iter().map(|h| (h[i] as f64 - m).powi(2)).sum::<f64>() / e as f64;
+    }
+    ((sum / n as f64) as f32, (var / n as f64) as f32)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -226,5 +242,13 @@ mod tests {
         let p = priorities(&[&h0, &h1], &[0b01, 0]);
         assert!((p[0] - (0.2 + 1e-6)).abs() < 1e-7, "{p:?}");
         assert!((p[1] - (0.6 + 1e-6)).abs() < 1e-7, "{p:?}");
+    }
+
+    #[test]
+    fn mean_q_and_head_variance_follow_their_definitions() {
+        let (a, b) = ([0.0f32, 1.0], [1.0f32, 1.0]);
+        // Row 0: heads 0 and 1 → mean 0.5, variance 0.25; row 1: mean 1, variance 0.
+        assert_eq!(mean_and_head_variance(&[&a, &b]), (0.75, 0.125));
+        assert_eq!(mean_and_head_variance(&[]), (0.0, 0.0));
     }
 }

@@ -9,6 +9,7 @@ use crate::counts::{CountWhat, KeySet, TrainCounts};
 use crate::net::{Ensemble, StepReport, TrainBatch};
 use crate::rollout::{ModelRef, Worker, WorkerState};
 use crate::stage::{stage_dir, stage_dirs, Stage, StageMeta};
+use crate::telemetry::{LearnerTb, RunPoint};
 use crate::ubrl::ExploreBranch;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -35,6 +36,8 @@ pub enum TrainError {
     Buffer(#[from] replay::BufferError),
     #[error("cannot resume: {0}")]
     Resume(String),
+    #[error("tensorboard curve: {0}")]
+    Tb(#[from] proto::tfevents::TfEventsError),
     #[error("cannot write {path}: {source}")]
     Io { path: String, source: std::io::Error },
 }
@@ -292,6 +295,8 @@ pub struct TrainOptions {
     pub resume: bool,
     /// Stop after the stage at this many frames (the budget still sets the schedules).
     pub stop_at: Option<u64>,
+    /// A TensorBoard point every this many updates (`runs/NAME/tb/learner`); 0 = none.
+    pub tb_every: u64,
 }
 
 /// Train a run from scratch (or resume it) until its frame budget or `opts.stop_at`. Returns the
@@ -310,13 +315,14 @@ pub fn train(
     let mut batch = Batch::default();
     let mut diag = Diag::default();
     let mut log = open_log(run_dir, st.frames)?;
+    let mut tb = LearnerTb::create(run_dir, opts.tb_every, st.learner.net.updates)?;
     let mut stages = Vec::new();
     let mut prev_stage: Option<PathBuf> = stage_dirs(run_dir).last().cloned();
     while st.frames < run.frames {
         st.collect(&sc, run)?;
         // Learn at the configured replay ratio.
         while st.updates_done < updates_due(run, st.frames) {
-            st.learn(run, &mut batch, &mut diag)?;
+            st.learn(run, &mut batch, &mut diag, tb.as_mut())?;
         }
         if st.frames.is_multiple_of(1000) {
             let p = st.progress(diag.take());
@@ -466,14 +472,34 @@ impl Single {
         Ok(())
     }
 
-    /// One prioritized update.
-    fn learn(&mut self, run: &RunConfig, batch: &mut Batch, diag: &mut Diag) -> Result<(), TrainError> {
-        self.buffer
-            .sample_into(run.batch_size, beta_at(run, self.frames), &mut self.rng, batch)?;
+    /// One prioritized update (and a TensorBoard point when one is due).
+    fn learn(
+        &mut self,
+        run: &RunConfig,
+        batch: &mut Batch,
+        diag: &mut Diag,
+        tb: Option<&mut LearnerTb>,
+    ) -> Result<(), TrainError> {
+        let beta = beta_at(run, self.frames);
+        self.buffer.sample_into(run.batch_size, beta, &mut self.rng, batch)?;
         let rep = self.learner.update(&batch.items, &batch.keys, &batch.weights)?;
         self.buffer.update_priorities(&batch.keys, &rep.priorities)?;
         diag.add(&rep);
         self.updates_done += 1;
+        if let Some(tb) = tb {
+            if tb.add(&rep, self.learner.net.updates) {
+                let c = self.buffer.counters();
+                tb.write(&RunPoint {
+                    frames: self.frames,
+                    updates: self.learner.net.updates,
+                    beta,
+                    replay_size: self.buffer.len() as u64,
+                    samples_per_insert: c.sampled as f64 / c.inserted.max(1) as f64,
+                    count_cells: self.learner.counts.cells(),
+                    ..Default::default()
+                })?;
+            }
+        }
         Ok(())
     }
 
@@ -658,7 +684,11 @@ mod tests {
             "one count per distinct trained key"
         );
         assert!(st.counts.total() < 250 * 64, "repeated samples are not counted again");
-        let opts = |resume, stop_at| TrainOptions { resume, stop_at };
+        let opts = |resume, stop_at| TrainOptions {
+            resume,
+            stop_at,
+            ..Default::default()
+        };
         train(&sc, &run, &b, opts(false, Some(300)), |_| {}).unwrap();
         let rest = train(&sc, &run, &b, opts(true, None), |_| {}).unwrap();
         for f in ["counts.bin", COUNTED_FILE, "ensemble.safetensors"] {
@@ -756,6 +786,7 @@ mod tests {
             TrainOptions {
                 resume: false,
                 stop_at: Some(300),
+                ..Default::default()
             },
             |_| {},
         )
@@ -775,6 +806,7 @@ mod tests {
             TrainOptions {
                 resume: true,
                 stop_at: None,
+                ..Default::default()
             },
             |_| {},
         )
@@ -787,6 +819,7 @@ mod tests {
             TrainOptions {
                 resume: true,
                 stop_at: None,
+                ..Default::default()
             },
             |_| {},
         )

@@ -58,16 +58,24 @@ impl tonic::service::Interceptor for Auth {
     fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
         let Some(token) = &self.token else { return Ok(req) };
         let got = req.metadata().get("authorization").and_then(|v| v.to_str().ok());
-        let why = match got.and_then(|v| v.strip_prefix("Bearer ")) {
-            Some(t) if constant_time_eq(t.as_bytes(), token.as_bytes()) => return Ok(req),
-            Some(_) => "wrong bearer token",
-            None => "missing bearer token (authorization: Bearer <token>)",
+        let Err(why) = check_bearer(got, token) else {
+            return Ok(req);
         };
         let n = self.refused.fetch_add(1, Ordering::Relaxed) + 1;
         if n <= 5 || n.is_power_of_two() {
             tracing::warn!(count = n, "refused a call: {why}");
         }
         Err(Status::unauthenticated(why))
+    }
+}
+
+/// The one bearer-token rule (gRPC calls and metrics scrapes): `authorization` must be
+/// `Bearer <token>`, compared in constant time. The error says what was wrong, never the token.
+pub fn check_bearer(authorization: Option<&str>, token: &str) -> Result<(), &'static str> {
+    match authorization.and_then(|v| v.strip_prefix("Bearer ")) {
+        Some(t) if constant_time_eq(t.as_bytes(), token.as_bytes()) => Ok(()),
+        Some(_) => Err("wrong bearer token"),
+        None => Err("missing bearer token (authorization: Bearer <token>)"),
     }
 }
 

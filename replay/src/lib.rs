@@ -9,6 +9,7 @@ pub mod buffer;
 pub mod client;
 pub mod ingest;
 pub mod ipc;
+pub mod metrics;
 pub mod ratelimit;
 pub mod record;
 pub mod sequence;

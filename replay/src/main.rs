@@ -107,6 +107,10 @@ struct ServeArgs {
     /// Load the buffer from --snapshot before serving (refused if it is truncated or corrupt).
     #[arg(long)]
     restore: bool,
+    /// Serve Prometheus metrics at http://ADDR/metrics (off unless given; non-loopback needs
+    /// --token, which every scrape must then present).
+    #[arg(long)]
+    metrics: Option<std::net::SocketAddr>,
 }
 
 fn serve_config(a: &ServeArgs) -> Result<ServeConfig> {
@@ -143,6 +147,9 @@ fn serve_config(a: &ServeArgs) -> Result<ServeConfig> {
     if let Some(v) = a.snapshot_every {
         cfg.snapshot_every = v;
     }
+    if let Some(v) = a.metrics {
+        cfg.metrics = Some(v);
+    }
     if a.restore && cfg.snapshot.is_none() {
         bail!("--restore needs --snapshot FILE (or `snapshot` in the config)");
     }
@@ -164,6 +171,9 @@ async fn serve(a: ServeArgs) -> Result<()> {
         "replay ready: grpc {} iceoryx2 {} (obs_dim {}, {} actions, capacity {})",
         running.grpc_addr, cfg.ipc_service, cfg.obs_dim, cfg.n_actions, cfg.capacity
     );
+    if let Some(m) = running.metrics_addr() {
+        println!("replay metrics on http://{m}/metrics");
+    }
     std::io::stdout().flush()?;
     let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
     tokio::select! {

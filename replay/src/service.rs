@@ -18,7 +18,7 @@ use proto::tonic::{self, Request, Response, Status, Streaming};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -73,6 +73,8 @@ pub struct ServeConfig {
     pub n_actions: usize,
     pub n_heads: usize,
     pub seed: u64,
+    /// Serve Prometheus metrics at `http://ADDR/metrics` (off when absent; non-loopback needs `token`).
+    pub metrics: Option<SocketAddr>,
 }
 
 impl Default for ServeConfig {
@@ -97,6 +99,7 @@ impl Default for ServeConfig {
             n_actions: sc.n_actions(),
             n_heads: 10,
             seed: 0,
+            metrics: None,
         }
     }
 }
@@ -115,6 +118,13 @@ impl ServeConfig {
                 "grpc_addr {} is not loopback: set a token (--token) before exposing the service",
                 self.grpc_addr
             ));
+        }
+        if let Some(m) = self.metrics.filter(|m| !m.ip().is_loopback()) {
+            if self.token.as_deref().is_none_or(str::is_empty) {
+                return bad(format!(
+                    "metrics address {m} is not loopback: set a token (--token) before exposing it"
+                ));
+            }
         }
         if self.max_publishers < 1 || self.max_publishers > 4096 {
             return bad(format!(
@@ -278,6 +288,11 @@ pub struct State {
     rng: ChaCha8Rng,
     /// Per actor: the incarnation last seen and the next expected sequence number.
     sequences: Sequences,
+    /// When each actor's latest record arrived (the metrics' message age).
+    last_seen: HashMap<u32, Instant>,
+    /// Times the samples-per-insert limit held a batch back (shared memory or a push), and Sample
+    /// calls that had to wait for it (or for the minimum size).
+    pub limiter_waits: (u64, u64),
     /// `actors` as the last snapshot written holds it (what a restart restores); `None` when this
     /// service writes no snapshots, so publishers keep nothing for a restart.
     durable: Option<BTreeMap<u32, (u32, u64)>>,
@@ -319,6 +334,8 @@ impl State {
             shape: cfg.shape(),
             rng: ChaCha8Rng::seed_from_u64(cfg.seed),
             sequences: Sequences::new(&acc.actors, matches!(restored, Some(None))),
+            last_seen: HashMap::new(),
+            limiter_waits: (0, 0),
             durable: cfg.snapshot.as_ref().map(|_| acc.actors.clone()),
             dirty_acks: Default::default(),
             auth_refused: Default::default(),
@@ -334,7 +351,13 @@ impl State {
     pub fn ingest(&mut self, ts: &[Transition], src: Source) -> IngestOutcome {
         let mut out = IngestOutcome::default();
         self.valid.clear();
+        let now = Instant::now();
+        let mut last_actor = None;
         for t in ts {
+            if last_actor != Some(t.actor_id) {
+                last_actor = Some(t.actor_id);
+                self.last_seen.insert(t.actor_id, now);
+            }
             match src {
                 Source::Ipc => self.stats.received_ipc += 1,
                 Source::Grpc => self.stats.received_grpc += 1,
@@ -389,6 +412,18 @@ impl State {
                 "rejected transition: {r}"
             );
         }
+    }
+
+    /// Every actor seen since the service started: (id, next expected sequence number, time since
+    /// its latest record).
+    pub fn actors_last_seen(&self) -> Vec<(u32, u64, Duration)> {
+        let mut v: Vec<_> = self
+            .last_seen
+            .iter()
+            .map(|(&id, t)| (id, self.sequences.get(id).map_or(0, |e| e.1), t.elapsed()))
+            .collect();
+        v.sort_by_key(|a| a.0);
+        v
     }
 
     /// Sample under the rate limiter; `None` when it (or the minimum size) says wait.
@@ -575,10 +610,16 @@ impl Replay for ReplayGrpc {
         if !(r.beta.is_finite() && (0.0..=1.0).contains(&r.beta)) {
             return bad(format!("beta must lie in [0, 1], got {}", r.beta));
         }
-        let deadline = Instant::now() + Duration::from_millis(r.wait_ms.min(60_000) as u64);
+        let t0 = Instant::now();
+        let deadline = t0 + Duration::from_millis(r.wait_ms.min(60_000) as u64);
+        let mut waited = false;
         loop {
             if let Some(reply) = self.shared.lock().unwrap().try_sample(n, r.beta)? {
+                crate::metrics::sample_took(t0.elapsed());
                 return Ok(Response::new(reply));
+            }
+            if !std::mem::replace(&mut waited, true) {
+                self.shared.lock().unwrap().limiter_waits.1 += 1;
             }
             if Instant::now() >= deadline {
                 let st = self.shared.lock().unwrap();
@@ -597,9 +638,13 @@ impl Replay for ReplayGrpc {
         req: Request<UpdatePrioritiesRequest>,
     ) -> Result<Response<UpdatePrioritiesReply>, Status> {
         let r = req.into_inner();
+        let t0 = Instant::now();
         let mut st = self.shared.lock().unwrap();
         match st.buffer.update_priorities(&r.keys, &r.priorities) {
-            Ok((applied, stale)) => Ok(Response::new(UpdatePrioritiesReply { applied, stale })),
+            Ok((applied, stale)) => {
+                crate::metrics::update_priorities_took(t0.elapsed());
+                Ok(Response::new(UpdatePrioritiesReply { applied, stale }))
+            }
             Err(e) => {
                 st.refuse(Refusal::InvalidPriorityUpdate);
                 Err(Status::invalid_argument(e.to_string()))
@@ -639,6 +684,12 @@ impl Replay for ReplayGrpc {
             // not forever (a finished learner samples no more): the client retries, and records that
             // did arrive are recognised as duplicates by their sequence numbers.
             let t0 = std::time::Instant::now();
+            {
+                let mut st = self.shared.lock().unwrap();
+                if !st.limiter.can_insert(ts.len() as u64) {
+                    st.limiter_waits.0 += 1;
+                }
+            }
             while !self.shared.lock().unwrap().limiter.can_insert(ts.len() as u64) {
                 if t0.elapsed() > Duration::from_secs(2) {
                     return Err(Status::unavailable(
@@ -674,6 +725,8 @@ struct IpcSink<'a> {
     ready: Option<std::sync::mpsc::Sender<Result<(), String>>>,
     snapshot_every: u64,
     snapshot: Option<&'a Path>,
+    /// The limiter is holding inserts back (counted once per hold).
+    holding: bool,
 }
 
 impl ipc::Sink for IpcSink<'_> {
@@ -684,9 +737,15 @@ impl ipc::Sink for IpcSink<'_> {
     }
 
     fn can_take(&mut self) -> ipc::Flow {
-        if self.shared.lock().unwrap().limiter.can_insert(64) {
+        let mut st = self.shared.lock().unwrap();
+        if st.limiter.can_insert(64) {
+            self.holding = false;
             ipc::Flow::Continue
         } else {
+            // Count each hold once, not every poll while it lasts.
+            if !std::mem::replace(&mut self.holding, true) {
+                st.limiter_waits.0 += 1;
+            }
             ipc::Flow::Pause
         }
     }
@@ -722,6 +781,7 @@ pub struct Running {
     shutdown_tx: Option<tokio::sync::oneshot::Sender<()>>,
     server: Option<tokio::task::JoinHandle<Result<(), tonic::transport::Error>>>,
     snapshot_path: Option<PathBuf>,
+    metrics: Option<telemetry::MetricsServer>,
 }
 
 /// Build the state (restoring if asked), start the iceoryx2 receive thread and the gRPC server on
@@ -746,6 +806,14 @@ pub async fn start(cfg: ServeConfig, restore_from: Option<&Path>) -> Result<Runn
     };
     let shared: Shared = Arc::new(Mutex::new(State::new(&cfg, buffer, restored)?));
     let stop = Arc::new(AtomicBool::new(false));
+    let metrics = match cfg.metrics {
+        Some(addr) => Some(
+            telemetry::MetricsServer::start(addr, cfg.token.as_deref(), crate::metrics::refresh(shared.clone()))
+                .await
+                .map_err(|e| ServiceError::Config(e.to_string()))?,
+        ),
+        None => None,
+    };
 
     // iceoryx2 receive loop on its own thread (its ports are not Send).
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
@@ -760,6 +828,7 @@ pub async fn start(cfg: ServeConfig, restore_from: Option<&Path>) -> Result<Runn
                     ready: Some(ready_tx),
                     snapshot_every: cfg.snapshot_every,
                     snapshot: cfg.snapshot.as_deref(),
+                    holding: false,
                 };
                 let r = ipc::serve(&cfg.ipc_service, cfg.sizing(), &stop, &mut sink);
                 if let Err(e) = &r {
@@ -806,13 +875,22 @@ pub async fn start(cfg: ServeConfig, restore_from: Option<&Path>) -> Result<Runn
         shutdown_tx: Some(shutdown_tx),
         server: Some(server),
         snapshot_path: cfg.snapshot.clone(),
+        metrics,
     })
 }
 
 impl Running {
-    /// Stop both front ends, then write the final snapshot (if configured).
+    /// Where Prometheus scrapes, if asked for.
+    pub fn metrics_addr(&self) -> Option<SocketAddr> {
+        self.metrics.as_ref().map(|m| m.addr())
+    }
+
+    /// Stop both front ends (and the metrics endpoint), then write the final snapshot (if configured).
     pub async fn shutdown(mut self) -> Result<(), ServiceError> {
         self.stop.store(true, Ordering::Relaxed);
+        if let Some(m) = self.metrics.take() {
+            m.shutdown().await;
+        }
         if let Some(tx) = self.shutdown_tx.take() {
             let _ = tx.send(());
         }

@@ -769,3 +769,179 @@ fn fault_matrix() {
     }
     assert_no_leftovers(&before);
 }
+
+/// `GET /metrics` as a plain HTTP/1.1 client: (status code, body).
+fn scrape(addr: &str, token: Option<&str>) -> (u16, String) {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr).unwrap();
+    let auth = token
+        .map(|t| format!("authorization: Bearer {t}\r\n"))
+        .unwrap_or_default();
+    write!(s, "GET /metrics HTTP/1.1\r\nhost: x\r\n{auth}connection: close\r\n\r\n").unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    (out[9..12].parse().unwrap(), out)
+}
+
+/// The value of an unlabelled sample `name` in a scrape.
+fn sample(body: &str, name: &str) -> Option<f64> {
+    body.lines()
+        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.trim().parse().ok())
+}
+
+/// Sum of every labelled sample of `name` (e.g. rejected by every reason).
+fn sum_labelled(body: &str, name: &str) -> f64 {
+    body.lines()
+        .filter(|l| l.starts_with(&format!("{name}{{")))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum()
+}
+
+fn metrics_addr(p: &Proc, who: &str) -> String {
+    let line = p.wait_line(&format!("{who} metrics on http://"), Duration::from_secs(30));
+    line.split("http://")
+        .nth(1)
+        .unwrap()
+        .trim_end_matches("/metrics")
+        .to_string()
+}
+
+#[test]
+fn metrics_endpoints_serve_the_documented_names_and_guard_their_address() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
+    let mut c = Cluster::new("metrics", 4000);
+    let replay = c.replay(&["--metrics", "127.0.0.1:0"]);
+    let raddr = metrics_addr(&replay, "replay");
+    let learner = c.learner(&["--metrics", "127.0.0.1:0"]);
+    let laddr = metrics_addr(&learner, "learner");
+    assert!(
+        raddr.starts_with("127.0.0.1:") && laddr.starts_with("127.0.0.1:"),
+        "{raddr} {laddr}"
+    );
+    let actor = c.actor(0, &[]);
+    // Mid-run: wait until the learner has trained, then scrape both.
+    let t0 = Instant::now();
+    let (r1, l1) = loop {
+        let (rc, r) = scrape(&raddr, None);
+        let (lc, l) = scrape(&laddr, None);
+        assert_eq!((rc, lc), (200, 200), "{r}\n{l}");
+        if sample(&l, "ubrl_learner_updates_total").unwrap_or(0.0) > 0.0 || t0.elapsed() > Duration::from_secs(120) {
+            break (r, l);
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    for name in [
+        "ubrl_replay_received_total{transport=\"ipc\"}",
+        "ubrl_replay_inserted_total",
+        "ubrl_replay_rejected_total{reason=\"non_finite\"}",
+        "ubrl_replay_lost_total",
+        "ubrl_replay_duplicates_total",
+        "ubrl_replay_sampled_total",
+        "ubrl_replay_buffer_size",
+        "ubrl_replay_actor_next_seq{actor=\"0\"}",
+        "ubrl_replay_actor_last_message_age_seconds{actor=\"0\"}",
+        "ubrl_replay_refused_total{code=\"unauthenticated\"}",
+        "ubrl_replay_limiter_insert_holds_total",
+        "ubrl_replay_limiter_sample_waits_total",
+        "ubrl_replay_sample_seconds_bucket",
+    ] {
+        assert!(r1.contains(name), "replay metrics lack {name}:\n{r1}");
+    }
+    for name in [
+        "ubrl_learner_updates_total",
+        "ubrl_learner_version",
+        "ubrl_learner_frames",
+        "ubrl_learner_stages_written_total",
+        "ubrl_learner_subscribers 1",
+        "ubrl_learner_actors",
+        "ubrl_learner_update_seconds_bucket",
+        "ubrl_learner_batch_wait_seconds_bucket",
+    ] {
+        assert!(l1.contains(name), "learner metrics lack {name}:\n{l1}");
+    }
+    // Garbage through shared memory: the rejected counter moves, the service keeps running.
+    let rejected0 = sum_labelled(&r1, "ubrl_replay_rejected_total");
+    let st = Command::new(bin("replay"))
+        .args(["synth", "--actor-id", "777", "--count", "16", "--garbage-every", "2"])
+        .args(["--ipc-service", &c.service])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let t0 = Instant::now();
+    let r2 = loop {
+        let (_, r) = scrape(&raddr, None);
+        if sum_labelled(&r, "ubrl_replay_rejected_total") >= rejected0 + 8.0 || t0.elapsed() > Duration::from_secs(20) {
+            break r;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(
+        sum_labelled(&r2, "ubrl_replay_rejected_total") >= rejected0 + 8.0,
+        "{r2}"
+    );
+    assert!(sample(&r2, "ubrl_replay_inserted_total") > sample(&r1, "ubrl_replay_inserted_total"));
+    let (st, log) = learner.wait(Duration::from_secs(300));
+    assert!(st.success(), "{log}");
+    let _ = actor.wait(Duration::from_secs(60));
+    replay.signal(libc::SIGTERM);
+    let _ = replay.wait(Duration::from_secs(30));
+
+    // Not loopback: refused without a token; with one, every scrape must carry it.
+    let runs = c.dir.join("refused").display().to_string();
+    for (who, args) in [
+        (
+            "replay",
+            vec!["serve", "--metrics", "0.0.0.0:0", "--grpc-addr", "127.0.0.1:0"],
+        ),
+        (
+            "learner",
+            vec![
+                "serve",
+                "--run",
+                "x",
+                "--runs-dir",
+                &runs,
+                "--metrics",
+                "0.0.0.0:0",
+                "--listen",
+                "127.0.0.1:0",
+            ],
+        ),
+    ] {
+        let out = Command::new(bin(who))
+            .args(&args)
+            .env_remove("UBRL_TOKEN")
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains("token"), "{who}: {err}");
+    }
+    let svc = format!("{}-token", c.service);
+    let guarded = Proc::spawn(
+        Command::new(bin("replay"))
+            .args([
+                "serve",
+                "--grpc-addr",
+                "127.0.0.1:0",
+                "--metrics",
+                "0.0.0.0:0",
+                "--ipc-service",
+                &svc,
+            ])
+            .env("UBRL_TOKEN", "sesame"),
+    );
+    let port = metrics_addr(&guarded, "replay").rsplit(':').next().unwrap().to_string();
+    let at = format!("127.0.0.1:{port}");
+    assert_eq!(scrape(&at, None).0, 401);
+    assert_eq!(scrape(&at, Some("wrong")).0, 401);
+    let (code, body) = scrape(&at, Some("sesame"));
+    assert_eq!(code, 200, "{body}");
+    assert!(body.contains("ubrl_metrics_refused_total 2"), "{body}");
+    guarded.signal(libc::SIGTERM);
+    let (st, log) = guarded.wait(Duration::from_secs(30));
+    assert!(st.success(), "{log}");
+    assert!(!log.contains("sesame"), "the token must not appear in the log:\n{log}");
+    std::fs::remove_dir_all(&c.dir).unwrap();
+    assert_no_leftovers(&before);
+}

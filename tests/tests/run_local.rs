@@ -2,6 +2,8 @@
 //! built: replay service, learner and an actor over iceoryx2 and loopback gRPC, then every `eval`
 //! step the preset runs (held-out worlds included) and REPORT.md.
 
+use proto::tfevents::{event_files, read_scalars, Scalar};
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
 use ubrl_tests::{assert_no_leftovers, bin, iceoryx2_artefacts, tmp};
@@ -73,6 +75,94 @@ fn the_paper_preset_runs_end_to_end_on_a_tiny_budget() {
     let report = std::fs::read_to_string(run.join("REPORT.md")).unwrap();
     assert!(report.contains("## The paper's claims"), "{report}");
     assert!(log.contains(" 0 lost"), "{log}");
+    assert!(log.contains("replay metrics on http://127.0.0.1:"), "{log}");
+    assert!(log.contains("learner metrics on http://127.0.0.1:"), "{log}");
+    check_curves(&run);
     std::fs::remove_dir_all(&dir).unwrap();
     assert_no_leftovers(&before);
+}
+
+/// Every point of a process's curve, by tag.
+fn curve(dir: &Path) -> BTreeMap<String, Vec<Scalar>> {
+    let files = event_files(dir);
+    assert!(!files.is_empty(), "no event file in {}", dir.display());
+    let mut by_tag: BTreeMap<String, Vec<Scalar>> = BTreeMap::new();
+    for f in files {
+        for s in read_scalars(&f).unwrap_or_else(|e| panic!("{e}")) {
+            by_tag.entry(s.tag.clone()).or_default().push(s);
+        }
+    }
+    by_tag
+}
+
+/// The learner, the actor and eval each wrote their documented tags, on a monotone frame axis.
+fn check_curves(run: &Path) {
+    let tb = run.join("tb");
+    let expect: [(&str, &[&str]); 3] = [
+        (
+            "learner",
+            &[
+                "learner/loss",
+                "learner/loss_head/0",
+                "learner/loss_head/9",
+                "learner/abs_td",
+                "learner/mean_q",
+                "learner/q_head_variance",
+                "learner/grad_norm",
+                "learner/updates_per_s",
+                "learner/replay_size",
+                "learner/samples_per_insert",
+                "learner/version",
+                "learner/count_cells",
+            ],
+        ),
+        (
+            "actor-0",
+            &[
+                "actor/success_rate",
+                "actor/collision_rate",
+                "actor/stuck_rate",
+                "actor/episode_length",
+                "actor/rl_share",
+                "actor/frames_per_s",
+                "actor/version_lag",
+            ],
+        ),
+        (
+            "eval",
+            &[
+                "eval/success/baseline",
+                "eval/success/drl",
+                "eval/success/ubrl",
+                "eval/drl_activation",
+                "eval/ubrl_minus_baseline",
+                "eval/ubrl_minus_baseline_lo95",
+                "eval_jitter1/success/ubrl",
+                "eval_open/success/ubrl",
+            ],
+        ),
+    ];
+    for (process, tags) in expect {
+        let c = curve(&tb.join(process));
+        for tag in tags {
+            let pts = c
+                .get(*tag)
+                .unwrap_or_else(|| panic!("{process}: no {tag}; tags {:?}", c.keys()));
+            assert!(
+                pts.windows(2).all(|w| w[0].step <= w[1].step),
+                "{process} {tag}: steps go back"
+            );
+            // Actors may overshoot the 2,000-decision budget by a push or so before they hear of it.
+            assert!(
+                pts.iter().all(|p| p.step <= 2000 + 200 && p.value.is_finite()),
+                "{process} {tag}: {:?}",
+                pts.iter().map(|p| (p.step, p.value)).collect::<Vec<_>>()
+            );
+        }
+    }
+    let eval = curve(&tb.join("eval"));
+    let steps: Vec<i64> = eval["eval/success/ubrl"].iter().map(|p| p.step).collect();
+    assert_eq!(steps, vec![1000, 2000], "one eval point per stage, at its frame count");
+    let learner = curve(&tb.join("learner"));
+    assert!(learner["learner/loss"].len() >= 5, "{:?}", learner["learner/loss"]);
 }

@@ -183,6 +183,16 @@ struct Pass {
     both: Vec<f32>,
 }
 
+/// What one head's pass of a step yields.
+struct HeadStep {
+    tds: Vec<f32>,
+    loss: f32,
+    /// Σ gradient² (for the global norm).
+    sq: f64,
+    /// Q(s, a) of the batch's states and actions (the diagnostics' mean Q and head variance).
+    q_taken: Vec<f32>,
+}
+
 /// One Adam step's constants (bias correction folded into the step size).
 struct Adam {
     lr_t: f32,
@@ -209,8 +219,8 @@ impl Adam {
 }
 
 impl Head {
-    /// Forward, TD errors and backward for head `e`: its TD errors, loss and Σ gradient².
-    fn learn(&mut self, e: usize, pass: &Pass, batch: &TrainBatch) -> (Vec<f32>, f32, f64) {
+    /// Forward, TD errors and backward for head `e`.
+    fn learn(&mut self, e: usize, pass: &Pass, batch: &TrainBatch) -> HeadStep {
         let (cfg, bsz) = (&pass.cfg, batch.len());
         let (d, a_n, affine) = (dims(cfg), cfg.n_actions, &cfg.input_affine);
         // The states come first in `both`, so the stored layer inputs the backward pass reads
@@ -252,7 +262,13 @@ impl Head {
         head_backward(&self.online, &d, &acts, g, bsz, &mut self.grads);
         self.acts = acts;
         let sq: f64 = self.grads.w.iter().chain(&self.grads.b).map(|g| sum_sq(g)).sum();
-        (tds, loss, sq)
+        let q_taken = batch
+            .actions
+            .iter()
+            .enumerate()
+            .map(|(i, &a)| q[i * a_n + a as usize])
+            .collect();
+        HeadStep { tds, loss, sq, q_taken }
     }
 
     /// Adam on the online weights with the clipped gradient, then target ← target + τ·(online − target).
@@ -342,6 +358,12 @@ pub struct StepReport {
     pub mean_weight: f32,
     /// Mean |TD error| over every head and transition.
     pub mean_abs_td: f32,
+    /// Each head's loss (`loss` is their sum).
+    pub head_loss: Vec<f32>,
+    /// Mean over heads and transitions of Q(s, a) for the batch's actions.
+    pub mean_q: f32,
+    /// Mean over transitions of the variance across heads of Q(s, a).
+    pub q_var: f32,
 }
 
 /// The ensemble with its target networks and optimizer state. Heads are independent through the
@@ -503,13 +525,13 @@ impl Ensemble {
             },
         };
         // Phase 1 (parallel over heads): forward, TD errors, backward.
-        let per_head: Vec<(Vec<f32>, f32, f64)> = self
+        let per_head: Vec<HeadStep> = self
             .heads
             .par_iter_mut()
             .enumerate()
             .map(|(e, h)| h.learn(e, &pass, batch))
             .collect();
-        let norm = per_head.iter().map(|p| p.2).sum::<f64>().sqrt();
+        let norm = per_head.iter().map(|p| p.sq).sum::<f64>().sqrt();
         let scale = if norm > self.train.grad_clip {
             (self.train.grad_clip / norm) as f32
         } else {
@@ -524,17 +546,22 @@ impl Ensemble {
                 h.target = h.online.clone();
             }
         }
-        let loss = per_head.iter().map(|p| p.1).sum();
-        let tds: Vec<&[f32]> = per_head.iter().map(|p| p.0.as_slice()).collect();
+        let head_loss: Vec<f32> = per_head.iter().map(|p| p.loss).collect();
+        let tds: Vec<&[f32]> = per_head.iter().map(|p| p.tds.as_slice()).collect();
         let priorities = td::priorities(&tds, &batch.masks);
         let mean_abs_td =
-            per_head.iter().flat_map(|p| &p.0).map(|t| t.abs()).sum::<f32>() / (per_head.len() * bsz).max(1) as f32;
+            per_head.iter().flat_map(|p| &p.tds).map(|t| t.abs()).sum::<f32>() / (per_head.len() * bsz).max(1) as f32;
+        let q: Vec<&[f32]> = per_head.iter().map(|p| p.q_taken.as_slice()).collect();
+        let (mean_q, q_var) = td::mean_and_head_variance(&q);
         Ok(StepReport {
-            loss,
+            loss: head_loss.iter().sum(),
+            head_loss,
             priorities,
             grad_norm: norm as f32,
             mean_weight: batch.weights.iter().sum::<f32>() / bsz.max(1) as f32,
             mean_abs_td,
+            mean_q,
+            q_var,
         })
     }
 

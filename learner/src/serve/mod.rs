@@ -12,12 +12,14 @@
 //! has, and the shortfall goes into the stage's `meta.json` (`update_shortfall`) and the log.
 
 mod boundary;
+mod metrics;
 mod prefetch;
 mod rpc;
 
 pub use rpc::MAX_ACTORS;
 
 use crate::config::RunConfig;
+use crate::telemetry::{LearnerTb, RunPoint};
 use crate::train::{Diag, Learner, TrainError};
 use crate::weights::RunConfigs;
 use boundary::Boundary;
@@ -44,6 +46,8 @@ pub enum ServeError {
     Replay(String),
     #[error("cannot start the runtime: {0}")]
     Runtime(std::io::Error),
+    #[error(transparent)]
+    Metrics(#[from] telemetry::MetricsError),
 }
 
 /// Where the learner listens and what it talks to.
@@ -63,6 +67,10 @@ pub struct ServeOptions {
     pub replay_timeout: Duration,
     /// After the budget, keep the stream open this long so actors receive `stop`.
     pub linger: Duration,
+    /// A TensorBoard point every this many updates (`runs/NAME/tb/learner`); 0 = none.
+    pub tb_every: u64,
+    /// Serve Prometheus metrics at `http://ADDR/metrics` (off when `None`; non-loopback needs `token`).
+    pub metrics: Option<SocketAddr>,
 }
 
 impl Default for ServeOptions {
@@ -75,6 +83,8 @@ impl Default for ServeOptions {
             publish_every: Duration::from_secs(1),
             replay_timeout: Duration::from_secs(60),
             linger: Duration::from_secs(2),
+            tb_every: crate::telemetry::DEFAULT_EVERY,
+            metrics: None,
         }
     }
 }
@@ -89,6 +99,9 @@ impl ServeOptions {
         }
         if self.publish_every.is_zero() {
             return Err(ServeError::Config("publish_every must be positive".into()));
+        }
+        if let Some(m) = self.metrics.filter(|m| !m.ip().is_loopback() && self.token.is_none()) {
+            return Err(ServeError::Metrics(telemetry::MetricsError::NeedsToken(m)));
         }
         Ok(())
     }
@@ -130,11 +143,13 @@ pub struct Running {
     shared: Arc<rpc::Shared>,
     publisher: rpc::Publisher,
     server: rpc::WeightServer,
+    metrics: Option<telemetry::MetricsServer>,
     gates: prefetch::Gates,
     batches: mpsc::Receiver<prefetch::Sampled>,
     priorities: mpsc::UnboundedSender<prefetch::Priorities>,
     priority_task: tokio::task::JoinHandle<()>,
     cfg: (Config, RunConfig, PathBuf, ServeOptions),
+    tb: Option<LearnerTb>,
     stop: Arc<AtomicBool>,
     t0: Instant,
     stages: Vec<PathBuf>,
@@ -158,6 +173,7 @@ pub fn start(
         .build()
         .map_err(ServeError::Runtime)?;
     let (learner, boundary) = boundary::resume_or_start(scenario, run, run_dir)?;
+    let tb = LearnerTb::create(run_dir, opts.tb_every, learner.net.updates).map_err(TrainError::from)?;
     let json = RunConfigs {
         run: run.clone(),
         scenario: scenario.clone(),
@@ -165,6 +181,19 @@ pub fn start(
     .to_json();
     let (publisher, shared) = rpc::Publisher::new(&learner, run.frames, json)?;
     let server = rpc::WeightServer::start(&rt, &shared, opts.listen, opts.token.as_deref())?;
+    let metrics = match opts.metrics {
+        None => None,
+        Some(addr) => {
+            let m = telemetry::MetricsServer::start(addr, opts.token.as_deref(), metrics::refresh(shared.clone()));
+            match rt.block_on(m) {
+                Ok(m) => Some(m),
+                Err(e) => {
+                    server.shutdown(&rt);
+                    return Err(ServeError::Metrics(e));
+                }
+            }
+        }
+    };
     let client = rt.block_on(prefetch::connect_retry(
         &opts.replay,
         opts.replay_token.as_deref(),
@@ -175,6 +204,9 @@ pub fn start(
         Ok(c) => c,
         Err(e) => {
             server.shutdown(&rt);
+            if let Some(m) = metrics {
+                rt.block_on(m.shutdown());
+            }
             return Err(e);
         }
     };
@@ -188,11 +220,13 @@ pub fn start(
         shared,
         publisher,
         server,
+        metrics,
         gates,
         batches,
         priorities,
         priority_task,
         cfg: (scenario.clone(), run.clone(), run_dir.to_path_buf(), opts.clone()),
+        tb,
         stop,
         t0,
         stages: Vec::new(),
@@ -233,6 +267,11 @@ impl Running {
         self.server.addr
     }
 
+    /// Where Prometheus scrapes, if asked for.
+    pub fn metrics_addr(&self) -> Option<SocketAddr> {
+        self.metrics.as_ref().map(|m| m.addr())
+    }
+
     /// Train until the frame budget's last stage is written (or `stop` is raised), then shut down.
     /// Returns the stages written.
     pub fn run(mut self, mut progress: impl FnMut(&ServeProgress)) -> Result<Vec<PathBuf>, ServeError> {
@@ -261,12 +300,23 @@ impl Running {
             return Ok(true);
         }
         let batches = &mut self.batches;
+        let waited = Instant::now();
         let b = self
             .rt
             .block_on(async { tokio::time::timeout(Duration::from_millis(20), batches.recv()).await });
         if let Ok(Some(b)) = b {
+            metrics::batch_wait(waited.elapsed());
+            let t = Instant::now();
             let rep = self.learner.update(&b.items, &b.keys, &b.weights)?;
+            metrics::update_took(t.elapsed());
             meter.diag.add(&rep);
+            if self
+                .tb
+                .as_mut()
+                .is_some_and(|tb| tb.add(&rep, self.learner.net.updates))
+            {
+                self.tb_point(f)?;
+            }
             let _ = self.priorities.send((b.keys, rep.priorities));
         }
         // Actors stop as soon as the budget is collected; the remaining updates need no new data.
@@ -310,6 +360,31 @@ impl Running {
         Ok(last)
     }
 
+    /// A TensorBoard point at `f` frames. The replay holds min(inserted, capacity) items (it evicts
+    /// oldest first); samples per insert from its own counters.
+    fn tb_point(&mut self, f: u64) -> Result<(), ServeError> {
+        let run = &self.cfg.1;
+        let reports = self.shared.reports();
+        let version = self.publisher.version();
+        let (n, s) = reports.iter().fold((0u32, 0u32), |(n, s), a| {
+            (n + a.recent_episodes, s + a.recent_successes)
+        });
+        let point = RunPoint {
+            frames: f,
+            updates: self.learner.net.updates,
+            beta: crate::config::beta_at(run, f),
+            replay_size: f.min(run.capacity as u64),
+            samples_per_insert: (self.gates.sampled_batches.load(Ordering::Relaxed) * run.batch_size as u64) as f64
+                / f.max(1) as f64,
+            count_cells: self.learner.counts.cells(),
+            max_version_lag: reports.iter().map(|a| version.saturating_sub(a.version)).max(),
+            recent_success: (n > 0).then(|| s as f64 / n as f64),
+        };
+        let tb = self.tb.as_mut().expect("called only with a curve");
+        tb.write(&point).map_err(TrainError::from)?;
+        Ok(())
+    }
+
     /// Status for `learner status`, and the progress callback about twice a second.
     fn report(&self, f: u64, meter: &mut Meter, progress: &mut impl FnMut(&ServeProgress)) {
         meter.tick(self.learner.net.updates, f);
@@ -349,6 +424,9 @@ impl Running {
             tokio::time::sleep(linger).await;
         });
         self.server.shutdown(&self.rt);
+        if let Some(m) = self.metrics {
+            self.rt.block_on(m.shutdown());
+        }
         self.rt.shutdown_timeout(Duration::from_secs(1));
     }
 }

@@ -31,6 +31,15 @@ impl Shared {
     pub fn reports(&self) -> Vec<ActorReport> {
         self.actors.lock().unwrap().values().cloned().collect()
     }
+
+    /// Weight-stream subscribers connected now.
+    pub fn subscribers(&self) -> u64 {
+        self.subscribers.load(Ordering::Relaxed)
+    }
+
+    pub fn refusals_by_code(&self) -> Vec<(String, u64)> {
+        self.refusals.by_code()
+    }
 }
 
 struct Rpc(Arc<Shared>);

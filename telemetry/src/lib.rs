@@ -1,0 +1,181 @@
+//! Prometheus metrics for the long-running services (`replay serve`, `learner serve`): one
+//! process-wide `metrics` recorder rendered in the Prometheus text format, served at
+//! `GET /metrics` by [`MetricsServer`] (axum). Off unless a process asks for it; where it is off,
+//! the `metrics` macros go to the no-op recorder.
+//!
+//! **Invariant**: like the gRPC endpoints, the metrics endpoint binds loopback unless told
+//! otherwise, a non-loopback address needs the run's token, and with a token every scrape must
+//! present it (`authorization: Bearer <token>`, the rule in `proto::rpc::check_bearer`).
+
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::routing::get;
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, OnceLock};
+
+#[derive(Debug, thiserror::Error)]
+pub enum MetricsError {
+    #[error("metrics on non-loopback address {0} require a token (--token or UBRL_TOKEN)")]
+    NeedsToken(SocketAddr),
+    #[error("cannot listen for metrics on {addr}: {source}")]
+    Bind { addr: SocketAddr, source: std::io::Error },
+    #[error("cannot install the metrics recorder: {0}")]
+    Recorder(String),
+}
+
+/// Histogram buckets for every `*_seconds` metric: 100 µs to 10 s.
+const SECONDS_BUCKETS: [f64; 12] = [1e-4, 3e-4, 1e-3, 3e-3, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0];
+
+/// The process-wide recorder (installed on first use).
+fn recorder() -> Result<&'static PrometheusHandle, MetricsError> {
+    static HANDLE: OnceLock<Result<PrometheusHandle, String>> = OnceLock::new();
+    HANDLE
+        .get_or_init(|| {
+            PrometheusBuilder::new()
+                .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), &SECONDS_BUCKETS)
+                .map_err(|e| e.to_string())?
+                .install_recorder()
+                .map_err(|e| e.to_string())
+        })
+        .as_ref()
+        .map_err(|e| MetricsError::Recorder(e.clone()))
+}
+
+/// Called before every scrape so gauges and totals read from a service's own state are current.
+pub type Refresh = Arc<dyn Fn() + Send + Sync>;
+
+/// A running `/metrics` endpoint.
+pub struct MetricsServer {
+    addr: SocketAddr,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    task: Option<tokio::task::JoinHandle<()>>,
+    refused: Arc<AtomicU64>,
+}
+
+impl MetricsServer {
+    /// Install the recorder, bind `addr` and serve on the current tokio runtime.
+    pub async fn start(addr: SocketAddr, token: Option<&str>, refresh: Refresh) -> Result<MetricsServer, MetricsError> {
+        if !addr.ip().is_loopback() && token.is_none() {
+            return Err(MetricsError::NeedsToken(addr));
+        }
+        let handle = recorder()?;
+        let listener = tokio::net::TcpListener::bind(addr)
+            .await
+            .map_err(|source| MetricsError::Bind { addr, source })?;
+        let local = listener
+            .local_addr()
+            .map_err(|source| MetricsError::Bind { addr, source })?;
+        let refused = Arc::new(AtomicU64::new(0));
+        let (token, counted) = (token.map(Arc::<str>::from), refused.clone());
+        let app = axum::Router::new().route(
+            "/metrics",
+            get(move |headers: HeaderMap| {
+                let (token, refresh, counted) = (token.clone(), refresh.clone(), counted.clone());
+                async move {
+                    if let Some(t) = token.as_deref() {
+                        let got = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok());
+                        if let Err(why) = proto::rpc::check_bearer(got, t) {
+                            counted.fetch_add(1, Ordering::Relaxed);
+                            metrics::counter!("ubrl_metrics_refused_total").increment(1);
+                            return (StatusCode::UNAUTHORIZED, why.to_string());
+                        }
+                    }
+                    refresh();
+                    handle.run_upkeep();
+                    (StatusCode::OK, handle.render())
+                }
+            }),
+        );
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let task = tokio::spawn(async move {
+            let serve = axum::serve(listener, app).with_graceful_shutdown(async {
+                let _ = stopped.await;
+            });
+            if let Err(e) = serve.await {
+                tracing::warn!("metrics endpoint stopped: {e}");
+            }
+        });
+        tracing::info!("metrics on http://{local}/metrics");
+        Ok(MetricsServer {
+            addr: local,
+            stop: Some(stop),
+            task: Some(task),
+            refused,
+        })
+    }
+
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// Scrapes refused for a missing or wrong token.
+    pub fn refused(&self) -> u64 {
+        self.refused.load(Ordering::Relaxed)
+    }
+
+    /// Stop serving and wait (at most 2 s) for the server to end.
+    pub async fn shutdown(mut self) {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+        if let Some(t) = self.task.take() {
+            let _ = tokio::time::timeout(std::time::Duration::from_secs(2), t).await;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::{Read, Write};
+
+    /// A plain HTTP/1.1 GET (the test is its own independent client).
+    fn get(addr: SocketAddr, auth: Option<&str>) -> (u16, String) {
+        let mut s = std::net::TcpStream::connect(addr).unwrap();
+        let auth = auth
+            .map(|t| format!("authorization: Bearer {t}\r\n"))
+            .unwrap_or_default();
+        write!(s, "GET /metrics HTTP/1.1\r\nhost: x\r\n{auth}connection: close\r\n\r\n").unwrap();
+        let mut out = String::new();
+        s.read_to_string(&mut out).unwrap();
+        let code = out[9..12].parse().unwrap();
+        (code, out)
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn serves_what_is_recorded_and_refreshed_and_checks_the_token() {
+        let refresh: Refresh = Arc::new(|| metrics::gauge!("ubrl_test_refreshed").set(7.0));
+        let m = MetricsServer::start("127.0.0.1:0".parse().unwrap(), Some("s3cret"), refresh)
+            .await
+            .unwrap();
+        assert!(m.addr().ip().is_loopback());
+        metrics::counter!("ubrl_test_things_total").increment(3);
+        metrics::histogram!("ubrl_test_call_seconds").record(0.002);
+        let addr = m.addr();
+        let (code, body) = tokio::task::spawn_blocking(move || get(addr, Some("s3cret")))
+            .await
+            .unwrap();
+        assert_eq!(code, 200, "{body}");
+        assert!(body.contains("ubrl_test_things_total 3"), "{body}");
+        assert!(body.contains("ubrl_test_refreshed 7"), "{body}");
+        assert!(body.contains("ubrl_test_call_seconds_bucket{le=\"0.003\"} 1"), "{body}");
+        for bad in [None, Some("wrong")] {
+            let (code, body) = tokio::task::spawn_blocking(move || get(addr, bad)).await.unwrap();
+            assert_eq!(code, 401, "{body}");
+            assert!(!body.contains("ubrl_test_things_total"));
+        }
+        assert_eq!(m.refused(), 2);
+        m.shutdown().await;
+    }
+
+    #[tokio::test]
+    async fn a_non_loopback_address_needs_a_token() {
+        let refresh: Refresh = Arc::new(|| {});
+        let e = MetricsServer::start("0.0.0.0:0".parse().unwrap(), None, refresh)
+            .await
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("require a token"), "{e}");
+    }
+}
