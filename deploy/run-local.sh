@@ -13,7 +13,8 @@
 # Ports: UBRL_REPLAY_PORT (50051), UBRL_LEARNER_PORT (50052); iceoryx2 service: UBRL_IPC_SERVICE;
 # output under UBRL_RUNS_DIR (runs); UBRL_BIN_DIR runs prebuilt binaries instead of building.
 # Watching: TensorBoard curves under RUN/tb (learner, actor-K, eval); Prometheus metrics of the
-# replay service and the learner on free loopback ports (printed), UBRL_METRICS=off for none.
+# replay service and the learner on free loopback ports (printed), UBRL_METRICS=off for none;
+# UBRL_TB=off writes no curves.
 set -euo pipefail
 
 cd "$(dirname "$0")/.."
@@ -39,7 +40,7 @@ while [[ $# -gt 0 ]]; do
     --stage-every) STAGE_EVERY=$2; shift 2 ;;
     --config) CONFIG=(--config "$2"); shift 2 ;;
     --scenario-config) SCENARIO=(--scenario-config "$2"); shift 2 ;;
-    -h|--help) sed -n '2,16p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
     *) echo "run-local.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -58,6 +59,8 @@ IPC=${UBRL_IPC_SERVICE:-ubrl/replay/transitions/v1}
 RUNS_DIR=${UBRL_RUNS_DIR:-runs}
 METRICS=()
 [[ ${UBRL_METRICS:-on} != off ]] && METRICS=(--metrics 127.0.0.1:0)
+LEARNER_TB=(); ACTOR_TB=1
+[[ ${UBRL_TB:-on} == off ]] && LEARNER_TB=(--tb-every 0) && ACTOR_TB=0
 RUN_DIR=$RUNS_DIR/$RUN
 LOGS=$RUN_DIR/logs
 
@@ -117,15 +120,16 @@ else
   wait_for "$LOGS/replay.log" "replay ready" 30 "${PIDS[0]}" "$LOGS/replay.log"
 
   "$BIN/learner" serve --run "$RUN" --runs-dir "$RUNS_DIR" --frames "$FRAMES" --stage-every "$STAGE_EVERY" \
-    --replay "127.0.0.1:$REPLAY_PORT" --listen "127.0.0.1:$LEARNER_PORT" "${METRICS[@]}" "${CONFIG[@]}" \
-    "${SCENARIO[@]}" >"$LOGS/learner.log" 2>"$LOGS/learner.err" &
+    --replay "127.0.0.1:$REPLAY_PORT" --listen "127.0.0.1:$LEARNER_PORT" "${METRICS[@]}" "${LEARNER_TB[@]}" \
+    "${CONFIG[@]}" "${SCENARIO[@]}" >"$LOGS/learner.log" 2>"$LOGS/learner.err" &
   LEARNER=$!
   PIDS+=($LEARNER)
   wait_for "$LOGS/learner.log" "learner listening" 60 "$LEARNER" "$LOGS/learner.err"
 
   for i in $(seq 0 $(( N - 1 ))); do
-    "$BIN/actor" --id "$i" --learner "127.0.0.1:$LEARNER_PORT" --ipc-service "$IPC" \
-      --tb-dir "$RUN_DIR/tb/actor-$i" >"$LOGS/actor-$i.log" 2>&1 &
+    TB=(); [[ $ACTOR_TB == 1 ]] && TB=(--tb-dir "$RUN_DIR/tb/actor-$i")
+    "$BIN/actor" --id "$i" --learner "127.0.0.1:$LEARNER_PORT" --ipc-service "$IPC" "${TB[@]}" \
+      >"$LOGS/actor-$i.log" 2>&1 &
     PIDS+=($!)
   done
   echo "training $RUN (preset $PRESET): $N actors, $FRAMES frames, a stage every $STAGE_EVERY (logs in $LOGS)"

@@ -272,6 +272,10 @@ pub struct Report {
     /// One letter per episode in seed order (`S` success, `C` collision, `K` stuck, `T` time limit),
     /// so paired comparisons can be recomputed from the JSON alone.
     pub outcomes: String,
+    /// `sim::digest` of the episodes' state hashes in seed order (hex): the same seeds driven the same
+    /// way anywhere (the Python package included) give the same digest.
+    #[serde(default)]
+    pub hash_digest: String,
     /// In the case world, the outcomes per case group (vehicle count), smallest first.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub groups: Vec<GroupRate>,
@@ -354,6 +358,7 @@ impl Report {
             mean_success_time_s: succ_times.iter().sum::<f64>() / succ_times.len().max(1) as f64 + 0.0,
             wall_time_s,
             outcomes: results.iter().map(|r| outcome_letter(r.outcome)).collect(),
+            hash_digest: format!("{:016x}", sim::digest(results.iter().map(|r| r.hash))),
             groups: Vec::new(),
         }
     }

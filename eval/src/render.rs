@@ -66,6 +66,50 @@ fn vehicle(x: f64, y: f64, yaw: f64, length: f64, width: f64, ignores_ego: bool)
     }
 }
 
+/// The scene at `ep`'s current decision with `plan` (its lattice) and `action` chosen; no Q-values.
+fn scene(ep: &sim::Episode, cfg: &sim::Config, plan: &sim::planner::PlanSet, action: usize) -> Frame {
+    let w = &ep.world;
+    Frame {
+        step: ep.steps,
+        time_s: w.time,
+        ego: vehicle(w.ego.x, w.ego.y, w.ego.yaw, cfg.ego.length, cfg.ego.width, false),
+        npcs: w
+            .npcs
+            .iter()
+            .map(|n| vehicle(n.x, n.y, n.yaw, n.length, n.width, n.driver.ignores_ego))
+            .collect(),
+        candidates: plan
+            .candidates
+            .iter()
+            .map(|c| (c.traj.points.iter().map(|p| (p.x, p.y)).collect(), c.collides))
+            .collect(),
+        action,
+        baseline_action: plan.baseline_action,
+        rl: false,
+        fallback: None,
+        var_rb: 0.0,
+        var_chosen: 0.0,
+    }
+}
+
+/// One SVG picture of an episode's current state (roads, vehicles, every candidate, the
+/// baseline's choice): what the Python environment's `render()` returns.
+pub fn scene_svg(ep: &mut sim::Episode, map: &sim::map::Map) -> String {
+    let plan = ep.plan().clone();
+    let cfg = ep.cfg().clone();
+    let f = scene(ep, &cfg, &plan, plan.baseline_action);
+    let mut s = String::new();
+    let (w, h) = (PW + 2.0 * GAP, PH + 38.0 + 2.0 * GAP);
+    let _ = writeln!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w:.0}" height="{h:.0}" font-family="sans-serif" font-size="12">"#
+    );
+    let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
+    panel(&mut s, &f, map, GAP, GAP);
+    s.push_str("</svg>\n");
+    s
+}
+
 /// Drive episode `seed` (used as is) with `policy` and record every decision.
 pub fn record(
     stage: &Stage,
@@ -96,28 +140,10 @@ pub fn record(
                 (d.action, d.used_rl(), d.fallback.map(|f| format!("{f:?}")))
             }
         };
-        let w = &ep.world;
-        frames.push(Frame {
-            step: ep.steps,
-            time_s: w.time,
-            ego: vehicle(w.ego.x, w.ego.y, w.ego.yaw, cfg.ego.length, cfg.ego.width, false),
-            npcs: w
-                .npcs
-                .iter()
-                .map(|n| vehicle(n.x, n.y, n.yaw, n.length, n.width, n.driver.ignores_ego))
-                .collect(),
-            candidates: plan
-                .candidates
-                .iter()
-                .map(|c| (c.traj.points.iter().map(|p| (p.x, p.y)).collect(), c.collides))
-                .collect(),
-            action,
-            baseline_action: a_rb,
-            rl,
-            fallback,
-            var_rb: mean_var(&q, a_rb).1,
-            var_chosen: mean_var(&q, action).1,
-        });
+        let mut f = scene(&ep, &cfg, &plan, action);
+        (f.rl, f.fallback) = (rl, fallback);
+        (f.var_rb, f.var_chosen) = (mean_var(&q, a_rb).1, mean_var(&q, action).1);
+        frames.push(f);
         let info = ep.step(action).map_err(|e| anyhow::anyhow!("{e}"))?;
         if let Some(o) = info.outcome {
             return Ok(Rendered {

@@ -394,6 +394,17 @@ pub fn run_episode(sc: &Scenario, seed: u64, policy: &mut dyn Policy) -> Episode
     }
 }
 
+/// One fingerprint of a list of episodes in order (FNV-1a over their state hashes' bytes), so two
+/// runs of the same seeds (`eval`, the Python package) compare with one number.
+pub fn digest(hashes: impl IntoIterator<Item = u64>) -> u64 {
+    hashes
+        .into_iter()
+        .flat_map(u64::to_le_bytes)
+        .fold(0xcbf2_9ce4_8422_2325, |h, b| {
+            (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+        })
+}
+
 /// The seed of episode `i` of an evaluation with base seed `base` (splitmix64, so neighbouring
 /// episodes are decorrelated and every policy sees the same list).
 pub fn episode_seed(base: u64, i: u64) -> u64 {

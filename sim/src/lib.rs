@@ -19,7 +19,7 @@ pub mod world;
 pub use cases::{Case, CaseLibrary, Side};
 pub use config::{Config, ConfigError, WorldKind};
 pub use episode::{
-    episode_seed, run_episode, Baseline, BatchPolicy, Episode, EpisodeError, EpisodeSummary, GapRule, Oracle, Outcome,
-    Policy, Scenario, StepInfo,
+    digest, episode_seed, run_episode, Baseline, BatchPolicy, Episode, EpisodeError, EpisodeSummary, GapRule, Oracle,
+    Outcome, Policy, Scenario, StepInfo,
 };
 pub use obs::OBS_MAX;
