@@ -41,6 +41,18 @@ fn f32_bytes<'py>(py: Python<'py>, v: &[f32]) -> Bound<'py, PyBytes> {
     PyBytes::new(py, &raw)
 }
 
+/// Outcomes in the order of their codes (1, 2, 3, 4) in batched results.
+const OUTCOMES: [sim::Outcome; 4] = [
+    sim::Outcome::Success,
+    sim::Outcome::Collision,
+    sim::Outcome::Stuck,
+    sim::Outcome::Timeout,
+];
+
+fn outcome_code(o: sim::Outcome) -> u8 {
+    OUTCOMES.iter().position(|&x| x == o).expect("every outcome is listed") as u8 + 1
+}
+
 fn outcome_name(o: sim::Outcome) -> &'static str {
     match o {
         sim::Outcome::Success => "success",
@@ -337,24 +349,12 @@ impl VecEnv {
         PyBytes::new(py, &a)
     }
 
-    /// One decision in every slot (`actions`: one u8 per slot). Returns observation bytes (of the
-    /// next episode where one ended), rewards (f32 bytes), per slot the outcome or None, the
-    /// final observation bytes (zeros where nothing ended), the ended episodes' decision counts
-    /// and state hashes (0 where nothing ended), and each slot's current episode key.
-    #[allow(clippy::type_complexity)]
-    fn step<'py>(
-        &mut self,
-        py: Python<'py>,
-        actions: &[u8],
-    ) -> PyResult<(
-        Bound<'py, PyBytes>,
-        Bound<'py, PyBytes>,
-        Vec<Option<&'static str>>,
-        Bound<'py, PyBytes>,
-        Vec<u32>,
-        Vec<u64>,
-        Vec<u64>,
-    )> {
+    /// One decision in every slot (`actions`: one u8 per slot). Returns, all as little-endian
+    /// bytes: observations (of the next episode where one ended, f32), rewards (f32), outcome
+    /// codes (u8: 0 none, then [`OUTCOMES`] from 1), final observations (f32, zeros where nothing
+    /// ended), the ended episodes' decision counts (u32) and state hashes (u64; 0 where nothing
+    /// ended), and each slot's current episode key (u64).
+    fn step<'py>(&mut self, py: Python<'py>, actions: &[u8]) -> PyResult<[Bound<'py, PyBytes>; 7]> {
         let n_actions = self.sc.cfg.n_actions();
         if actions.len() != self.slots.len() {
             return Err(PyValueError::new_err(format!(
@@ -406,15 +406,19 @@ impl VecEnv {
             })
             .collect();
         let rewards: Vec<f32> = out.iter().map(|r| r.reward).collect();
-        Ok((
+        let codes: Vec<u8> = out.iter().map(|r| r.outcome.map_or(0, outcome_code)).collect();
+        let steps: Vec<u8> = out.iter().flat_map(|r| r.steps.to_le_bytes()).collect();
+        let hashes: Vec<u8> = out.iter().flat_map(|r| r.hash.to_le_bytes()).collect();
+        let keys: Vec<u8> = self.slots.iter().flat_map(|s| s.ep.seed.to_le_bytes()).collect();
+        Ok([
             f32_bytes(py, &obs),
             f32_bytes(py, &rewards),
-            out.iter().map(|r| r.outcome.map(outcome_name)).collect(),
+            PyBytes::new(py, &codes),
             f32_bytes(py, &fin),
-            out.iter().map(|r| r.steps).collect(),
-            out.iter().map(|r| r.hash).collect(),
-            self.slots.iter().map(|s| s.ep.seed).collect(),
-        ))
+            PyBytes::new(py, &steps),
+            PyBytes::new(py, &hashes),
+            PyBytes::new(py, &keys),
+        ])
     }
 }
 

@@ -53,6 +53,8 @@ CASES_CONFIG: Dict[str, Any] = {
 
 #: Outcomes that end an episode as `terminated`; the time limit (`timeout`) is `truncated`.
 TERMINAL = ("success", "collision", "stuck")
+#: The batched outcome codes: 0 = still running, then success, collision, stuck, timeout.
+_OUTCOMES = (None, "success", "collision", "stuck", "timeout")
 
 Config = Union[None, str, "os.PathLike[str]", Dict[str, Any], _ubrl.Scenario]
 
@@ -71,6 +73,7 @@ def _scenario(config: Config) -> _ubrl.Scenario:
 
 
 def _f32(raw: bytes, *shape: int) -> np.ndarray:
+    # A writable copy in native float32 (frombuffer alone is a read-only view of the bytes).
     return np.frombuffer(raw, dtype="<f4").reshape(shape).astype(np.float32)
 
 
@@ -191,23 +194,22 @@ class VecTJunction:
             raise ValueError(f"actions must have shape ({self.num_envs},), got {a.shape}")
         if a.size and (a.min() < 0 or a.max() >= self.n_actions):
             raise IndexError(f"actions must lie in 0..{self.n_actions - 1}")
-        obs, rew, outcomes, fin, steps, hashes, keys = self._v.step(a.astype(np.uint8).tobytes())
-        done = np.array([o is not None for o in outcomes])
-        terminated = np.array([o in TERMINAL for o in outcomes])
-        truncated = np.array([o == "timeout" for o in outcomes])
+        obs, rew, codes, fin, steps, hashes, keys = self._v.step(a.astype(np.uint8).tobytes())
+        code = np.frombuffer(codes, dtype=np.uint8)
+        done = code > 0
         info = {
-            "outcome": outcomes,
+            "outcome": [_OUTCOMES[c] for c in codes],
             "final_obs": _f32(fin, self.num_envs, self.obs_dim),
             "_final_obs": done,
-            "episode_steps": np.asarray(steps, dtype=np.int64),
-            "state_hash": np.asarray(hashes, dtype=np.uint64),
-            "key": np.asarray(keys, dtype=np.uint64),
+            "episode_steps": np.frombuffer(steps, dtype="<u4").astype(np.int64),
+            "state_hash": np.frombuffer(hashes, dtype="<u8").copy(),
+            "key": np.frombuffer(keys, dtype="<u8").copy(),
         }
         return (
             _f32(obs, self.num_envs, self.obs_dim),
-            np.frombuffer(rew, dtype="<f4").astype(np.float32),
-            terminated,
-            truncated,
+            np.frombuffer(rew, dtype="<f4").copy(),
+            done & (code <= 3),
+            code == 4,
             info,
         )
 
