@@ -1,6 +1,6 @@
 //! The learner's update-throughput and inference-latency benchmark (`learner bench`): three update
-//! variants side by side in one run, so their ratios are measured together, then all-heads
-//! inference at batch 1 and batch 32.
+//! variants side by side in one run, so their ratios are measured together, the TensorBoard
+//! curve's cost, then all-heads inference at batch 1 and batch 32.
 
 use crate::net::{Ensemble, NetConfig, NetError, TargetMode, TrainBatch, TrainConfig};
 use rand::{Rng, SeedableRng};
@@ -11,6 +11,9 @@ use std::time::{Duration, Instant};
 pub struct BenchResult {
     /// Updates per second: one-step with hard copies, n-step with hard copies, n-step with Polyak τ.
     pub rates: [f64; 3],
+    /// Updates per second of the default learner without and with the TensorBoard curve
+    /// (a point every 50 updates), measured in alternating windows.
+    pub curve: (f64, f64),
     pub infer_batch1_us: f64,
     pub infer_batch32_us_per_row: f64,
 }
@@ -21,6 +24,7 @@ impl BenchResult {
         serde_json::json!({"updates_per_s": self.rates[2], "updates_per_s_one_step": self.rates[0],
             "updates_per_s_n_step": self.rates[1], "infer_batch1_us": self.infer_batch1_us,
             "infer_batch32_us_per_row": self.infer_batch32_us_per_row,
+            "updates_per_s_curve_off": self.curve.0, "updates_per_s_curve_on": self.curve.1,
             "heads": 10, "hidden": hidden, "batch": batch,
             "threads": std::thread::available_parallelism().map_or(1, |n| n.get())})
     }
@@ -64,6 +68,14 @@ pub fn run(hidden: usize, batch: usize, seconds: f64, say: &mut dyn FnMut(String
         rates[1] / rates[0],
         rates[2] / rates[0]
     ));
+    let curve = curve_overhead(hidden, batch, seconds / 3.0)?;
+    say(format!(
+        "with the TensorBoard curve (a point every {} updates): {:.1} vs {:.1} updates/s without ({:+.2}%)",
+        crate::telemetry::DEFAULT_EVERY,
+        curve.1,
+        curve.0,
+        100.0 * (curve.1 / curve.0 - 1.0)
+    ));
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let net = Ensemble::new(cfg, TrainConfig::default(), 0)?;
     let x: Vec<f32> = (0..16).map(|_| rng.gen()).collect();
@@ -91,16 +103,16 @@ pub fn run(hidden: usize, batch: usize, seconds: f64, say: &mut dyn FnMut(String
     ));
     Ok(BenchResult {
         rates,
+        curve,
         infer_batch1_us,
         infer_batch32_us_per_row,
     })
 }
 
-/// Updates per second of an E = 10 ensemble on random batches (`nstep`: horizons 1..=5).
-fn bench_updates(cfg: NetConfig, train: TrainConfig, batch: usize, nstep: bool, seconds: f64) -> Result<f64, NetError> {
-    let mut net = Ensemble::new(cfg, train, 0)?;
+/// Random batches for an ensemble of `cfg.obs_dim` inputs and 8 actions (`nstep`: horizons 1..=5).
+fn random_batches(batch: usize, nstep: bool) -> Vec<TrainBatch> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    let batches: Vec<TrainBatch> = (0..16)
+    (0..16)
         .map(|_| TrainBatch {
             states: (0..batch * 16).map(|_| rng.gen()).collect(),
             next_states: (0..batch * 16).map(|_| rng.gen()).collect(),
@@ -117,15 +129,79 @@ fn bench_updates(cfg: NetConfig, train: TrainConfig, batch: usize, nstep: bool, 
             weights: vec![1.0; batch],
             next_allowed: Vec::new(),
         })
-        .collect();
+        .collect()
+}
+
+/// Updates per second of an E = 10 ensemble on random batches (`nstep`: horizons 1..=5).
+fn bench_updates(cfg: NetConfig, train: TrainConfig, batch: usize, nstep: bool, seconds: f64) -> Result<f64, NetError> {
+    let mut net = Ensemble::new(cfg, train, 0)?;
+    let batches = random_batches(batch, nstep);
     for b in batches.iter().take(3) {
         net.step(b)?;
     }
+    let (n, dt) = timed_updates(&mut net, &batches, seconds, None)?;
+    Ok(n as f64 / dt)
+}
+
+/// Updates for `seconds`, feeding each report to `curve` when given: (updates, seconds taken).
+fn timed_updates(
+    net: &mut Ensemble,
+    batches: &[TrainBatch],
+    seconds: f64,
+    mut curve: Option<&mut crate::telemetry::LearnerTb>,
+) -> Result<(u64, f64), NetError> {
     let t0 = Instant::now();
-    let mut n = 0;
+    let mut n = 0u64;
     while t0.elapsed() < Duration::from_secs_f64(seconds) {
-        net.step(&batches[n % batches.len()])?;
+        let rep = net.step(&batches[n as usize % batches.len()])?;
         n += 1;
+        if let Some(tb) = curve.as_deref_mut() {
+            if tb.add(&rep, net.updates) {
+                let p = crate::telemetry::RunPoint {
+                    frames: net.updates * 2,
+                    updates: net.updates,
+                    ..Default::default()
+                };
+                tb.write(&p)
+                    .map_err(|e| NetError::Config(format!("tensorboard curve: {e}")))?;
+            }
+        }
     }
-    Ok(n as f64 / t0.elapsed().as_secs_f64())
+    Ok((n, t0.elapsed().as_secs_f64()))
+}
+
+/// The TensorBoard curve's cost on the default learner's updates: updates/s without and with a
+/// point every `DEFAULT_EVERY` updates, in alternating windows (so drift cancels). Returns
+/// (without, with).
+pub fn curve_overhead(hidden: usize, batch: usize, seconds: f64) -> Result<(f64, f64), NetError> {
+    let cfg = NetConfig {
+        heads: 10,
+        hidden,
+        obs_dim: 16,
+        n_actions: 8,
+        input_affine: crate::net::identity_input(),
+        prior_scale: 0.0,
+        prior_hidden: crate::net::PRIOR_HIDDEN,
+    };
+    let train = TrainConfig {
+        target_mode: TargetMode::Double,
+        ..Default::default()
+    };
+    let mut net = Ensemble::new(cfg, train, 0)?;
+    let batches = random_batches(batch, true);
+    let dir = std::env::temp_dir().join(format!("ubrl-bench-curve-{}", std::process::id()));
+    let io = |e: proto::tfevents::TfEventsError| NetError::Config(format!("tensorboard curve: {e}"));
+    let mut tb = crate::telemetry::LearnerTb::create(&dir, crate::telemetry::DEFAULT_EVERY, 0)
+        .map_err(io)?
+        .expect("a curve every DEFAULT_EVERY updates");
+    let (mut off, mut on) = ((0u64, 0f64), (0u64, 0f64));
+    let window = seconds / 8.0;
+    for w in 0..8 {
+        let r = timed_updates(&mut net, &batches, window, (w % 2 == 1).then_some(&mut tb))?;
+        let acc = if w % 2 == 1 { &mut on } else { &mut off };
+        (acc.0, acc.1) = (acc.0 + r.0, acc.1 + r.1);
+    }
+    drop(tb);
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok((off.0 as f64 / off.1, on.0 as f64 / on.1))
 }

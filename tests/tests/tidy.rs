@@ -127,7 +127,8 @@ fn iceoryx2_stays_in_the_transport_modules() {
 fn tonic_and_prost_stay_in_the_grpc_modules() {
     let grpc_modules = [
         "proto/",
-        "replay/src/service.rs",
+        "replay/src/service/mod.rs",
+        "replay/src/service/grpc.rs",
         "replay/src/client.rs",
         "replay/src/wire.rs",
         "learner/src/serve/rpc.rs",
