@@ -13,7 +13,7 @@ pub struct BenchResult {
     pub rates: [f64; 3],
     /// Updates per second of the default learner without and with the TensorBoard curve
     /// (a point every 50 updates), measured in alternating windows.
-    pub curve: (f64, f64),
+    pub curve: (f64, f64, f64),
     pub infer_batch1_us: f64,
     pub infer_batch32_us_per_row: f64,
 }
@@ -25,6 +25,7 @@ impl BenchResult {
             "updates_per_s_n_step": self.rates[1], "infer_batch1_us": self.infer_batch1_us,
             "infer_batch32_us_per_row": self.infer_batch32_us_per_row,
             "updates_per_s_curve_off": self.curve.0, "updates_per_s_curve_on": self.curve.1,
+            "curve_time_share": self.curve.2,
             "heads": 10, "hidden": hidden, "batch": batch,
             "threads": std::thread::available_parallelism().map_or(1, |n| n.get())})
     }
@@ -70,11 +71,12 @@ pub fn run(hidden: usize, batch: usize, seconds: f64, say: &mut dyn FnMut(String
     ));
     let curve = curve_overhead(hidden, batch, seconds / 3.0)?;
     say(format!(
-        "with the TensorBoard curve (a point every {} updates): {:.1} vs {:.1} updates/s without ({:+.2}%)",
+        "with the TensorBoard curve (a point every {} updates): {:.1} vs {:.1} updates/s without ({:+.2}%); time in the curve's own code {:.4}%",
         crate::telemetry::DEFAULT_EVERY,
         curve.1,
         curve.0,
-        100.0 * (curve.1 / curve.0 - 1.0)
+        100.0 * (curve.1 / curve.0 - 1.0),
+        100.0 * curve.2
     ));
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let net = Ensemble::new(cfg, TrainConfig::default(), 0)?;
@@ -143,19 +145,21 @@ fn bench_updates(cfg: NetConfig, train: TrainConfig, batch: usize, nstep: bool, 
     Ok(n as f64 / dt)
 }
 
-/// Updates for `seconds`, feeding each report to `curve` when given: (updates, seconds taken).
+/// Updates for `seconds`, feeding each report to `curve` when given (and adding the time spent in
+/// the curve's code to its clock): (updates, seconds taken).
 fn timed_updates(
     net: &mut Ensemble,
     batches: &[TrainBatch],
     seconds: f64,
-    mut curve: Option<&mut crate::telemetry::LearnerTb>,
+    mut curve: Option<(&mut crate::telemetry::LearnerTb, &mut Duration)>,
 ) -> Result<(u64, f64), NetError> {
     let t0 = Instant::now();
     let mut n = 0u64;
     while t0.elapsed() < Duration::from_secs_f64(seconds) {
         let rep = net.step(&batches[n as usize % batches.len()])?;
         n += 1;
-        if let Some(tb) = curve.as_deref_mut() {
+        if let Some((tb, spent)) = curve.as_mut() {
+            let t = Instant::now();
             if tb.add(&rep, net.updates) {
                 let p = crate::telemetry::RunPoint {
                     frames: net.updates * 2,
@@ -165,15 +169,17 @@ fn timed_updates(
                 tb.write(&p)
                     .map_err(|e| NetError::Config(format!("tensorboard curve: {e}")))?;
             }
+            **spent += t.elapsed();
         }
     }
     Ok((n, t0.elapsed().as_secs_f64()))
 }
 
 /// The TensorBoard curve's cost on the default learner's updates: updates/s without and with a
-/// point every `DEFAULT_EVERY` updates, in alternating windows (so drift cancels). Returns
-/// (without, with).
-pub fn curve_overhead(hidden: usize, batch: usize, seconds: f64) -> Result<(f64, f64), NetError> {
+/// point every `DEFAULT_EVERY` updates, in alternating windows (so drift cancels), and the share
+/// of the "with" windows' time spent in the curve's own code (timed around it, so machine noise
+/// does not blur it). Returns (without, with, share).
+pub fn curve_overhead(hidden: usize, batch: usize, seconds: f64) -> Result<(f64, f64, f64), NetError> {
     let cfg = NetConfig {
         heads: 10,
         hidden,
@@ -195,13 +201,15 @@ pub fn curve_overhead(hidden: usize, batch: usize, seconds: f64) -> Result<(f64,
         .map_err(io)?
         .expect("a curve every DEFAULT_EVERY updates");
     let (mut off, mut on) = ((0u64, 0f64), (0u64, 0f64));
-    let window = seconds / 8.0;
-    for w in 0..8 {
-        let r = timed_updates(&mut net, &batches, window, (w % 2 == 1).then_some(&mut tb))?;
+    let mut spent = Duration::ZERO;
+    let window = seconds / 16.0;
+    for w in 0..16 {
+        let curve = (w % 2 == 1).then_some((&mut tb, &mut spent));
+        let r = timed_updates(&mut net, &batches, window, curve)?;
         let acc = if w % 2 == 1 { &mut on } else { &mut off };
         (acc.0, acc.1) = (acc.0 + r.0, acc.1 + r.1);
     }
     drop(tb);
     let _ = std::fs::remove_dir_all(&dir);
-    Ok((off.0 as f64 / off.1, on.0 as f64 / on.1))
+    Ok((off.0 as f64 / off.1, on.0 as f64 / on.1, spent.as_secs_f64() / on.1))
 }
