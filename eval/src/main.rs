@@ -15,7 +15,8 @@ use std::time::Instant;
     about = "Evaluate UBRL driving policies on the T-junction scenario"
 )]
 struct Cli {
-    /// Scenario config (TOML); defaults are built in.
+    /// Scenario config (TOML) for baseline, trajectories, bench and library; defaults are built in.
+    /// Commands over a run's stages use the scenario the run recorded and refuse this flag.
     #[arg(long, global = true)]
     config: Option<PathBuf>,
     #[command(subcommand)]
@@ -264,6 +265,16 @@ fn progress(n: usize, what: &str) -> ProgressBar {
 fn main() -> Result<()> {
     cli::default_sigpipe();
     let cli = Cli::parse();
+    let uses_config = matches!(
+        cli.cmd,
+        Cmd::Baseline { .. } | Cmd::Trajectories { .. } | Cmd::Bench { .. } | Cmd::Library { .. }
+    );
+    if let (Some(p), false) = (&cli.config, uses_config) {
+        bail!(
+            "--config {} has no effect here: commands over a run's stages evaluate the scenario the run recorded (use --world for another)",
+            p.display()
+        );
+    }
     let sc = load_scenario(cli.config.as_deref())?;
     match cli.cmd {
         Cmd::Baseline { paired, policy, json } => baseline(&sc, paired, policy, json)?,

@@ -218,6 +218,17 @@ fn bad_input_gives_clear_errors() {
     let out = eval(&["baseline", "--episodes", "0"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("--episodes must be at least 1"));
 
+    // A flag that would be ignored is refused: stage commands evaluate the run's own scenario.
+    let out = eval(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "stages",
+        "--run",
+        d.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("has no effect here"));
+
     let out = eval(&[
         "trajectories",
         "--seed",

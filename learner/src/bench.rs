@@ -34,15 +34,7 @@ impl BenchResult {
 /// Run the benchmark for about `seconds` (plus up to 6 s of inference), reporting each figure to
 /// `say` as it is measured.
 pub fn run(hidden: usize, batch: usize, seconds: f64, say: &mut dyn FnMut(String)) -> Result<BenchResult, NetError> {
-    let cfg = NetConfig {
-        heads: 10,
-        hidden,
-        obs_dim: 16,
-        n_actions: 8,
-        input_affine: crate::net::identity_input(),
-        prior_scale: 0.0,
-        prior_hidden: crate::net::PRIOR_HIDDEN,
-    };
+    let cfg = bench_net(hidden);
     // Three variants side by side, so their ratios come from one run: one-step targets with hard
     // target copies (the old learner), n-step records (γ^n per transition), and n-step with a
     // Polyak-averaged target (one more pass over the weights per update).
@@ -109,6 +101,19 @@ pub fn run(hidden: usize, batch: usize, seconds: f64, say: &mut dyn FnMut(String
         infer_batch1_us,
         infer_batch32_us_per_row,
     })
+}
+
+/// The benchmarked ensemble: ten heads of width `hidden`, 16 inputs, 8 actions, no prior.
+fn bench_net(hidden: usize) -> NetConfig {
+    NetConfig {
+        heads: 10,
+        hidden,
+        obs_dim: 16,
+        n_actions: 8,
+        input_affine: crate::net::identity_input(),
+        prior_scale: 0.0,
+        prior_hidden: crate::net::PRIOR_HIDDEN,
+    }
 }
 
 /// Random batches for an ensemble of `cfg.obs_dim` inputs and 8 actions (`nstep`: horizons 1..=5).
@@ -180,15 +185,7 @@ fn timed_updates(
 /// of the "with" windows' time spent in the curve's own code (timed around it, so machine noise
 /// does not blur it). Returns (without, with, share).
 pub fn curve_overhead(hidden: usize, batch: usize, seconds: f64) -> Result<(f64, f64, f64), NetError> {
-    let cfg = NetConfig {
-        heads: 10,
-        hidden,
-        obs_dim: 16,
-        n_actions: 8,
-        input_affine: crate::net::identity_input(),
-        prior_scale: 0.0,
-        prior_hidden: crate::net::PRIOR_HIDDEN,
-    };
+    let cfg = bench_net(hidden);
     let train = TrainConfig {
         target_mode: TargetMode::Double,
         ..Default::default()
