@@ -103,13 +103,11 @@ impl Boundary {
         }
         let dir = stage_dir(run_dir, stage);
         let episodes = reports.iter().map(|a| a.episodes).sum::<u64>();
-        let recent_n: u32 = reports.iter().map(|a| a.recent_episodes).sum();
-        let recent_s: u32 = reports.iter().map(|a| a.recent_successes).sum();
         let meta = learner.stage_meta(
             stage,
             episodes.max(self.episodes_before),
             self.wall_before + wall_s,
-            recent_s as f64 / recent_n.max(1) as f64,
+            super::rpc::recent_success(reports).unwrap_or(0.0),
             run,
             scenario,
         );

@@ -25,11 +25,7 @@ pub(super) fn refresh(shared: Arc<Shared>) -> telemetry::Refresh {
         metrics::gauge!("ubrl_learner_subscribers").set(shared.subscribers() as f64);
         let reports = shared.reports();
         metrics::gauge!("ubrl_learner_actors").set(reports.len() as f64);
-        let lag = reports
-            .iter()
-            .map(|a| s.version.saturating_sub(a.version))
-            .max()
-            .unwrap_or(0);
+        let lag = super::rpc::max_version_lag(&reports, s.version).unwrap_or(0);
         metrics::gauge!("ubrl_learner_max_version_lag").set(lag as f64);
         for (code, n) in shared.refusals_by_code() {
             metrics::counter!("ubrl_learner_refused_total", "code" => code).absolute(n);

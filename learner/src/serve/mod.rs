@@ -124,14 +124,12 @@ pub struct ServeProgress {
 impl ServeProgress {
     /// Largest gap between the published version and what an actor acts with (in updates).
     pub fn max_lag(&self) -> Option<u64> {
-        self.actors.iter().map(|a| self.version.saturating_sub(a.version)).max()
+        rpc::max_version_lag(&self.actors, self.version)
     }
 
     /// Success rate over the actors' recent episodes.
     pub fn recent_success(&self) -> Option<f64> {
-        let n: u32 = self.actors.iter().map(|a| a.recent_episodes).sum();
-        let s: u32 = self.actors.iter().map(|a| a.recent_successes).sum();
-        (n > 0).then(|| s as f64 / n as f64)
+        rpc::recent_success(&self.actors)
     }
 }
 
@@ -366,9 +364,6 @@ impl Running {
         let run = &self.cfg.1;
         let reports = self.shared.reports();
         let version = self.publisher.version();
-        let (n, s) = reports.iter().fold((0u32, 0u32), |(n, s), a| {
-            (n + a.recent_episodes, s + a.recent_successes)
-        });
         let point = RunPoint {
             frames: f,
             updates: self.learner.net.updates,
@@ -377,8 +372,8 @@ impl Running {
             samples_per_insert: (self.gates.sampled_batches.load(Ordering::Relaxed) * run.batch_size as u64) as f64
                 / f.max(1) as f64,
             count_cells: self.learner.counts.cells(),
-            max_version_lag: reports.iter().map(|a| version.saturating_sub(a.version)).max(),
-            recent_success: (n > 0).then(|| s as f64 / n as f64),
+            max_version_lag: rpc::max_version_lag(&reports, version),
+            recent_success: rpc::recent_success(&reports),
         };
         let tb = self.tb.as_mut().expect("called only with a curve");
         tb.write(&point).map_err(TrainError::from)?;

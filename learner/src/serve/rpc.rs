@@ -95,6 +95,19 @@ impl LearnerRpc for Rpc {
     }
 }
 
+/// Success rate over the actors' recent episodes (`None` before any has ended one).
+pub fn recent_success(reports: &[ActorReport]) -> Option<f64> {
+    let (n, s) = reports.iter().fold((0u64, 0u64), |(n, s), a| {
+        (n + a.recent_episodes as u64, s + a.recent_successes as u64)
+    });
+    (n > 0).then(|| s as f64 / n as f64)
+}
+
+/// Largest gap (in updates) between `version` and what an actor acts with.
+pub fn max_version_lag(reports: &[ActorReport], version: u64) -> Option<u64> {
+    reports.iter().map(|a| version.saturating_sub(a.version)).max()
+}
+
 /// A report's numbers must be possible: counts consistent, a finite non-negative rate.
 fn check_report(r: &ActorReport) -> Result<(), String> {
     if r.successes > r.episodes || r.recent_successes > r.recent_episodes || r.recent_episodes > 100 {

@@ -112,13 +112,11 @@ impl Replay for ReplayGrpc {
             // not forever (a finished learner samples no more): the client retries, and records that
             // did arrive are recognised as duplicates by their sequence numbers.
             let t0 = std::time::Instant::now();
-            {
-                let mut st = self.shared.lock().unwrap();
-                if !st.limiter.can_insert(ts.len() as u64) {
-                    st.limiter_waits.0 += 1;
-                }
-            }
+            let mut held = false;
             while !self.shared.lock().unwrap().limiter.can_insert(ts.len() as u64) {
+                if !std::mem::replace(&mut held, true) {
+                    self.shared.lock().unwrap().limiter_waits.0 += 1;
+                }
                 if t0.elapsed() > Duration::from_secs(2) {
                     return Err(Status::unavailable(
                         "the samples-per-insert limit holds inserts back (the learner is behind); retry",
