@@ -13,7 +13,7 @@ use proto::tfevents::EventWriter;
 use std::path::{Path, PathBuf};
 
 /// Write the curve of `rows` (stages that could not be evaluated are skipped). Returns the file.
-pub fn stages(run: &Path, world: crate::World, rows: &[StageRow]) -> Result<PathBuf> {
+pub fn stages(run: &Path, world: &crate::World, rows: &[StageRow]) -> Result<PathBuf> {
     let dir = learner::telemetry::tb_dir(run, "eval");
     let name = format!("ubrl-eval{}", world.suffix());
     // Earlier curves of this world: the new one replaces them.

@@ -5,6 +5,8 @@ pub mod calibrate;
 pub mod cases;
 pub mod curves;
 pub mod deviations;
+pub mod flips;
+pub mod heldout;
 pub mod outputs;
 pub mod plot;
 pub mod q;
@@ -16,6 +18,7 @@ pub mod sweep;
 
 use serde::{Deserialize, Serialize};
 use sim::{run_episode, BatchPolicy, Episode, EpisodeSummary, Outcome, Policy, Scenario};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
@@ -47,26 +50,68 @@ pub fn episodes_for(sc: &Scenario, requested: Option<usize>) -> anyhow::Result<u
 }
 
 /// The world a run's stages are evaluated in: the one they trained in, or a held-out one.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq)]
 pub enum World {
     Trained,
     /// The trained case library with every vehicle jittered by this seed.
     Jitter(u64),
     /// Open traffic with the trained timing, observation and planner.
     Open,
+    /// Open traffic in which every driver yields to the ego (nobody ignores it).
+    OpenAttentive,
+    /// The trained case library with its drivers' desired speed set to this many km/h.
+    Slow(u32),
+    /// A case library file (`eval library --out`, edited): its cases and driver replace the
+    /// trained world's, with the trained timing, observation and planner.
+    File(PathBuf),
 }
 
+/// The held-out worlds `eval heldout` evaluates by default (issue 25's list).
+pub const HELD_OUT_DEFAULT: &str = "jitter:1,jitter:2,open,open-attentive,slow:25";
+
 impl World {
-    /// Parse `trained`, `open` or `jitter:SEED`.
+    /// Parse `trained`, `open`, `open-attentive`, `jitter:SEED`, `slow:KMH` or a library file's path.
     pub fn parse(s: &str) -> Result<World, String> {
+        let expected = "expected trained, open, open-attentive, jitter:SEED, slow:KMH or a case library file";
         match s {
-            "trained" => Ok(World::Trained),
-            "open" => Ok(World::Open),
-            _ => match s.strip_prefix("jitter:").map(str::parse::<u64>) {
-                Some(Ok(seed)) => Ok(World::Jitter(seed)),
-                _ => Err(format!("unknown world {s:?}: expected trained, open or jitter:SEED")),
-            },
+            "trained" => return Ok(World::Trained),
+            "open" => return Ok(World::Open),
+            "open-attentive" => return Ok(World::OpenAttentive),
+            _ => {}
         }
+        if let Some(v) = s.strip_prefix("jitter:") {
+            return v
+                .parse()
+                .map(World::Jitter)
+                .map_err(|_| format!("bad world {s:?}: jitter needs an integer seed"));
+        }
+        if let Some(v) = s.strip_prefix("slow:") {
+            return match v.parse::<u32>() {
+                Ok(k) if (2..=144).contains(&k) => Ok(World::Slow(k)),
+                _ => Err(format!("bad world {s:?}: slow needs a desired speed in 2..=144 km/h")),
+            };
+        }
+        let p = PathBuf::from(s.strip_prefix("file:").unwrap_or(s));
+        if p.is_file() {
+            return Ok(World::File(p));
+        }
+        Err(format!("unknown world {s:?} (no such file either): {expected}"))
+    }
+
+    /// Parse a comma-separated list, refusing duplicates (their outputs would overwrite each other).
+    pub fn parse_list(s: &str) -> Result<Vec<World>, String> {
+        let mut v: Vec<World> = Vec::new();
+        for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+            let w = World::parse(part)?;
+            if v.iter().any(|u| u.suffix() == w.suffix()) {
+                return Err(format!("world {part:?} is listed twice"));
+            }
+            v.push(w);
+        }
+        if v.is_empty() {
+            return Err("no world given".into());
+        }
+        Ok(v)
     }
 
     /// Short name for output files (`stages_open.json`) and tables.
@@ -75,23 +120,76 @@ impl World {
             World::Trained => String::new(),
             World::Jitter(s) => format!("_jitter{s}"),
             World::Open => "_open".into(),
+            World::OpenAttentive => "_open_attentive".into(),
+            World::Slow(k) => format!("_slow{k}"),
+            World::File(p) => {
+                let stem = p
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().to_string())
+                    .unwrap_or_default();
+                let clean: String = stem
+                    .chars()
+                    .map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' })
+                    .collect();
+                format!("_file_{clean}")
+            }
         }
     }
 
-    /// `trained` applied to a run's recorded scenario config.
+    /// The world's name in tables (`open`, `jitter:1`, `file:cases.toml`).
+    pub fn label(&self) -> String {
+        match self {
+            World::Trained => "trained".into(),
+            World::Jitter(s) => format!("jitter:{s}"),
+            World::Open => "open".into(),
+            World::OpenAttentive => "open-attentive".into(),
+            World::Slow(k) => format!("slow:{k}"),
+            World::File(p) => format!("file:{}", p.display()),
+        }
+    }
+
+    /// This world applied to a run's recorded scenario config (validated: a library file's bad
+    /// entry is named).
     pub fn apply(&self, cfg: &sim::Config) -> anyhow::Result<sim::Config> {
+        use anyhow::Context;
         let mut c = cfg.clone();
+        let need_cases = |c: &sim::Config, w: &str| {
+            if c.scenario.kind != sim::WorldKind::Cases {
+                anyhow::bail!("--world {w} needs a run trained on the case library");
+            }
+            Ok(())
+        };
         match self {
             World::Trained => {}
             World::Jitter(seed) => {
-                if c.scenario.kind != sim::WorldKind::Cases {
-                    anyhow::bail!("--world jitter needs a run trained on the case library");
-                }
+                need_cases(&c, "jitter")?;
                 c.scenario.jitter = Some(*seed);
             }
             World::Open => c.scenario.kind = sim::WorldKind::Open,
+            World::OpenAttentive => {
+                c.scenario.kind = sim::WorldKind::Open;
+                c.traffic.ignore_ego_prob = sim::config::Range(0.0, 0.0);
+            }
+            World::Slow(kmh) => {
+                need_cases(&c, "slow")?;
+                let mut lib = c.scenario.library().expect("a case world has a library");
+                lib.driver.desired_speed = *kmh as f64 / 3.6;
+                lib.name = format!("{} drivers at {kmh} km/h", lib.name);
+                c.scenario.cases = Some(lib);
+                c.scenario.jitter = None;
+            }
+            World::File(p) => {
+                let text =
+                    std::fs::read_to_string(p).with_context(|| format!("reading case library {}", p.display()))?;
+                let lib = sim::CaseLibrary::from_toml(&text)
+                    .map_err(|e| anyhow::anyhow!("case library {}: {e}", p.display()))?;
+                c.scenario.kind = sim::WorldKind::Cases;
+                c.scenario.library = p.display().to_string();
+                c.scenario.cases = Some(lib);
+                c.scenario.jitter = None;
+            }
         }
-        c.validate()?;
+        c.validate().with_context(|| format!("world {}", self.label()))?;
         Ok(c)
     }
 }
@@ -538,6 +636,67 @@ mod tests {
     use learner::net::{Ensemble, NetConfig, TrainConfig};
     use learner::policy::{Drl, Ubrl};
 
+    /// p_thres = 1 is the baseline, episode for episode, in every world `eval heldout` knows, with
+    /// every remedy on; and a library file with a bad entry is refused by that entry.
+    #[test]
+    fn p_thres_one_is_the_baseline_in_every_world() {
+        let mut cfg = sim::Config::default();
+        cfg.scenario.kind = sim::WorldKind::Cases;
+        (cfg.sim.decision_dt, cfg.sim.substeps) = (0.5, 5);
+        let dir = std::env::temp_dir().join(format!("ubrl-eval-worlds-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut lib = sim::CaseLibrary::paper();
+        lib.cases.truncate(30);
+        lib.driver.desired_speed = 6.0;
+        let file = dir.join("mine.toml");
+        std::fs::write(&file, lib.to_toml()).unwrap();
+        let net_cfg = NetConfig {
+            heads: 10,
+            hidden: 32,
+            obs_dim: cfg.obs_dim(),
+            n_actions: cfg.n_actions(),
+            input_affine: learner::net::identity_input(),
+            prior_scale: 0.0,
+            prior_hidden: learner::net::PRIOR_HIDDEN,
+        };
+        let net = Ensemble::new(net_cfg, TrainConfig::default(), 5).unwrap();
+        let counts = TrainCounts::new(CountConfig::default(), cfg.obs_dim()).unwrap();
+        let shut = UbrlParams {
+            p_thres: 1.0,
+            n_thres: 0,
+            planner_guard: true,
+            var_thres: Some(0.01),
+        };
+        let worlds = World::parse_list(&format!(
+            "trained,jitter:1,open,open-attentive,slow:25,{}",
+            file.display()
+        ))
+        .unwrap();
+        let mut hashes = std::collections::HashSet::new();
+        for w in &worlds {
+            let sc = Scenario::new(w.apply(&cfg).unwrap());
+            let base = run_parallel(&sc, 0, 8, 2, || sim::Baseline, || {});
+            let ubrl = run_lockstep(&sc, 0, 8, 2, 4, || Ubrl::new(&net, &counts, shut), || {});
+            assert_eq!(base, ubrl, "world {}", w.label());
+            hashes.insert(sim::digest(base.iter().map(|r| r.hash)));
+        }
+        assert_eq!(hashes.len(), worlds.len(), "every world is a different world");
+        // The file world really is the file's: 30 cases with its driver.
+        let sc = Scenario::new(World::File(file.clone()).apply(&cfg).unwrap());
+        assert_eq!(sc.n_cases(), 30);
+        assert!(World::parse("slow:0").is_err() && World::parse("jitter:x").is_err());
+        assert!(World::parse_list("open,open").unwrap_err().contains("twice"));
+        // A bad entry is named: case 2's vehicle off the road.
+        lib.cases[2].vehicles[0].offset = 1e6;
+        std::fs::write(&file, lib.to_toml()).unwrap();
+        let e = format!("{:#}", World::File(file.clone()).apply(&cfg).unwrap_err());
+        assert!(e.contains("case 2") && e.contains("off the road"), "{e}");
+        std::fs::write(&file, "[[case]]\nvehicle = 3\n").unwrap();
+        let e = format!("{:#}", World::File(file.clone()).apply(&cfg).unwrap_err());
+        assert!(e.contains("mine.toml"), "{e}");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
     #[test]
     fn a_report_without_successes_prints_no_negative_zero() {
         let r = EpisodeSummary {
@@ -579,10 +738,17 @@ mod tests {
         let params = UbrlParams {
             p_thres: 0.0,
             n_thres: 0,
+            ..Default::default()
         };
         let ubrl_seq = run_parallel(&sc, seed, n, 1, || Ubrl::new(&net, &counts, params), || {});
         let ubrl_lock = run_lockstep(&sc, seed, n, 1, 7, || Ubrl::new(&net, &counts, params), || {});
         assert_eq!(ubrl_seq, ubrl_lock);
+        // The planner guard reads each slot's own plan in a batch.
+        let guarded = params.guarded();
+        let g_seq = run_parallel(&sc, seed, n, 1, || Ubrl::new(&net, &counts, guarded), || {});
+        let g_lock = run_lockstep(&sc, seed, n, 2, 7, || Ubrl::new(&net, &counts, guarded), || {});
+        assert_eq!(g_seq, g_lock);
+        assert_ne!(g_seq, ubrl_seq, "the guard refused some RL actions");
         let base = run_parallel(&sc, seed, n, 1, || sim::Baseline, || {});
         assert_ne!(ubrl_seq, base, "the learned policies really acted");
         let steps: Vec<u32> = drl_lock.iter().map(|r| r.steps).collect();

@@ -70,14 +70,25 @@ struct UbrlArgs {
     /// N_t(s, a_rl) and N_t(s, a_rb) must reach this.
     #[arg(long, default_value_t = 40)]
     n_thres: u32,
+    /// Deployment guard (beyond the paper): the RL action must also pass the planner's own
+    /// collision check, as the baseline's does.
+    #[arg(long)]
+    planner_guard: bool,
+    /// Ceiling on the heads' variance of Q(s, a_rl) (beyond the paper; off by default).
+    #[arg(long)]
+    var_thres: Option<f32>,
 }
 
 impl UbrlArgs {
-    fn params(&self) -> learner::ubrl::UbrlParams {
-        learner::ubrl::UbrlParams {
+    fn params(&self) -> Result<learner::ubrl::UbrlParams> {
+        let p = learner::ubrl::UbrlParams {
             p_thres: self.p_thres,
             n_thres: self.n_thres,
-        }
+            planner_guard: self.planner_guard,
+            var_thres: self.var_thres,
+        };
+        p.validate()?;
+        Ok(p)
     }
 }
 
@@ -116,10 +127,58 @@ enum Cmd {
         /// Also write the table as JSON here (default: <run>/stages.json, or stages_<world>.json).
         #[arg(long)]
         json: Option<PathBuf>,
-        /// Where to evaluate: `trained` (the run's own world), `open` (open traffic, same timing and
-        /// observation) or `jitter:SEED` (the case library with every vehicle moved ±2 m, ±1 m/s).
+        /// Where to evaluate, one world or a comma-separated list: `trained` (the run's own world),
+        /// `open` (open traffic, same timing and observation), `open-attentive` (nobody ignores the
+        /// ego), `jitter:SEED` (the case library with every vehicle moved ±2 m, ±1 m/s), `slow:KMH`
+        /// (the library's drivers at that desired speed) or a case library file.
         #[arg(long, default_value = "trained")]
         world: String,
+    },
+    /// Every stage in several worlds (held-out ones, and `trained` for the library gain) with UBRL
+    /// under several remedies on the same episodes; writes heldout.{json,csv,md}.
+    Heldout {
+        #[arg(long)]
+        run: PathBuf,
+        /// Comma-separated worlds (see `stages --world`).
+        #[arg(long, default_value = eval::HELD_OUT_DEFAULT)]
+        worlds: String,
+        /// Comma-separated UBRL settings: `none` (the paper's rule), `guard` (the planner guard),
+        /// `var:V` (variance ceiling), combined with `+`.
+        #[arg(long, default_value = "none,guard")]
+        remedies: String,
+        /// A reference run (e.g. a one-head plain DQN) whose last stage's greedy policy is scored on
+        /// the same episodes.
+        #[arg(long)]
+        reference: Option<PathBuf>,
+        /// Episodes per world (default: every case of a library, 1000 in open traffic).
+        #[arg(long)]
+        episodes: Option<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        threads: Option<usize>,
+        /// The base thresholds the remedies modify.
+        #[command(flatten)]
+        ubrl: UbrlArgs,
+    },
+    /// The paired episodes whose outcome differs between UBRL and the baseline at one stage, every RL
+    /// decision in them and its counterfactual (the rest of the episode by the baseline).
+    Flips {
+        #[arg(long)]
+        run: PathBuf,
+        /// Stage folder name, frame count or `last`.
+        #[arg(long, default_value = "last")]
+        stage: String,
+        /// One world (see `stages --world`).
+        #[arg(long, default_value = "trained")]
+        world: String,
+        #[command(flatten)]
+        paired: PairedArgs,
+        #[command(flatten)]
+        ubrl: UbrlArgs,
+        /// Lost episodes to draw as SVG strips.
+        #[arg(long, default_value_t = 3)]
+        draw: usize,
     },
     /// UBRL success and DRL activation over a range of p_thres or n_thres values, or of count-cell
     /// widths over other vehicles (vehicle_step, the stage's table re-binned), at one or more stages.
@@ -237,7 +296,7 @@ fn load_scenario(path: Option<&Path>) -> Result<sim::Scenario> {
 
 /// The scenario a run's stages were trained in (from the first stage whose meta.json loads), in
 /// `world`.
-fn run_scenario(run: &Path, world: eval::World) -> Result<sim::Scenario> {
+fn run_scenario(run: &Path, world: &eval::World) -> Result<sim::Scenario> {
     for dir in eval::stages::stage_dirs(run)? {
         if let Ok(meta) = learner::stage::Stage::load_meta(&dir) {
             return Ok(sim::Scenario::new(world.apply(&meta.scenario)?));
@@ -296,7 +355,47 @@ fn main() -> Result<()> {
             ubrl,
             json,
             world,
-        } => stages(&run, paired, ubrl, json, &world)?,
+        } => {
+            let worlds = eval::World::parse_list(&world).map_err(anyhow::Error::msg)?;
+            if worlds.len() > 1 && json.is_some() {
+                bail!("--json names one file; with several worlds each writes stages_<world>.json");
+            }
+            for w in &worlds {
+                stages(&run, &paired, &ubrl, json.clone(), w)?;
+            }
+        }
+        Cmd::Heldout {
+            run,
+            worlds,
+            remedies,
+            reference,
+            episodes,
+            seed,
+            threads,
+            ubrl,
+        } => {
+            let worlds = eval::World::parse_list(&worlds).map_err(anyhow::Error::msg)?;
+            let remedies = eval::heldout::parse_remedies(&remedies, ubrl.params()?)?;
+            let plan = eval::heldout::Plan {
+                worlds: &worlds,
+                remedies: &remedies,
+                episodes,
+                seed,
+                threads: threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+                reference: reference.as_deref(),
+            };
+            let h = eval::heldout::evaluate(&run, &plan, |w, n| progress(n, w))?;
+            print!("{}", h.markdown());
+            println!("{}", eval::outputs::heldout(&run, &h)?);
+        }
+        Cmd::Flips {
+            run,
+            stage,
+            world,
+            paired,
+            ubrl,
+            draw,
+        } => flips(&run, &stage, &world, &paired, &ubrl, draw)?,
         Cmd::Sweep {
             run,
             stage,
@@ -305,13 +404,13 @@ fn main() -> Result<()> {
             paired,
             ubrl,
         } => {
-            let (episodes, seed, threads) = paired.checked(&run_scenario(&run, eval::World::Trained)?)?;
+            let (episodes, seed, threads) = paired.checked(&run_scenario(&run, &eval::World::Trained)?)?;
             let values = if values.is_empty() {
                 param.default_values()
             } else {
                 values
             };
-            let fixed = ubrl.params();
+            let fixed = ubrl.params()?;
             let sw = eval::sweep::sweep(&run, &stage, param, &values, episodes, seed, threads, fixed, |w| {
                 progress(episodes, w)
             })?;
@@ -319,7 +418,7 @@ fn main() -> Result<()> {
             println!("{}", eval::outputs::sweep(&run, param, &sw)?);
         }
         Cmd::Calibrate { run, paired } => {
-            let (episodes, seed, threads) = paired.checked(&run_scenario(&run, eval::World::Trained)?)?;
+            let (episodes, seed, threads) = paired.checked(&run_scenario(&run, &eval::World::Trained)?)?;
             let rows = eval::calibrate::calibrate(&run, episodes, seed, threads, |w| progress(episodes, w))?;
             print!("{}", eval::calibrate::render(&rows));
             println!("{}", eval::outputs::calibrate(&run, &rows)?);
@@ -330,7 +429,7 @@ fn main() -> Result<()> {
             every,
             paired,
         } => {
-            let (episodes, seed, threads) = paired.checked(&run_scenario(&run, eval::World::Trained)?)?;
+            let (episodes, seed, threads) = paired.checked(&run_scenario(&run, &eval::World::Trained)?)?;
             let dir = eval::sweep::resolve_stages(&run, &[stage])?.remove(0);
             let pb = progress(episodes, "deviations");
             let d = eval::deviations::deviations(&dir, episodes, seed, every, threads, || pb.inc(1))?;
@@ -415,10 +514,9 @@ fn baseline(sc: &sim::Scenario, paired: PairedArgs, policy: RulePolicy, json: Op
 }
 
 /// `eval stages`: baseline, DRL and UBRL at every stage of a run, paired.
-fn stages(run: &Path, paired: PairedArgs, ubrl: UbrlArgs, json: Option<PathBuf>, world: &str) -> Result<()> {
-    let world = eval::World::parse(world).map_err(anyhow::Error::msg)?;
+fn stages(run: &Path, paired: &PairedArgs, ubrl: &UbrlArgs, json: Option<PathBuf>, world: &eval::World) -> Result<()> {
     let (episodes, seed, threads) = paired.checked(&run_scenario(run, world)?)?;
-    let params = ubrl.params();
+    let params = ubrl.params()?;
     let rows = eval::stages::evaluate(run, world, episodes, seed, threads, params, |what| {
         progress(episodes, what)
     })?;
@@ -437,6 +535,37 @@ fn stages(run: &Path, paired: PairedArgs, ubrl: UbrlArgs, json: Option<PathBuf>,
     Ok(())
 }
 
+/// `eval flips`: the flipped episodes of one stage in one world, with the worst few drawn.
+fn flips(run: &Path, stage: &str, world: &str, paired: &PairedArgs, ubrl: &UbrlArgs, draw: usize) -> Result<()> {
+    let world = eval::World::parse(world).map_err(anyhow::Error::msg)?;
+    let sc = run_scenario(run, &world)?;
+    let (episodes, seed, threads) = paired.checked(&sc)?;
+    let dir = eval::sweep::resolve_stages(run, &[stage.to_string()])?.remove(0);
+    let (name, st) = eval::load_stage(&dir)?;
+    let params = ubrl.params()?;
+    let pb = progress(episodes, "flips");
+    let f = eval::flips::flips(
+        &sc,
+        (&st.net, &st.counts),
+        &name,
+        &world.label(),
+        episodes,
+        seed,
+        threads,
+        params,
+        || pb.inc(1),
+    )?;
+    pb.finish_and_clear();
+    let mut svgs = Vec::new();
+    for key in f.worst(draw) {
+        let rec = eval::render::record_in(&sc, &st, &name, key, eval::render::RenderPolicy::Ubrl, params)?;
+        svgs.push((key, eval::render::svg(&rec, &sc.map)));
+    }
+    print!("{}", f.markdown().lines().take(12).collect::<Vec<_>>().join("\n"));
+    println!("\n{}", eval::outputs::flips(run, &f, &world.suffix(), &svgs)?);
+    Ok(())
+}
+
 /// `eval render`: one episode of a stage as an SVG storyboard and its JSON record.
 fn render(
     run: &Path,
@@ -448,7 +577,7 @@ fn render(
 ) -> Result<()> {
     let dir = eval::sweep::resolve_stages(run, &[stage])?.remove(0);
     let (name, st) = eval::load_stage(&dir)?;
-    let rec = eval::render::record(&st, &name, seed, policy, ubrl.params())?;
+    let rec = eval::render::record(&st, &name, seed, policy, ubrl.params()?)?;
     let sc = sim::Scenario::new(st.meta.scenario.clone());
     eval::write_atomic(out, eval::render::svg(&rec, &sc.map).as_bytes())?;
     let json = out.with_extension("json");

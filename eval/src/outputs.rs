@@ -1,5 +1,6 @@
 //! The one home of what each `eval` command writes into a run folder and how: the file names
-//! (`stages<world>.{json,csv,png}`, `sweep_<param>*`, `calibrate.*`, `deviations.*`, `cases*`),
+//! (`stages<world>.{json,csv,png}`, `sweep_<param>*`, `calibrate.*`, `deviations.*`, `cases*`,
+//! `heldout.*`, `flips_<stage><world>.*`),
 //! atomic writes, and charts that warn instead of failing when they cannot be drawn. Each
 //! function returns the line the command prints about what it wrote.
 
@@ -26,7 +27,7 @@ pub fn plot_or_warn(path: &Path, chart: &Chart) {
 }
 
 /// `eval stages`: `out` (default `RUN/stages<world suffix>.json`) and the CSV and PNG beside it.
-pub fn stages(run: &Path, world: crate::World, out: Option<PathBuf>, rows: &[StageRow]) -> Result<String> {
+pub fn stages(run: &Path, world: &crate::World, out: Option<PathBuf>, rows: &[StageRow]) -> Result<String> {
     let out = out.unwrap_or_else(|| run.join(format!("stages{}.json", world.suffix())));
     json(&out, &rows)?;
     let csv = out.with_extension("csv");
@@ -85,4 +86,36 @@ pub fn cases(run: &Path, c: &Cases) -> Result<String> {
     plot_or_warn(&run.join("cases_variance.png"), &v);
     plot_or_warn(&run.join("cases_counts.png"), &n);
     Ok(format!("wrote {}/cases.{{json,csv}} and cases_*.png", run.display()))
+}
+
+/// `eval heldout`: `RUN/heldout.{json,csv,md}`.
+pub fn heldout(run: &Path, h: &crate::heldout::Heldout) -> Result<String> {
+    json(&run.join("heldout.json"), h)?;
+    crate::write_atomic(&run.join("heldout.csv"), h.csv().as_bytes())?;
+    crate::write_atomic(&run.join("heldout.md"), h.markdown().as_bytes())?;
+    Ok(format!("wrote {}/heldout.{{json,csv,md}}", run.display()))
+}
+
+/// `eval flips`: `RUN/flips_<stage><world>.{json,csv,md}` and one SVG per drawn episode
+/// (`…_lost<key>.svg`); returns the base path (without extension) and the line to print.
+pub fn flips(run: &Path, f: &crate::flips::Flips, suffix: &str, svgs: &[(u64, String)]) -> Result<String> {
+    let base = run.join(format!("flips_{}{suffix}", f.stage));
+    json(&base.with_extension("json"), f)?;
+    crate::write_atomic(&base.with_extension("csv"), f.csv().as_bytes())?;
+    crate::write_atomic(&base.with_extension("md"), f.markdown().as_bytes())?;
+    let mut drawn = Vec::new();
+    for (key, svg) in svgs {
+        let p = PathBuf::from(format!("{}_lost{key}.svg", base.display()));
+        crate::write_atomic(&p, svg.as_bytes())?;
+        drawn.push(p.display().to_string());
+    }
+    Ok(format!(
+        "wrote {}.{{json,csv,md}}{}",
+        base.display(),
+        if drawn.is_empty() {
+            String::new()
+        } else {
+            format!(" and {}", drawn.join(", "))
+        }
+    ))
 }

@@ -3,8 +3,9 @@
 //! (the paper's example-case figure).
 
 use anyhow::{Context, Result};
+use learner::policy::decide_at;
 use learner::stage::Stage;
-use learner::ubrl::{decide, drl_action, mean_var, UbrlParams};
+use learner::ubrl::{drl_action, mean_var, UbrlParams};
 use serde::Serialize;
 use std::fmt::Write as _;
 
@@ -110,7 +111,7 @@ pub fn scene_svg(ep: &mut sim::Episode, map: &sim::map::Map) -> String {
     s
 }
 
-/// Drive episode `seed` (used as is) with `policy` and record every decision.
+/// Drive episode `seed` (used as is) of the stage's own world with `policy` and record every decision.
 pub fn record(
     stage: &Stage,
     stage_name: &str,
@@ -119,6 +120,18 @@ pub fn record(
     params: UbrlParams,
 ) -> Result<Rendered> {
     let sc = sim::Scenario::new(stage.meta.scenario.clone());
+    record_in(&sc, stage, stage_name, seed, policy, params)
+}
+
+/// [`record`] in scenario `sc` (a held-out world: `eval flips` draws its lost episodes).
+pub fn record_in(
+    sc: &sim::Scenario,
+    stage: &Stage,
+    stage_name: &str,
+    seed: u64,
+    policy: RenderPolicy,
+    params: UbrlParams,
+) -> Result<Rendered> {
     let cfg = sc.cfg.clone();
     let mut ep = sc.episode(seed);
     let mut frames = Vec::new();
@@ -136,7 +149,7 @@ pub fn record(
             RenderPolicy::Baseline => (a_rb, false, None),
             RenderPolicy::Drl => (drl_action(&q), true, None),
             RenderPolicy::Ubrl => {
-                let d = decide(&q, a_rb, |a| stage.counts.count(&obs, a), &params);
+                let d = decide_at(&plan, &q, &obs, &stage.counts, &params);
                 (d.action, d.used_rl(), d.fallback.map(|f| format!("{f:?}")))
             }
         };

@@ -53,7 +53,7 @@ pub fn stage_dirs(run: &Path) -> Result<Vec<PathBuf>> {
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     run: &Path,
-    world: crate::World,
+    world: &crate::World,
     episodes: usize,
     seed: u64,
     threads: usize,

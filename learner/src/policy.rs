@@ -3,8 +3,22 @@
 
 use crate::counts::TrainCounts;
 use crate::net::Ensemble;
-use crate::ubrl::{decide, drl_action, Decision, UbrlParams};
+use crate::ubrl::{decide_guarded, drl_action, Decision, UbrlParams};
+use sim::planner::PlanSet;
 use sim::{BatchPolicy, Episode, Policy};
+
+/// UBRL at a planned state: a_rb and the planner guard's verdicts come from `plan`, the counts
+/// from the stage. The one place every evaluator (eval, render, flips) turns an episode's state into
+/// a [`Decision`].
+pub fn decide_at(plan: &PlanSet, q: &[Vec<f32>], obs: &[f32], counts: &TrainCounts, p: &UbrlParams) -> Decision {
+    decide_guarded(
+        q,
+        plan.baseline_action,
+        |a| counts.count(obs, a),
+        |a| plan.candidates[a].collides,
+        p,
+    )
+}
 
 /// Argmax over actions of the heads' mean Q.
 pub struct Drl<'a> {
@@ -106,9 +120,9 @@ impl<'a> Ubrl<'a> {
 }
 
 impl Ubrl<'_> {
-    /// The decision at one state, counted.
-    fn decide_counted(&mut self, q: &[Vec<f32>], obs: &[f32], a_rb: usize) -> usize {
-        let d = decide(q, a_rb, |a| self.counts.count(obs, a), &self.params);
+    /// The decision at one state (its plan supplies a_rb and the guard's verdicts), counted.
+    fn decide_counted(&mut self, q: &[Vec<f32>], obs: &[f32], plan: &PlanSet) -> usize {
+        let d = decide_at(plan, q, obs, self.counts, &self.params);
         self.decisions += 1;
         self.rl_decisions += d.used_rl() as u64;
         if let Some(s) = self.stats {
@@ -124,11 +138,10 @@ impl Ubrl<'_> {
 
 impl Policy for Ubrl<'_> {
     fn act(&mut self, ep: &mut Episode) -> usize {
-        let a_rb = ep.baseline_action();
         let mut obs = std::mem::take(&mut self.obs);
         ep.observation(&mut obs);
         let q = self.net.q(&obs).expect("network shapes match the scenario");
-        let a = self.decide_counted(&q, &obs, a_rb);
+        let a = self.decide_counted(&q, &obs, ep.plan());
         self.obs = obs;
         a
     }
@@ -141,13 +154,12 @@ impl BatchPolicy for Ubrl<'_> {
         if eps.is_empty() {
             return;
         }
-        let a_rb: Vec<usize> = eps.iter_mut().map(|ep| ep.baseline_action()).collect();
         let mut rows = std::mem::take(&mut self.rows);
         gather(eps, &mut self.obs, &mut rows);
         let q = self.net.q_rows(&rows).expect("network shapes match the scenario");
         let d0 = rows.len() / eps.len();
         for (i, q) in q.iter().enumerate() {
-            let a = self.decide_counted(q, &rows[i * d0..(i + 1) * d0], a_rb[i]);
+            let a = self.decide_counted(q, &rows[i * d0..(i + 1) * d0], eps[i].plan());
             actions.push(a);
         }
         self.rows = rows;

@@ -754,6 +754,7 @@ mod tests {
                 UbrlParams {
                     p_thres: 1.0,
                     n_thres: 0,
+                    ..Default::default()
                 },
             );
             let ru = sim::run_episode(&scn, s, &mut u);

@@ -16,6 +16,16 @@ pub struct UbrlParams {
     pub p_thres: f32,
     /// Both N_t(s, a_rl) and N_t(s, a_rb) must reach this.
     pub n_thres: u32,
+    /// Deployment guard (not in the paper; off by default): the RL action must also pass the
+    /// planner's own collision check against constant-velocity predictions over the horizon, as
+    /// the baseline's action does. Counts gathered under one world's dynamics vouch for cells in
+    /// another; the planner's check does not depend on what was trained (`docs/experiments.md`,
+    /// session 12).
+    pub planner_guard: bool,
+    /// Ceiling on the variance across heads of Q(s, a_rl) (the authors' code also thresholds it at
+    /// 0.05); `None` (the default) is the paper's Alg. 2, which has no variance test at deployment.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub var_thres: Option<f32>,
 }
 
 impl Default for UbrlParams {
@@ -24,6 +34,39 @@ impl Default for UbrlParams {
         UbrlParams {
             p_thres: 0.5,
             n_thres: 40,
+            planner_guard: false,
+            var_thres: None,
+        }
+    }
+}
+
+/// A `UbrlParams` outside its ranges.
+#[derive(Debug, PartialEq, thiserror::Error)]
+#[error("invalid UBRL thresholds: {0}")]
+pub struct UbrlParamsError(pub String);
+
+impl UbrlParams {
+    /// The one range check of the thresholds (every front end calls it).
+    pub fn validate(&self) -> Result<(), UbrlParamsError> {
+        if !(self.p_thres.is_finite() && (0.0..=1.0).contains(&self.p_thres)) {
+            return Err(UbrlParamsError(format!(
+                "p_thres must lie in [0, 1], got {}",
+                self.p_thres
+            )));
+        }
+        if let Some(v) = self.var_thres {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(UbrlParamsError(format!("var_thres must be finite and >= 0, got {v}")));
+            }
+        }
+        Ok(())
+    }
+
+    /// The paper's rule with the planner guard on.
+    pub fn guarded(self) -> UbrlParams {
+        UbrlParams {
+            planner_guard: true,
+            ..self
         }
     }
 }
@@ -42,6 +85,10 @@ pub enum Fallback {
     CountRl,
     /// N_t(s, a_rb) < n_thres.
     CountRb,
+    /// Var Q(s, a_rl) above `var_thres`.
+    Variance,
+    /// The planner's collision check refuses a_rl (`planner_guard`).
+    Guard,
 }
 
 /// Which branch acted, and every number that decided it.
@@ -96,8 +143,22 @@ pub fn vote(q: QTable, a_rb: usize) -> (usize, u32) {
     (best.0, best.1)
 }
 
-/// The UBRL action at one state. `count(a)` is N_t(s, a).
+/// The UBRL action at one state without the planner's verdicts (`planner_guard` then never
+/// refuses). `count(a)` is N_t(s, a).
 pub fn decide(q: QTable, a_rb: usize, count: impl Fn(usize) -> u32, p: &UbrlParams) -> Decision {
+    decide_guarded(q, a_rb, count, |_| false, p)
+}
+
+/// The UBRL action at one state. `count(a)` is N_t(s, a); `collides(a)` is the planner's verdict on
+/// action `a` (read only when `planner_guard` is on). The tests run in the paper's order, then the
+/// two optional ones, so with both off the rule is exactly Alg. 2.
+pub fn decide_guarded(
+    q: QTable,
+    a_rb: usize,
+    count: impl Fn(usize) -> u32,
+    collides: impl Fn(usize) -> bool,
+    p: &UbrlParams,
+) -> Decision {
     let (a_rl, votes) = vote(q, a_rb);
     let (mean_q_rl, var_q_rl) = mean_var(q, a_rl);
     let (mean_q_rb, var_q_rb) = mean_var(q, a_rb);
@@ -113,6 +174,10 @@ pub fn decide(q: QTable, a_rb: usize, count: impl Fn(usize) -> u32, p: &UbrlPara
         Some(Fallback::CountRl)
     } else if n_rb < p.n_thres {
         Some(Fallback::CountRb)
+    } else if p.var_thres.is_some_and(|v| var_q_rl > v) {
+        Some(Fallback::Variance)
+    } else if p.planner_guard && collides(a_rl) {
+        Some(Fallback::Guard)
     } else {
         None
     };
@@ -284,6 +349,7 @@ mod tests {
             &UbrlParams {
                 p_thres: 1.0,
                 n_thres: 0,
+                ..Default::default()
             },
         );
         assert_eq!(d.action, 0);
@@ -301,6 +367,7 @@ mod tests {
             &UbrlParams {
                 p_thres: 0.5,
                 n_thres: 40,
+                ..Default::default()
             },
         );
         assert_eq!((d.action, d.fallback), (0, Some(Fallback::CountRl)));
@@ -311,9 +378,67 @@ mod tests {
             &UbrlParams {
                 p_thres: 0.5,
                 n_thres: 40,
+                ..Default::default()
             },
         );
         assert_eq!((d.action, d.fallback), (0, Some(Fallback::CountRb)));
+    }
+
+    #[test]
+    fn planner_guard_refuses_an_action_the_planner_predicts_to_collide() {
+        let q = unanimous();
+        let on = UbrlParams::default().guarded();
+        let d = decide_guarded(&q, 0, |_| 100, |a| a == 2, &on);
+        assert_eq!((d.a_rl, d.action, d.fallback), (2, 0, Some(Fallback::Guard)));
+        // A clear action passes, and with the guard off the verdict is never read.
+        let d = decide_guarded(&q, 0, |_| 100, |a| a == 3, &on);
+        assert_eq!((d.action, d.fallback), (2, None));
+        let d = decide_guarded(&q, 0, |_| 100, |_| panic!("read"), &UbrlParams::default());
+        assert_eq!((d.action, d.fallback), (2, None));
+        // p_thres = 1 stays the baseline whatever the guard says.
+        let one = UbrlParams { p_thres: 1.0, ..on };
+        assert_eq!(decide_guarded(&q, 0, |_| 100, |_| false, &one).action, 0);
+    }
+
+    #[test]
+    fn var_thres_refuses_an_uncertain_action() {
+        // Heads agree a_rl = 1 beats a_rb but spread widely on it: variance 0.04.
+        let q: Vec<Vec<f32>> = (0..10).map(|h| vec![0.0, if h % 2 == 0 { 0.3 } else { 0.7 }]).collect();
+        let (_, var) = mean_var(&q, 1);
+        assert!((var - 0.04).abs() < 1e-6);
+        let p = |v| UbrlParams {
+            var_thres: Some(v),
+            n_thres: 0,
+            ..Default::default()
+        };
+        assert_eq!(decide(&q, 0, |_| 1, &p(0.05)).fallback, None);
+        assert_eq!(decide(&q, 0, |_| 1, &p(0.03)).fallback, Some(Fallback::Variance));
+    }
+
+    #[test]
+    fn params_validate_names_the_bad_number() {
+        assert!(UbrlParams::default().validate().is_ok());
+        let e = UbrlParams {
+            p_thres: 1.5,
+            ..Default::default()
+        }
+        .validate()
+        .unwrap_err();
+        assert!(e.to_string().contains("p_thres must lie in [0, 1]"), "{e}");
+        let e = UbrlParams {
+            p_thres: f32::NAN,
+            ..Default::default()
+        }
+        .validate()
+        .unwrap_err();
+        assert!(e.to_string().contains("p_thres"), "{e}");
+        let e = UbrlParams {
+            var_thres: Some(-1.0),
+            ..Default::default()
+        }
+        .validate()
+        .unwrap_err();
+        assert!(e.to_string().contains("var_thres"), "{e}");
     }
 
     #[test]
@@ -339,6 +464,7 @@ mod tests {
             &UbrlParams {
                 p_thres: 0.5,
                 n_thres: 0,
+                ..Default::default()
             },
         );
         assert_eq!((d.a_rl, d.action, d.fallback), (1, 0, Some(Fallback::MeanQ)));

@@ -492,15 +492,15 @@ impl Stage {
         p_thres: f32,
         n_thres: u32,
     ) -> PyResult<(usize, bool, Option<String>)> {
-        if !(0.0..=1.0).contains(&p_thres) {
-            return Err(PyValueError::new_err(format!(
-                "p_thres must lie in [0, 1], got {p_thres}"
-            )));
-        }
+        let p = learner::ubrl::UbrlParams {
+            p_thres,
+            n_thres,
+            ..Default::default()
+        };
+        p.validate().map_err(|e| PyValueError::new_err(e.to_string()))?;
         self.check_action(baseline_action)?;
         let s = self.one_row(obs)?;
         let q = self.st.net.q(&s).map_err(|e| PyValueError::new_err(e.to_string()))?;
-        let p = learner::ubrl::UbrlParams { p_thres, n_thres };
         let d = learner::ubrl::decide(&q, baseline_action, |a| self.st.counts.count(&s, a), &p);
         Ok((d.action, d.used_rl(), d.fallback.map(|f| format!("{f:?}"))))
     }
