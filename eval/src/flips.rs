@@ -425,21 +425,17 @@ impl Flips {
 mod tests {
     use super::*;
     use learner::counts::CountConfig;
-    use learner::net::{NetConfig, TrainConfig};
+    use learner::net::TrainConfig;
 
     fn setup() -> (Scenario, Ensemble, TrainCounts) {
         let mut cfg = sim::Config::default();
         (cfg.sim.decision_dt, cfg.sim.substeps) = (0.5, 5);
         let sc = Scenario::new(cfg.clone());
-        let net_cfg = NetConfig {
-            heads: 10,
+        let net_cfg = learner::config::RunConfig {
             hidden: 32,
-            obs_dim: cfg.obs_dim(),
-            n_actions: cfg.n_actions(),
-            input_affine: learner::net::identity_input(),
-            prior_scale: 0.0,
-            prior_hidden: learner::net::PRIOR_HIDDEN,
-        };
+            ..Default::default()
+        }
+        .net_config(&cfg);
         // Untrained heads disagree arbitrarily: with the gates open the RL branch acts often.
         let net = Ensemble::new(net_cfg, TrainConfig::default(), 11).unwrap();
         let mut counts = TrainCounts::new(CountConfig::default(), cfg.obs_dim()).unwrap();

@@ -132,7 +132,14 @@ fn load_reference(path: &Path, run_cfg: &sim::Config) -> Result<(String, Stage)>
     Ok((name, st))
 }
 
-pub fn evaluate(run: &Path, plan: &Plan, bar: impl Fn(&str, usize) -> ProgressBar) -> Result<Heldout> {
+/// Evaluate `plan` over every stage of `run`; `bar` makes a progress bar, `note` gets one line per
+/// finished world and stage (for logs, where bars are not drawn).
+pub fn evaluate(
+    run: &Path,
+    plan: &Plan,
+    bar: impl Fn(&str, usize) -> ProgressBar,
+    note: impl Fn(String),
+) -> Result<Heldout> {
     let stages = load_stages(run)?;
     let cfg0 = stages[0].1.meta.scenario.clone();
     let reference = plan.reference.map(|p| load_reference(p, &cfg0)).transpose()?;
@@ -191,6 +198,15 @@ pub fn evaluate(run: &Path, plan: &Plan, bar: impl Fn(&str, usize) -> ProgressBa
                     report,
                 });
             }
+            note(format!(
+                "heldout: {label} stage {name}: baseline {:.1}%, DRL {:.1}%, UBRL {}",
+                100.0 * baseline.success.rate,
+                100.0 * drl.success.rate,
+                ubrl.iter()
+                    .map(|u| format!("{} {:.1}%", u.remedy, 100.0 * u.report.success.rate))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ));
             rows.push(HeldoutStage {
                 stage: name.clone(),
                 frames: st.meta.frames,

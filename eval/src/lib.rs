@@ -650,15 +650,11 @@ mod tests {
         lib.driver.desired_speed = 6.0;
         let file = dir.join("mine.toml");
         std::fs::write(&file, lib.to_toml()).unwrap();
-        let net_cfg = NetConfig {
-            heads: 10,
+        let net_cfg = learner::config::RunConfig {
             hidden: 32,
-            obs_dim: cfg.obs_dim(),
-            n_actions: cfg.n_actions(),
-            input_affine: learner::net::identity_input(),
-            prior_scale: 0.0,
-            prior_hidden: learner::net::PRIOR_HIDDEN,
-        };
+            ..Default::default()
+        }
+        .net_config(&cfg);
         let net = Ensemble::new(net_cfg, TrainConfig::default(), 5).unwrap();
         let counts = TrainCounts::new(CountConfig::default(), cfg.obs_dim()).unwrap();
         let shut = UbrlParams {

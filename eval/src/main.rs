@@ -92,6 +92,37 @@ impl UbrlArgs {
     }
 }
 
+/// `eval heldout`'s flags.
+#[derive(clap::Args)]
+struct HeldoutArgs {
+    #[arg(long)]
+    run: PathBuf,
+    /// Comma-separated worlds (see `stages --world`).
+    #[arg(long, default_value = eval::HELD_OUT_DEFAULT)]
+    worlds: String,
+    /// Comma-separated UBRL settings: `none` (the paper's rule), `guard` (the planner guard),
+    /// `var:V` (variance ceiling), combined with `+`.
+    #[arg(long, default_value = "none,guard")]
+    remedies: String,
+    /// A reference run (e.g. a one-head plain DQN) whose last stage's greedy policy is scored on
+    /// the same episodes.
+    #[arg(long)]
+    reference: Option<PathBuf>,
+    /// Episodes per world (default: every case of a library, 1000 in open traffic).
+    #[arg(long)]
+    episodes: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long)]
+    threads: Option<usize>,
+    /// The base thresholds the remedies modify.
+    #[command(flatten)]
+    ubrl: UbrlArgs,
+    /// Write the JSON here instead of RUN/heldout.json (the CSV and Markdown go beside it).
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// Success / collision / stuck rates of a rule-based policy over seeded episodes.
@@ -136,31 +167,7 @@ enum Cmd {
     },
     /// Every stage in several worlds (held-out ones, and `trained` for the library gain) with UBRL
     /// under several remedies on the same episodes; writes heldout.{json,csv,md}.
-    Heldout {
-        #[arg(long)]
-        run: PathBuf,
-        /// Comma-separated worlds (see `stages --world`).
-        #[arg(long, default_value = eval::HELD_OUT_DEFAULT)]
-        worlds: String,
-        /// Comma-separated UBRL settings: `none` (the paper's rule), `guard` (the planner guard),
-        /// `var:V` (variance ceiling), combined with `+`.
-        #[arg(long, default_value = "none,guard")]
-        remedies: String,
-        /// A reference run (e.g. a one-head plain DQN) whose last stage's greedy policy is scored on
-        /// the same episodes.
-        #[arg(long)]
-        reference: Option<PathBuf>,
-        /// Episodes per world (default: every case of a library, 1000 in open traffic).
-        #[arg(long)]
-        episodes: Option<usize>,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        #[arg(long)]
-        threads: Option<usize>,
-        /// The base thresholds the remedies modify.
-        #[command(flatten)]
-        ubrl: UbrlArgs,
-    },
+    Heldout(HeldoutArgs),
     /// The paired episodes whose outcome differs between UBRL and the baseline at one stage, every RL
     /// decision in them and its counterfactual (the rest of the episode by the baseline).
     Flips {
@@ -364,30 +371,7 @@ fn main() -> Result<()> {
                 stages(&run, &paired, &ubrl, json.clone(), w)?;
             }
         }
-        Cmd::Heldout {
-            run,
-            worlds,
-            remedies,
-            reference,
-            episodes,
-            seed,
-            threads,
-            ubrl,
-        } => {
-            let worlds = eval::World::parse_list(&worlds).map_err(anyhow::Error::msg)?;
-            let remedies = eval::heldout::parse_remedies(&remedies, ubrl.params()?)?;
-            let plan = eval::heldout::Plan {
-                worlds: &worlds,
-                remedies: &remedies,
-                episodes,
-                seed,
-                threads: threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
-                reference: reference.as_deref(),
-            };
-            let h = eval::heldout::evaluate(&run, &plan, |w, n| progress(n, w))?;
-            print!("{}", h.markdown());
-            println!("{}", eval::outputs::heldout(&run, &h)?);
-        }
+        Cmd::Heldout(h) => heldout(&h)?,
         Cmd::Flips {
             run,
             stage,
@@ -532,6 +516,27 @@ fn stages(run: &Path, paired: &PairedArgs, ubrl: &UbrlArgs, json: Option<PathBuf
         );
     }
     println!("{wrote}");
+    Ok(())
+}
+
+/// `eval heldout`: every stage in several worlds under several remedies.
+fn heldout(a: &HeldoutArgs) -> Result<()> {
+    let worlds = eval::World::parse_list(&a.worlds).map_err(anyhow::Error::msg)?;
+    let remedies = eval::heldout::parse_remedies(&a.remedies, a.ubrl.params()?)?;
+    let plan = eval::heldout::Plan {
+        worlds: &worlds,
+        remedies: &remedies,
+        episodes: a.episodes,
+        seed: a.seed,
+        threads: a
+            .threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+            .max(1),
+        reference: a.reference.as_deref(),
+    };
+    let h = eval::heldout::evaluate(&a.run, &plan, |w, n| progress(n, w), |line| eprintln!("{line}"))?;
+    print!("{}", h.markdown());
+    println!("{}", eval::outputs::heldout(&a.run, a.json.clone(), &h)?);
     Ok(())
 }
 

@@ -88,12 +88,14 @@ pub fn cases(run: &Path, c: &Cases) -> Result<String> {
     Ok(format!("wrote {}/cases.{{json,csv}} and cases_*.png", run.display()))
 }
 
-/// `eval heldout`: `RUN/heldout.{json,csv,md}`.
-pub fn heldout(run: &Path, h: &crate::heldout::Heldout) -> Result<String> {
-    json(&run.join("heldout.json"), h)?;
-    crate::write_atomic(&run.join("heldout.csv"), h.csv().as_bytes())?;
-    crate::write_atomic(&run.join("heldout.md"), h.markdown().as_bytes())?;
-    Ok(format!("wrote {}/heldout.{{json,csv,md}}", run.display()))
+/// `eval heldout`: `out` (default `RUN/heldout.json`, the one REPORT.md reads) and the CSV and
+/// Markdown beside it.
+pub fn heldout(run: &Path, out: Option<PathBuf>, h: &crate::heldout::Heldout) -> Result<String> {
+    let out = out.unwrap_or_else(|| run.join("heldout.json"));
+    json(&out, h)?;
+    crate::write_atomic(&out.with_extension("csv"), h.csv().as_bytes())?;
+    crate::write_atomic(&out.with_extension("md"), h.markdown().as_bytes())?;
+    Ok(format!("wrote {} and the .csv and .md beside it", out.display()))
 }
 
 /// `eval flips`: `RUN/flips_<stage><world>.{json,csv,md}` and one SVG per drawn episode

@@ -378,6 +378,32 @@ fn held_out_section(run: &Path) -> Result<String> {
     Ok(s)
 }
 
+/// `eval heldout` (file `heldout.json`): every world and remedy over every stage, with the goal's
+/// test (no stage's one-sided 95% lower bound below −1 pp) and the gap to the better of the
+/// baseline and the reference DQN.
+fn remedies_section(run: &Path) -> Result<String> {
+    let Some(h) = read::<crate::heldout::Heldout>(&run.join("heldout.json"))? else {
+        return Ok(String::new());
+    };
+    let mut s = "\n## Held-out worlds and remedies (`eval heldout`)\n\nRemedies: ".to_string();
+    let names: Vec<String> = h
+        .remedies
+        .iter()
+        .map(|r| {
+            format!(
+                "`{}` (planner guard {}, variance ceiling {})",
+                r.name,
+                r.params.planner_guard,
+                r.params.var_thres.map_or("off".into(), |v| v.to_string())
+            )
+        })
+        .collect();
+    s += &names.join(", ");
+    s += ". The goal: in every held-out world, at every stage, the one-sided 95% lower bound of UBRL − baseline ≥ −1 pp.\n\n";
+    s += &h.markdown();
+    Ok(s)
+}
+
 pub fn write(run: &Path) -> Result<std::path::PathBuf> {
     let stages: Option<Vec<StageRow>> = read(&run.join("stages.json"))?;
     let p: Option<Sweep> = read(&run.join("sweep_p_thres.json"))?;
@@ -405,6 +431,7 @@ pub fn write(run: &Path) -> Result<std::path::PathBuf> {
         s += &groups_section(rows);
     }
     s += &held_out_section(run)?;
+    s += &remedies_section(run)?;
     for (sw, name) in [(&p, "p_thres"), (&n, "n_thres")] {
         s += &sw.as_ref().map(|sw| sweep_section(sw, name)).unwrap_or_default();
     }

@@ -588,3 +588,111 @@ fn cases_on_an_empty_count_table_has_no_high_pair() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("no terminal pair with a high count"));
     std::fs::remove_dir_all(d).unwrap();
 }
+
+/// `eval heldout` over every kind of world (a library file included) with two remedies and a
+/// reference run, `eval flips` with the gates forced open, and a malformed library file refused by
+/// its entry.
+#[test]
+fn heldout_worlds_remedies_and_flips_on_a_tiny_library_run() {
+    let d = tmpdir("heldout");
+    let run_dir = d.join("run");
+    let _ = std::fs::remove_dir_all(&run_dir);
+    let mut cfg = sim::Config::default();
+    cfg.scenario.kind = sim::WorldKind::Cases;
+    (cfg.sim.decision_dt, cfg.sim.substeps) = (0.5, 5);
+    train_tiny(&cfg, &run_dir, 600, 300, 100);
+    let r = run_dir.to_str().unwrap();
+    let mut lib = sim::CaseLibrary::paper();
+    lib.cases.truncate(12);
+    let file = d.join("my-cases.toml");
+    std::fs::write(&file, lib.to_toml()).unwrap();
+    let worlds = format!("trained,open-attentive,slow:25,{}", file.display());
+    let out = eval_ok(&[
+        "heldout",
+        "--run",
+        r,
+        "--worlds",
+        &worlds,
+        "--remedies",
+        "none,guard,guard+var:0.05",
+        "--episodes",
+        "12",
+        "--p-thres",
+        "1",
+        "--reference",
+        r,
+    ]);
+    assert!(out.contains("wrote"), "{out}");
+    let h = read_json(&run_dir.join("heldout.json"));
+    let ws = h["worlds"].as_array().unwrap();
+    assert_eq!(ws.len(), 4);
+    for w in ws {
+        assert_eq!(w["episodes"].as_u64(), Some(12), "{}", w["world"]);
+        assert!(w["reference"]["report"]["success"]["rate"].is_number());
+        for st in w["stages"].as_array().unwrap() {
+            let v = st["ubrl"].as_array().unwrap();
+            assert_eq!(v.len(), 3);
+            for u in v {
+                // p_thres = 1: every remedy is the baseline, episode for episode.
+                assert_eq!(
+                    u["report"]["outcomes"], w["baseline"]["outcomes"],
+                    "{} {}",
+                    w["world"], u["remedy"]
+                );
+                assert_eq!(u["rl_share"].as_f64(), Some(0.0));
+            }
+        }
+    }
+    assert!(std::fs::read_to_string(run_dir.join("heldout.md"))
+        .unwrap()
+        .contains("| slow:25 |"));
+    assert!(eval(&["heldout", "--run", r, "--remedies", "magic"])
+        .stderr
+        .starts_with(b"Error: unknown remedy"));
+
+    // Flips with the gates open: every RL decision listed with its counts and counterfactual.
+    eval_ok(&[
+        "flips",
+        "--run",
+        r,
+        "--world",
+        "open",
+        "--episodes",
+        "10",
+        "--p-thres",
+        "0",
+        "--n-thres",
+        "0",
+        "--draw",
+        "2",
+    ]);
+    let f = read_json(&run_dir.join("flips_00000600_open.json"));
+    assert!(f["rl_decisions"].as_u64().unwrap() > 0, "{f}");
+    let eps = f["episodes_with_rl"].as_array().unwrap();
+    let listed: usize = eps.iter().map(|e| e["decisions"].as_array().unwrap().len()).sum();
+    assert_eq!(listed as u64, f["rl_decisions"].as_u64().unwrap());
+    let dec = &eps[0]["decisions"][0];
+    for k in ["n_rl", "n_rb", "counterfactual", "planner_collides_rl", "var_q_rl"] {
+        assert!(!dec[k].is_null(), "{k} in {dec}");
+    }
+    let csv = std::fs::read_to_string(run_dir.join("flips_00000600_open.csv")).unwrap();
+    assert_eq!(csv.lines().count(), listed + 1);
+    let lost = f["lost"].as_u64().unwrap() as usize;
+    let svgs = std::fs::read_dir(&run_dir)
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().ends_with(".svg"))
+        .count();
+    assert_eq!(svgs, lost.min(2));
+
+    // A library file with a bad entry is refused by that entry, and nothing is written.
+    lib.cases[5].vehicles[0].speed = -3.0;
+    std::fs::write(&file, lib.to_toml()).unwrap();
+    let out = eval(&["stages", "--run", r, "--world", file.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("case 5") && err.contains("speed"),
+        "{err}"
+    );
+    assert!(!run_dir.join("stages_file_my-cases.json").exists());
+    std::fs::remove_dir_all(d).unwrap();
+}
