@@ -646,6 +646,9 @@ fn heldout_worlds_remedies_and_flips_on_a_tiny_library_run() {
     assert!(std::fs::read_to_string(run_dir.join("heldout.md"))
         .unwrap()
         .contains("| slow:25 |"));
+    eval_ok(&["report", "--run", r]);
+    let report = std::fs::read_to_string(run_dir.join("REPORT.md")).unwrap();
+    assert!(report.contains("## Held-out worlds and remedies") && report.contains("guard+var:0.05"));
     assert!(eval(&["heldout", "--run", r, "--remedies", "magic"])
         .stderr
         .starts_with(b"Error: unknown remedy"));
