@@ -166,21 +166,23 @@ pub fn trace(
     loop {
         ep.observation(&mut obs);
         let q = net.q(&obs).map_err(|e| anyhow::anyhow!("ensemble forward: {e}"))?;
-        let before = ep.clone();
-        let plan = ep.plan();
-        let d = decide_at(plan, &q, &obs, counts, params);
+        let d = decide_at(ep.plan(), &q, &obs, counts, params);
         decisions += 1;
         if d.used_rl() {
-            let cf = baseline_from(before.clone());
+            let plan = ep.plan();
             let (rb, rl) = (&plan.candidates[d.a_rb], &plan.candidates[d.a_rl]);
+            let (a_rb_brakes, speed_gain) = (rb.kind == sim::planner::TrajKind::Brake, rl.v_end - rb.v_end);
+            let planner_collides_rl = rl.collides;
+            // The clone keeps the cached plan, so the baseline from here is the one UBRL overruled.
+            let cf = baseline_from(ep.clone());
             out.push(RlDecision {
-                step: before.steps,
-                time_s: before.world.time,
+                step: ep.steps,
+                time_s: ep.world.time,
                 obs: obs.clone(),
                 a_rb: d.a_rb,
                 a_rl: d.a_rl,
-                a_rb_brakes: rb.kind == sim::planner::TrajKind::Brake,
-                speed_gain: rl.v_end - rb.v_end,
+                a_rb_brakes,
+                speed_gain,
                 n_rl: d.n_rl,
                 n_rb: d.n_rb,
                 p_o: d.p_o,
@@ -188,9 +190,9 @@ pub fn trace(
                 mean_q_rb: d.mean_q_rb,
                 var_q_rl: d.var_q_rl,
                 var_q_rb: d.var_q_rb,
-                planner_collides_rl: rl.collides,
-                ego_speed: before.world.ego.v,
-                near: near(&before),
+                planner_collides_rl,
+                ego_speed: ep.world.ego.v,
+                near: near(&ep),
                 counterfactual: outcome_name(cf.outcome),
                 counterfactual_hash: cf.hash,
                 decisive: false,

@@ -53,11 +53,14 @@ impl PairedArgs {
     /// (episodes, base seed, threads) for scenario `sc`, refusing an empty evaluation.
     fn checked(&self, sc: &sim::Scenario) -> Result<(usize, u64, usize)> {
         let episodes = eval::episodes_for(sc, self.episodes)?;
-        let threads = self
-            .threads
+        Ok((episodes, self.seed, self.threads()))
+    }
+
+    /// `--threads`, or every core.
+    fn threads(&self) -> usize {
+        self.threads
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-            .max(1);
-        Ok((episodes, self.seed, threads))
+            .max(1)
     }
 }
 
@@ -108,13 +111,9 @@ struct HeldoutArgs {
     /// the same episodes.
     #[arg(long)]
     reference: Option<PathBuf>,
-    /// Episodes per world (default: every case of a library, 1000 in open traffic).
-    #[arg(long)]
-    episodes: Option<usize>,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    #[arg(long)]
-    threads: Option<usize>,
+    /// Episodes (capped per library world at its size), base seed and threads, as everywhere.
+    #[command(flatten)]
+    paired: PairedArgs,
     /// The base thresholds the remedies modify.
     #[command(flatten)]
     ubrl: UbrlArgs,
@@ -526,12 +525,9 @@ fn heldout(a: &HeldoutArgs) -> Result<()> {
     let plan = eval::heldout::Plan {
         worlds: &worlds,
         remedies: &remedies,
-        episodes: a.episodes,
-        seed: a.seed,
-        threads: a
-            .threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-            .max(1),
+        episodes: a.paired.episodes,
+        seed: a.paired.seed,
+        threads: a.paired.threads(),
         reference: a.reference.as_deref(),
     };
     let h = eval::heldout::evaluate(&a.run, &plan, |w, n| progress(n, w), |line| eprintln!("{line}"))?;
