@@ -14,7 +14,8 @@
 # output under UBRL_RUNS_DIR (runs); UBRL_BIN_DIR runs prebuilt binaries instead of building.
 # Watching: TensorBoard curves under RUN/tb (learner, actor-K, eval); Prometheus metrics of the
 # replay service and the learner on free loopback ports (printed), UBRL_METRICS=off for none;
-# UBRL_TB=off writes no curves.
+# UBRL_TB=off writes no curves. UBRL_TLS_DIR=DIR (from deploy/tls/make-certs.sh): every gRPC link
+# over TLS with DIR's token, as across machines.
 set -euo pipefail
 
 cd "$(dirname "$0")/.."
@@ -48,17 +49,21 @@ if [[ -z $STAGE_EVERY ]]; then
   STAGE_EVERY=$(( FRAMES >= 200000 ? 20000 : (FRAMES / 4 > 0 ? FRAMES / 4 : FRAMES) ))
 fi
 # Empty: eval's default (every case once in the case world, 1000 episodes in open traffic).
-EP=(); DEV_EP=(--episodes 30); CASES_EP=(--episodes 300)
-if [[ -n $EPISODES ]]; then
-  EP=(--episodes "$EPISODES"); DEV_EP=(--episodes $(( EPISODES / 10 > 10 ? EPISODES / 10 : 10 )))
-  CASES_EP=(--episodes "$EPISODES")
-fi
+EP=()
+[[ -n $EPISODES ]] && EP=(--episodes "$EPISODES")
 REPLAY_PORT=${UBRL_REPLAY_PORT:-50051}
 LEARNER_PORT=${UBRL_LEARNER_PORT:-50052}
 IPC=${UBRL_IPC_SERVICE:-ubrl/replay/transitions/v1}
 RUNS_DIR=${UBRL_RUNS_DIR:-runs}
 METRICS=()
 [[ ${UBRL_METRICS:-on} != off ]] && METRICS=(--metrics 127.0.0.1:0)
+TLS_SERVER=(); TLS_CLIENT=(); HOST=127.0.0.1
+if [[ -n ${UBRL_TLS_DIR:-} ]]; then
+  TLS_SERVER=(--tls-cert "$UBRL_TLS_DIR/server.pem" --tls-key "$UBRL_TLS_DIR/server.key")
+  TLS_CLIENT=(--tls-ca "$UBRL_TLS_DIR/ca.pem")
+  export UBRL_TOKEN_FILE=$UBRL_TLS_DIR/token
+  HOST=localhost # the certificate's name
+fi
 LEARNER_TB=(); ACTOR_TB=1
 [[ ${UBRL_TB:-on} == off ]] && LEARNER_TB=(--tb-every 0) && ACTOR_TB=0
 RUN_DIR=$RUNS_DIR/$RUN
@@ -115,20 +120,20 @@ else
   RCFG=$LOGS/replay.toml
   "$BIN/learner" replay-config --run "$RUN" --runs-dir "$RUNS_DIR" --frames "$FRAMES" "${CONFIG[@]}" "${SCENARIO[@]}" >"$RCFG"
   "$BIN/replay" serve --config "$RCFG" --grpc-addr "127.0.0.1:$REPLAY_PORT" --ipc-service "$IPC" \
-    "${METRICS[@]}" >"$LOGS/replay.log" 2>&1 &
+    "${METRICS[@]}" "${TLS_SERVER[@]}" >"$LOGS/replay.log" 2>&1 &
   PIDS+=($!)
   wait_for "$LOGS/replay.log" "replay ready" 30 "${PIDS[0]}" "$LOGS/replay.log"
 
   "$BIN/learner" serve --run "$RUN" --runs-dir "$RUNS_DIR" --frames "$FRAMES" --stage-every "$STAGE_EVERY" \
-    --replay "127.0.0.1:$REPLAY_PORT" --listen "127.0.0.1:$LEARNER_PORT" "${METRICS[@]}" "${LEARNER_TB[@]}" \
-    "${CONFIG[@]}" "${SCENARIO[@]}" >"$LOGS/learner.log" 2>"$LOGS/learner.err" &
+    --replay "$HOST:$REPLAY_PORT" --listen "127.0.0.1:$LEARNER_PORT" "${METRICS[@]}" "${LEARNER_TB[@]}" \
+    "${TLS_SERVER[@]}" "${TLS_CLIENT[@]}" "${CONFIG[@]}" "${SCENARIO[@]}" >"$LOGS/learner.log" 2>"$LOGS/learner.err" &
   LEARNER=$!
   PIDS+=($LEARNER)
   wait_for "$LOGS/learner.log" "learner listening" 60 "$LEARNER" "$LOGS/learner.err"
 
   for i in $(seq 0 $(( N - 1 ))); do
     TB=(); [[ $ACTOR_TB == 1 ]] && TB=(--tb-dir "$RUN_DIR/tb/actor-$i")
-    "$BIN/actor" --id "$i" --learner "127.0.0.1:$LEARNER_PORT" --ipc-service "$IPC" "${TB[@]}" \
+    "$BIN/actor" --id "$i" --learner "$HOST:$LEARNER_PORT" --ipc-service "$IPC" "${TB[@]}" "${TLS_CLIENT[@]}" \
       >"$LOGS/actor-$i.log" 2>&1 &
     PIDS+=($!)
   done
@@ -160,22 +165,12 @@ else
   echo "training took $(( T1 - T0 )) s"
 fi
 
-# The paper's evaluation: every stage on the same seeds, both threshold sweeps at the last stage,
-# Q calibration and the value of one deviation, the uncertainty of example cases, one rendered episode, and REPORT.md with the claims checked.
-"$BIN/eval" stages --run "$RUN_DIR" "${EP[@]}"
-if [[ $HELD_OUT == 1 ]]; then
-  # Beyond the paper: cases the learner never saw (every vehicle moved), and open traffic.
-  "$BIN/eval" stages --run "$RUN_DIR" "${EP[@]}" --world jitter:1
-  "$BIN/eval" stages --run "$RUN_DIR" --world open --episodes "${EPISODES:-1000}"
-fi
-"$BIN/eval" sweep --run "$RUN_DIR" --param p_thres --values 0,0.25,0.5,0.75,0.9,1 "${EP[@]}"
-"$BIN/eval" sweep --run "$RUN_DIR" --param n_thres --values 0,10,40,100,1000 "${EP[@]}"
-"$BIN/eval" calibrate --run "$RUN_DIR" "${EP[@]}"
-# One rollout per action from every 5th state: a tenth of the episodes keeps it under a minute.
-"$BIN/eval" deviations --run "$RUN_DIR" "${DEV_EP[@]}"
-"$BIN/eval" cases --run "$RUN_DIR" "${CASES_EP[@]}"
-"$BIN/eval" render --run "$RUN_DIR" --seed 1 --policy ubrl --out "$RUN_DIR/episode-seed1-ubrl.svg"
-"$BIN/eval" report --run "$RUN_DIR" > /dev/null
+# The paper's evaluation (`eval protocol`: every stage on the same seeds, both threshold sweeps at
+# the last stage, Q calibration and the value of one deviation, the uncertainty of example cases,
+# one rendered episode, and REPORT.md with the claims checked); the paper preset adds the held-out
+# worlds (every vehicle moved, and open traffic).
+PROTO=(); [[ $HELD_OUT == 1 ]] && PROTO=(--held-out)
+"$BIN/eval" protocol --run "$RUN_DIR" "${EP[@]}" "${PROTO[@]}"
 T2=$(date +%s)
 echo "evaluation took $(( T2 - T1 )) s; total $(( T2 - T0 )) s"
 echo "report: $RUN_DIR/REPORT.md (tables and plots beside it in $RUN_DIR)"

@@ -48,7 +48,7 @@ pub enum Transport {
     /// iceoryx2 shared memory (the replay service runs on this machine).
     Ipc { service: String },
     /// The gRPC `Push` stream (another machine).
-    Grpc { addr: String, token: Option<String> },
+    Grpc { addr: String },
 }
 
 #[derive(Clone, Debug)]
@@ -56,7 +56,8 @@ pub struct ActorOptions {
     pub id: u32,
     /// The learner's gRPC address.
     pub learner: String,
-    pub learner_token: Option<String>,
+    /// Token and TLS for both gRPC links (the learner, and the replay service under `Grpc`).
+    pub link: proto::rpc::Link,
     pub transport: Transport,
     /// Transitions per push (an episode end pushes at once).
     pub batch: usize,
@@ -93,6 +94,11 @@ impl ActorOptions {
                 "actor id {} is too large (max 65535)",
                 self.id
             )));
+        }
+        // Refuse a token bound for clear text before connecting (retrying would not help).
+        proto::rpc::check_link(&self.learner, &self.link).map_err(|e| ActorError::Config(e.to_string()))?;
+        if let Transport::Grpc { addr } = &self.transport {
+            proto::rpc::check_link(addr, &self.link).map_err(|e| ActorError::Config(e.to_string()))?;
         }
         Ok(())
     }
@@ -398,7 +404,7 @@ fn connect_sink(opts: &ActorOptions) -> Result<Sink, ActorError> {
             )
             .map(|p| Sink::Ipc(Box::new(p)))
             .map_err(|e| e.to_string()),
-            Transport::Grpc { addr, token } => GrpcPusher::connect(addr, token.as_deref(), opts.id)
+            Transport::Grpc { addr } => GrpcPusher::connect_with(addr, &opts.link, opts.id)
                 .map(|p| Sink::Grpc(Box::new(p)))
                 .map_err(|e| e.to_string()),
         };
@@ -484,8 +490,8 @@ async fn receive(opts: ActorOptions, latest: Arc<Latest>, counters: Arc<Counters
     let mut have: Option<(u64, u64)> = None;
     let t0 = Instant::now();
     while !quit.load(Ordering::Relaxed) {
-        let client = match proto::rpc::channel(&opts.learner).await {
-            Ok(ch) => match Bearer::new(opts.learner_token.as_deref()) {
+        let client = match proto::rpc::channel(&opts.learner, &opts.link).await {
+            Ok(ch) => match opts.link.bearer() {
                 Ok(b) => LearnerClient::with_interceptor(ch, b)
                     .max_decoding_message_size(proto::rpc::MAX_MESSAGE)
                     .max_encoding_message_size(proto::rpc::MAX_MESSAGE),

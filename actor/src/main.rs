@@ -13,9 +13,8 @@ use std::time::Duration;
     about = "UBRL actor: explores with the learner's latest weights, feeds the replay service"
 )]
 struct Cli {
-    /// Actor id (distinct per actor of a run; names its iceoryx2 node).
-    #[arg(long)]
-    id: u32,
+    #[command(flatten)]
+    id: cli::ActorId,
     /// The learner's gRPC address (weights, configs, progress reports).
     #[arg(long, default_value = proto::rpc::DEFAULT_LEARNER_ADDR)]
     learner: String,
@@ -27,6 +26,8 @@ struct Cli {
     ipc_service: String,
     #[command(flatten)]
     auth: cli::Token,
+    #[command(flatten)]
+    tls: cli::TlsClient,
     /// Transitions per push.
     #[arg(long, default_value_t = 64)]
     batch: usize,
@@ -53,15 +54,13 @@ struct Cli {
 fn main() -> Result<()> {
     cli::init_tracing();
     let cli = Cli::parse();
+    let id = cli.id.resolve().map_err(anyhow::Error::msg)?;
     let opts = actor::ActorOptions {
-        id: cli.id,
+        id,
         learner: cli.learner,
-        learner_token: cli.auth.token.clone(),
+        link: cli.tls.link(&cli.auth)?,
         transport: match cli.replay_grpc {
-            Some(addr) => actor::Transport::Grpc {
-                addr,
-                token: cli.auth.token,
-            },
+            Some(addr) => actor::Transport::Grpc { addr },
             None => actor::Transport::Ipc {
                 service: cli.ipc_service,
             },
@@ -78,10 +77,10 @@ fn main() -> Result<()> {
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, shutdown.clone()).context("installing signal handlers")?;
     }
-    let s = actor::run(&opts, shutdown).with_context(|| format!("actor {}", cli.id))?;
+    let s = actor::run(&opts, shutdown).with_context(|| format!("actor {id}"))?;
     tracing::info!(
         "actor {} done ({}): {} frames, {} episodes, {} successes, {} weight swaps, last version {}",
-        cli.id,
+        id,
         s.stopped_by,
         s.frames,
         s.episodes,

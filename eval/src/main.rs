@@ -283,6 +283,24 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The paper's whole evaluation of a run, in the order `deploy/run-local.sh` and the
+    /// containers run it: every stage, both threshold sweeps at the last stage, Q calibration, the
+    /// value of one deviation, the uncertainty of example cases, one rendered episode, REPORT.md.
+    Protocol {
+        #[arg(long)]
+        run: PathBuf,
+        /// Episodes per evaluation, or `all` (every case once in the case world, 1000 in open
+        /// traffic); deviations use a tenth (at least 10), cases this many (default 300).
+        #[arg(long, env = "UBRL_EVAL_EPISODES", default_value = "all", value_parser = episodes_or_all)]
+        episodes: EpisodesArg,
+        /// Also evaluate every stage on the jittered library and in open traffic.
+        #[arg(long)]
+        held_out: bool,
+        /// First wait (polling every 10 s) until the run's latest stage holds the frame budget it
+        /// records: an orchestrator can start this beside the training.
+        #[arg(long)]
+        wait: bool,
+    },
     /// Single-thread baseline decisions per second, planning and physics included.
     Bench {
         #[arg(long, default_value_t = 5.0)]
@@ -329,7 +347,123 @@ fn progress(n: usize, what: &str) -> ProgressBar {
 
 fn main() -> Result<()> {
     cli::default_sigpipe();
-    let cli = Cli::parse();
+    dispatch(Cli::parse())
+}
+
+/// Block until `run`'s latest stage holds the budget its meta.json records, saying so every minute.
+fn wait_for_budget(run: &Path) {
+    let t0 = Instant::now();
+    let mut said = None;
+    loop {
+        let last = learner::stage::stage_dirs(run)
+            .last()
+            .and_then(|d| learner::stage::Stage::load_meta(d).ok());
+        if let Some(m) = &last {
+            if m.frames >= m.run.frames {
+                eprintln!(
+                    "{}: the last stage holds the budget ({} frames)",
+                    run.display(),
+                    m.frames
+                );
+                return;
+            }
+        }
+        let minute = t0.elapsed().as_secs() / 60;
+        if said != Some(minute) {
+            said = Some(minute);
+            let at = last.map_or("no stage yet".to_string(), |m| {
+                format!("stage at {} of {} frames", m.frames, m.run.frames)
+            });
+            eprintln!("waiting for {} to finish training ({at})", run.display());
+        }
+        std::thread::sleep(std::time::Duration::from_secs(10));
+    }
+}
+
+/// `--episodes N` or `all` (each command's default).
+#[derive(Clone, Copy, Debug)]
+struct EpisodesArg(Option<usize>);
+
+fn episodes_or_all(s: &str) -> Result<EpisodesArg, String> {
+    match s {
+        "all" => Ok(EpisodesArg(None)),
+        _ => match s.parse::<usize>() {
+            Ok(0) | Err(_) => Err(format!("{s:?}: give a positive number of episodes, or `all`")),
+            Ok(n) => Ok(EpisodesArg(Some(n))),
+        },
+    }
+}
+
+/// `eval protocol`'s commands, as command lines of this binary (one parser, one meaning).
+fn protocol_steps(run: &Path, episodes: Option<usize>, held_out: bool) -> Vec<Vec<String>> {
+    let r = run.display().to_string();
+    let ep = |n: Option<usize>| {
+        n.map(|n| vec!["--episodes".to_string(), n.to_string()])
+            .unwrap_or_default()
+    };
+    let cmd = |words: &[&str], extra: Vec<String>| {
+        let mut v: Vec<String> = ["eval"].iter().chain(words).map(|w| w.to_string()).collect();
+        v.extend(["--run".to_string(), r.clone()]);
+        v.extend(extra);
+        v
+    };
+    let mut steps = vec![cmd(&["stages"], ep(episodes))];
+    if held_out {
+        steps.push(cmd(&["stages", "--world", "jitter:1"], ep(episodes)));
+        steps.push(cmd(&["stages", "--world", "open"], ep(Some(episodes.unwrap_or(1000)))));
+    }
+    steps.extend([
+        cmd(
+            &["sweep", "--param", "p_thres", "--values", "0,0.25,0.5,0.75,0.9,1"],
+            ep(episodes),
+        ),
+        cmd(
+            &["sweep", "--param", "n_thres", "--values", "0,10,40,100,1000"],
+            ep(episodes),
+        ),
+        cmd(&["calibrate"], ep(episodes)),
+        // One rollout per action from every 5th state: a tenth of the episodes keeps it short.
+        cmd(&["deviations"], ep(Some(episodes.map_or(30, |e| (e / 10).max(10))))),
+        cmd(&["cases"], ep(Some(episodes.unwrap_or(300)))),
+        cmd(
+            &["render", "--seed", "1", "--policy", "ubrl"],
+            vec!["--out".into(), run.join("episode-seed1-ubrl.svg").display().to_string()],
+        ),
+        cmd(&["report"], vec![]),
+    ]);
+    steps
+}
+
+fn dispatch(cli: Cli) -> Result<()> {
+    if let Cmd::Protocol {
+        run,
+        episodes,
+        held_out,
+        wait,
+    } = &cli.cmd
+    {
+        if let Some(p) = &cli.config {
+            bail!(
+                "--config {} has no effect on `protocol`: it evaluates the scenario the run recorded",
+                p.display()
+            );
+        }
+        if *wait {
+            wait_for_budget(run);
+        }
+        let t0 = Instant::now();
+        for args in protocol_steps(run, episodes.0, *held_out) {
+            eprintln!("== {}", args.join(" "));
+            let step = Cli::try_parse_from(&args).with_context(|| format!("protocol step {args:?}"))?;
+            dispatch(step).with_context(|| format!("`{}`", args.join(" ")))?;
+        }
+        println!(
+            "evaluation took {:.0} s; report: {}",
+            t0.elapsed().as_secs_f64(),
+            run.join("REPORT.md").display()
+        );
+        return Ok(());
+    }
     let uses_config = matches!(
         cli.cmd,
         Cmd::Baseline { .. } | Cmd::Trajectories { .. } | Cmd::Bench { .. } | Cmd::Library { .. }
@@ -467,6 +601,7 @@ fn main() -> Result<()> {
             println!("{} cases ({}); wrote {}", lib.cases.len(), lib.name, out.display());
         }
         Cmd::Bench { seconds, json } => bench(&sc, seconds, json)?,
+        Cmd::Protocol { .. } => unreachable!("handled above"),
     }
     Ok(())
 }

@@ -127,6 +127,10 @@ enum Cmd {
         listen: std::net::SocketAddr,
         #[command(flatten)]
         auth: cli::Token,
+        #[command(flatten)]
+        tls: cli::TlsServer,
+        #[command(flatten)]
+        tls_client: cli::TlsClient,
         /// Publish weights at most this often (milliseconds).
         #[arg(long, default_value_t = 1000)]
         publish_every_ms: u64,
@@ -147,6 +151,9 @@ enum Cmd {
     ReplayConfig {
         #[command(flatten)]
         cfg: RunArgs,
+        /// Write it to this file (atomically) instead of stdout: containers have no shell to redirect.
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Print the frame count of every complete stage of a run (one per line, in order; nothing
     /// when it has none): the one rule of what a stage is, for scripts.
@@ -193,6 +200,8 @@ fn main() -> Result<()> {
             replay,
             listen,
             auth,
+            tls,
+            tls_client,
             publish_every_ms,
             replay_timeout,
             tb_every,
@@ -200,9 +209,11 @@ fn main() -> Result<()> {
         } => {
             let opts = learner::serve::ServeOptions {
                 replay,
-                replay_token: auth.token.clone(),
+                replay_link: tls_client.link(&auth)?,
                 listen,
-                token: auth.token,
+                token: auth.resolve()?,
+                tls: tls.load()?,
+                insecure: auth.insecure,
                 publish_every: Duration::from_millis(publish_every_ms),
                 replay_timeout: Duration::from_secs_f64(replay_timeout),
                 tb_every,
@@ -211,10 +222,19 @@ fn main() -> Result<()> {
             };
             serve(cfg, opts)
         }
-        Cmd::ReplayConfig { cfg } => {
+        Cmd::ReplayConfig { cfg, out } => {
             cli::default_sigpipe();
             let (_, rc, sc) = cfg.load(true)?;
-            print!("{}", learner::config::replay_config_toml(&rc, &sc));
+            let text = learner::config::replay_config_toml(&rc, &sc);
+            match out {
+                Some(p) => {
+                    let tmp = p.with_extension("toml.tmp");
+                    std::fs::write(&tmp, &text).with_context(|| format!("writing {}", tmp.display()))?;
+                    std::fs::rename(&tmp, &p).with_context(|| format!("writing {}", p.display()))?;
+                    println!("wrote {}", p.display());
+                }
+                None => print!("{text}"),
+            }
             Ok(())
         }
         Cmd::Stages { dir } => {
@@ -298,6 +318,20 @@ fn serve(cfg: RunArgs, opts: learner::serve::ServeOptions) -> Result<()> {
     // Refuse bad options before anything is created on disk.
     opts.validate()?;
     let (dir, rc, sc) = cfg.load(true)?;
+    // An orchestrator restarts a Job until it exits 0: a finished run is success, not an error.
+    if let Some(last) = learner::stage::stage_dirs(&dir).last() {
+        let frames = learner::stage::Stage::load_meta(last)
+            .map_err(anyhow::Error::msg)?
+            .frames;
+        if frames >= rc.frames {
+            println!(
+                "learner: run {} is finished (its last stage holds {frames} frames, budget {}); nothing to train",
+                dir.display(),
+                rc.frames
+            );
+            return Ok(());
+        }
+    }
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, stop.clone()).context("installing signal handlers")?;
@@ -308,8 +342,8 @@ fn serve(cfg: RunArgs, opts: learner::serve::ServeOptions) -> Result<()> {
     let running = learner::serve::start(&sc, &rc, &dir, &opts, stop).context("learner")?;
     // Scripts wait for this line before starting actors.
     println!("learner listening on {}", running.addr());
-    if let Some(m) = running.metrics_addr() {
-        println!("learner metrics on http://{m}/metrics");
+    if let Some(m) = running.metrics_url() {
+        println!("learner metrics on {m}");
     }
     let stages = running
         .run(|p| {

@@ -22,3 +22,4 @@ pub mod tensorboard {
 
 pub mod rpc;
 pub mod tfevents;
+pub mod tls;

@@ -25,6 +25,8 @@ pub enum RpcError {
     Connect { addr: String, reason: String },
     #[error("token is not valid header text")]
     Token,
+    #[error(transparent)]
+    Tls(#[from] crate::tls::TlsError),
 }
 
 /// Checks `authorization: Bearer <token>` on every call when a token is configured (both
@@ -107,17 +109,78 @@ impl tonic::service::Interceptor for Bearer {
     }
 }
 
-/// A channel to `addr` (`host:port` or `http://host:port`) with Nagle off and a 5 s connect timeout.
-pub async fn channel(addr: &str) -> Result<Channel, RpcError> {
-    let uri = if addr.starts_with("http://") || addr.starts_with("https://") {
-        addr.to_string()
-    } else {
-        format!("http://{addr}")
-    };
-    let endpoint = Channel::from_shared(uri).map_err(|e| RpcError::Address {
+/// How a client reaches a server beyond the address: the bearer token it presents, the CA it
+/// trusts (TLS on), and whether it may send the token in clear text to a non-loopback host.
+#[derive(Clone, Debug, Default)]
+pub struct Link {
+    pub token: Option<String>,
+    pub tls: Option<crate::tls::ClientTls>,
+    pub insecure: bool,
+}
+
+impl Link {
+    /// The bearer interceptor for this link's token.
+    pub fn bearer(&self) -> Result<Bearer, RpcError> {
+        Bearer::new(self.token.as_deref())
+    }
+}
+
+/// The host of `addr` (`host:port`, `[v6]:port`, optionally with a scheme), for the clear-text rule.
+fn host_of(addr: &str) -> &str {
+    let rest = addr.split_once("://").map_or(addr, |(_, r)| r);
+    let authority = rest.split('/').next().unwrap_or(rest);
+    match authority.rfind(':') {
+        Some(i) if !authority[i..].contains(']') => &authority[..i],
+        _ => authority,
+    }
+}
+
+/// Check `addr` against `link` before connecting (a config error, not worth retrying): the scheme
+/// matches the TLS setting and the token would not cross the network in clear text. Returns the
+/// address without its scheme.
+pub fn check_link<'a>(addr: &'a str, link: &Link) -> Result<&'a str, RpcError> {
+    let bad = |reason: String| RpcError::Address {
         addr: addr.to_string(),
-        reason: e.to_string(),
-    })?;
+        reason,
+    };
+    let bare = match addr.split_once("://") {
+        Some(("http", r)) if link.tls.is_none() => r,
+        Some(("https", r)) if link.tls.is_some() => r,
+        Some(("https", _)) => return Err(bad("an https:// address needs --tls-ca".into())),
+        Some((scheme, _)) => return Err(bad(format!("scheme {scheme}:// does not match the TLS setting"))),
+        None => addr,
+    };
+    crate::tls::check_clear_text(
+        "server",
+        addr,
+        crate::tls::is_loopback_host(host_of(bare)),
+        link.token.is_some(),
+        link.tls.is_some(),
+        link.insecure,
+        "--tls-ca FILE",
+    )?;
+    Ok(bare)
+}
+
+/// A channel to `addr` (`host:port`, `http://host:port` or, with TLS, `https://host:port`) with
+/// Nagle off and a 5 s connect timeout. The token must not go in clear text to a remote host
+/// ([`crate::tls::check_clear_text`]); with `link.tls` the server's certificate must chain to the
+/// CA and name the host.
+pub async fn channel(addr: &str, link: &Link) -> Result<Channel, RpcError> {
+    let bad = |reason: String| RpcError::Address {
+        addr: addr.to_string(),
+        reason,
+    };
+    let bare = check_link(addr, link)?;
+    let host = host_of(bare);
+    let scheme = if link.tls.is_some() { "https" } else { "http" };
+    let mut endpoint = Channel::from_shared(format!("{scheme}://{bare}")).map_err(|e| bad(e.to_string()))?;
+    if let Some(tls) = &link.tls {
+        let cfg = tonic::transport::ClientTlsConfig::new()
+            .ca_certificate(tonic::transport::Certificate::from_pem(tls.ca_pem.as_slice()))
+            .domain_name(host.trim_start_matches('[').trim_end_matches(']'));
+        endpoint = endpoint.tls_config(cfg).map_err(|e| bad(format!("TLS: {e}")))?;
+    }
     endpoint
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true)
@@ -125,11 +188,23 @@ pub async fn channel(addr: &str) -> Result<Channel, RpcError> {
         .await
         .map_err(|e| RpcError::Connect {
             addr: addr.to_string(),
-            reason: format!(
-                "{e} ({})",
-                std::error::Error::source(&e).map(|s| s.to_string()).unwrap_or_default()
-            ),
+            reason: error_chain(&e),
         })
+}
+
+/// An error and its sources, joined (a TLS refusal hides two levels down).
+pub fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        let t = c.to_string();
+        if !s.contains(&t) {
+            s.push_str(": ");
+            s.push_str(&t);
+        }
+        cur = c.source();
+    }
+    s
 }
 
 /// Bind `addr` and say where it listens (port 0 picks a free one).
@@ -139,17 +214,15 @@ pub async fn bind(addr: std::net::SocketAddr) -> std::io::Result<(tokio::net::Tc
     Ok((listener, local))
 }
 
-/// Accepted connections of `listener` with Nagle off: small request/reply messages must not wait
-/// for delayed ACKs (without this a `Sample` round trip costs ~40 ms).
-pub fn nodelay(
+/// Accepted connections of `listener` with Nagle off (small request/reply messages must not wait
+/// for delayed ACKs: without it a `Sample` round trip costs ~40 ms), TLS-terminated when `tls` is
+/// given, refused handshakes counted in `refusals`.
+pub fn incoming(
     listener: tokio::net::TcpListener,
-) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
-    use tokio_stream::StreamExt;
-    tokio_stream::wrappers::TcpListenerStream::new(listener).map(|s| {
-        let s = s?;
-        s.set_nodelay(true)?;
-        Ok(s)
-    })
+    tls: Option<crate::tls::ServerTls>,
+    refusals: Refusals,
+) -> tokio_stream::wrappers::ReceiverStream<std::io::Result<crate::tls::Conn>> {
+    crate::tls::incoming(listener, tls, refusals)
 }
 
 /// Where `replay serve` listens for gRPC unless told otherwise (loopback: nothing outside this
@@ -168,25 +241,46 @@ pub const REFUSAL_CODES: [Code; 6] = [
     Code::Unimplemented,
 ];
 
-/// Refusals so far, one counter per [`REFUSAL_CODES`] entry; shared by clones.
+/// Refusals so far, one counter per [`REFUSAL_CODES`] entry plus refused TLS handshakes (which
+/// never reach gRPC); shared by clones.
 #[derive(Clone, Debug, Default)]
-pub struct Refusals(Arc<[AtomicU64; REFUSAL_CODES.len()]>);
+pub struct Refusals(Arc<RefusalCounts>);
+
+#[derive(Debug, Default)]
+struct RefusalCounts {
+    codes: [AtomicU64; REFUSAL_CODES.len()],
+    tls: AtomicU64,
+}
+
+/// The name under which refused TLS handshakes are counted beside the gRPC codes.
+pub const TLS_REFUSAL: &str = "tls_handshake";
 
 impl Refusals {
     /// Count a response status (as its decimal code); anything not a refusal is ignored.
     pub fn observe(&self, code: i32) {
         if let Some(k) = REFUSAL_CODES.iter().position(|c| *c as i32 == code) {
-            self.0[k].fetch_add(1, Ordering::Relaxed);
+            self.0.codes[k].fetch_add(1, Ordering::Relaxed);
         }
     }
 
-    /// `(snake_case code name, count)` for every refusal code, zeros included.
+    /// Count a TLS handshake that failed (logged for the first few and at powers of two).
+    pub fn tls_refused(&self, peer: std::net::SocketAddr, why: &str) {
+        let n = self.0.tls.fetch_add(1, Ordering::Relaxed) + 1;
+        if n <= 5 || n.is_power_of_two() {
+            tracing::warn!(count = n, "refused a TLS handshake from {peer}: {why}");
+        }
+    }
+
+    /// `(snake_case code name, count)` for every refusal code, zeros included, then
+    /// [`TLS_REFUSAL`].
     pub fn by_code(&self) -> Vec<(String, u64)> {
-        REFUSAL_CODES
+        let mut v: Vec<(String, u64)> = REFUSAL_CODES
             .iter()
-            .zip(self.0.iter())
+            .zip(self.0.codes.iter())
             .map(|(c, n)| (snake(*c), n.load(Ordering::Relaxed)))
-            .collect()
+            .collect();
+        v.push((TLS_REFUSAL.into(), self.0.tls.load(Ordering::Relaxed)));
+        v
     }
 }
 
@@ -255,6 +349,29 @@ mod tests {
     use super::*;
 
     #[test]
+    fn hosts_of_addresses() {
+        assert_eq!(host_of("replay:50051"), "replay");
+        assert_eq!(host_of("https://10.1.2.3:9/x"), "10.1.2.3");
+        assert_eq!(host_of("[::1]:50051"), "[::1]");
+        assert_eq!(host_of("[::1]"), "[::1]");
+    }
+
+    #[tokio::test]
+    async fn a_token_never_goes_in_clear_text_to_a_remote_host() {
+        let link = Link {
+            token: Some("t".into()),
+            ..Default::default()
+        };
+        let e = channel("10.255.255.1:1", &link).await.unwrap_err().to_string();
+        assert!(e.contains("clear text") && e.contains("--tls-ca"), "{e}");
+        let e = channel("https://127.0.0.1:1", &link).await.unwrap_err().to_string();
+        assert!(e.contains("needs --tls-ca"), "{e}");
+        // Loopback is fine (nothing listens there: a connect error, not a refusal).
+        let e = channel("127.0.0.1:1", &link).await.unwrap_err().to_string();
+        assert!(e.contains("cannot connect"), "{e}");
+    }
+
+    #[test]
     fn counts_refusals_only_by_code_name() {
         let r = Refusals::default();
         for code in [
@@ -272,6 +389,7 @@ mod tests {
         assert_eq!(m["unauthenticated"], 1);
         assert_eq!(m["invalid_argument"], 0);
         assert_eq!(m.values().sum::<u64>(), 3);
-        assert_eq!(m.len(), REFUSAL_CODES.len());
+        assert_eq!(m.len(), REFUSAL_CODES.len() + 1);
+        assert_eq!(m[TLS_REFUSAL], 0);
     }
 }

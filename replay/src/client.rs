@@ -6,7 +6,7 @@ use crate::record::Transition;
 use crate::wire;
 use proto::replay::replay_client::ReplayClient;
 use proto::replay::PushRequest;
-use proto::rpc::{channel, Bearer, MAX_MESSAGE};
+use proto::rpc::{channel, Bearer, Link, MAX_MESSAGE};
 use proto::tonic::{self, service::interceptor::InterceptedService, transport::Channel};
 
 #[derive(Debug, thiserror::Error)]
@@ -21,10 +21,22 @@ pub enum ClientError {
 
 pub type Client = ReplayClient<InterceptedService<Channel, Bearer>>;
 
-/// Connect to `addr` (`host:port` or `http://host:port`).
+/// Connect to `addr` (`host:port` or `http://host:port`) presenting `token`, without TLS.
 pub async fn connect(addr: &str, token: Option<&str>) -> Result<Client, ClientError> {
+    connect_with(
+        addr,
+        &Link {
+            token: token.map(str::to_string),
+            ..Default::default()
+        },
+    )
+    .await
+}
+
+/// Connect to `addr` over `link` (its token, its TLS trust anchor).
+pub async fn connect_with(addr: &str, link: &Link) -> Result<Client, ClientError> {
     Ok(
-        ReplayClient::with_interceptor(channel(addr).await?, Bearer::new(token)?)
+        ReplayClient::with_interceptor(channel(addr, link).await?, link.bearer()?)
             .max_decoding_message_size(MAX_MESSAGE)
             .max_encoding_message_size(MAX_MESSAGE),
     )
@@ -43,11 +55,20 @@ pub struct GrpcPusher {
 
 impl GrpcPusher {
     pub fn connect(addr: &str, token: Option<&str>, actor_id: u32) -> Result<GrpcPusher, ClientError> {
+        let link = Link {
+            token: token.map(str::to_string),
+            ..Default::default()
+        };
+        GrpcPusher::connect_with(addr, &link, actor_id)
+    }
+
+    /// The pusher over `link` (its token, its TLS trust anchor).
+    pub fn connect_with(addr: &str, link: &Link, actor_id: u32) -> Result<GrpcPusher, ClientError> {
         let rt = tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()
             .map_err(ClientError::Runtime)?;
-        let client = rt.block_on(connect(addr, token))?;
+        let client = rt.block_on(connect_with(addr, link))?;
         Ok(GrpcPusher {
             rt,
             client,

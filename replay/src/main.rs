@@ -31,6 +31,8 @@ enum Cmd {
         addr: String,
         #[command(flatten)]
         auth: cli::Token,
+        #[command(flatten)]
+        tls: cli::TlsClient,
     },
     /// Buffer, ingest and gRPC benchmarks.
     Bench {
@@ -89,6 +91,8 @@ struct ServeArgs {
     grpc_addr: Option<std::net::SocketAddr>,
     #[command(flatten)]
     auth: cli::Token,
+    #[command(flatten)]
+    tls: cli::TlsServer,
     /// iceoryx2 service name of the transition stream.
     #[arg(long)]
     ipc_service: Option<String>,
@@ -104,7 +108,8 @@ struct ServeArgs {
     /// Write the snapshot every this many inserts.
     #[arg(long)]
     snapshot_every: Option<u64>,
-    /// Load the buffer from --snapshot before serving (refused if it is truncated or corrupt).
+    /// Load the buffer from --snapshot before serving (refused if it is truncated or corrupt);
+    /// with no snapshot there yet (a first start under an orchestrator), start empty.
     #[arg(long)]
     restore: bool,
     /// Serve Prometheus metrics at http://ADDR/metrics (off unless given; non-loopback needs
@@ -129,9 +134,14 @@ fn serve_config(a: &ServeArgs) -> Result<ServeConfig> {
     if let Some(v) = a.grpc_addr {
         cfg.grpc_addr = v;
     }
-    if let Some(v) = &a.auth.token {
-        cfg.token = Some(v.clone());
+    if let Some(v) = a.auth.resolve()? {
+        cfg.token = Some(v);
     }
+    if a.tls.tls_cert.is_some() || a.tls.tls_key.is_some() {
+        cfg.tls_cert = a.tls.tls_cert.clone();
+        cfg.tls_key = a.tls.tls_key.clone();
+    }
+    cfg.insecure |= a.auth.insecure;
     if let Some(v) = &a.ipc_service {
         cfg.ipc_service = v.clone();
     }
@@ -159,7 +169,13 @@ fn serve_config(a: &ServeArgs) -> Result<ServeConfig> {
 
 async fn serve(a: ServeArgs) -> Result<()> {
     let cfg = serve_config(&a)?;
-    let restore_from = if a.restore { cfg.snapshot.clone() } else { None };
+    let restore_from = match cfg.snapshot.clone().filter(|_| a.restore) {
+        Some(p) if !p.exists() => {
+            tracing::info!("--restore: no snapshot at {} yet, starting empty", p.display());
+            None
+        }
+        other => other,
+    };
     let running = service::start(cfg.clone(), restore_from.as_deref()).await?;
     {
         let st = running.shared.lock().unwrap();
@@ -171,8 +187,8 @@ async fn serve(a: ServeArgs) -> Result<()> {
         "replay ready: grpc {} iceoryx2 {} (obs_dim {}, {} actions, capacity {})",
         running.grpc_addr, cfg.ipc_service, cfg.obs_dim, cfg.n_actions, cfg.capacity
     );
-    if let Some(m) = running.metrics_addr() {
-        println!("replay metrics on http://{m}/metrics");
+    if let Some(m) = running.metrics_url() {
+        println!("replay metrics on {m}");
     }
     std::io::stdout().flush()?;
     let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
@@ -183,12 +199,14 @@ async fn serve(a: ServeArgs) -> Result<()> {
     let stats = running.shared.lock().unwrap().stats_reply();
     running.shutdown().await?;
     println!(
-        "replay stopped: {} stored, {} inserted, {} sampled, {} lost, {} snapshots",
+        "replay stopped: {} stored, {} inserted, {} sampled, {} lost, {} snapshots, {} refused calls, {} refused TLS handshakes",
         stats.size,
         stats.inserted,
         stats.sampled,
         stats.lost,
-        stats.snapshots_written + cfg.snapshot.is_some() as u64
+        stats.snapshots_written + cfg.snapshot.is_some() as u64,
+        stats.refused_calls.values().sum::<u64>(),
+        stats.refused_by_code.get(proto::rpc::TLS_REFUSAL).copied().unwrap_or(0)
     );
     Ok(())
 }
@@ -249,8 +267,8 @@ fn main() -> Result<()> {
     match cli.cmd {
         Cmd::Serve(a) => tokio::runtime::Runtime::new()?.block_on(serve(a)),
         Cmd::Synth(a) => synth(a),
-        Cmd::Stats { addr, auth } => tokio::runtime::Runtime::new()?.block_on(async {
-            let mut c = replay::client::connect(&addr, auth.token.as_deref()).await?;
+        Cmd::Stats { addr, auth, tls } => tokio::runtime::Runtime::new()?.block_on(async {
+            let mut c = replay::client::connect_with(&addr, &tls.link(&auth)?).await?;
             let s = c.stats(proto::replay::StatsRequest {}).await?.into_inner();
             println!("{}", stats_json(&s));
             Ok(())

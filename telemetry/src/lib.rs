@@ -5,7 +5,9 @@
 //!
 //! **Invariant**: like the gRPC endpoints, the metrics endpoint binds loopback unless told
 //! otherwise, a non-loopback address needs the run's token, and with a token every scrape must
-//! present it (`authorization: Bearer <token>`, the rule in `proto::rpc::check_bearer`).
+//! present it (`authorization: Bearer <token>`, the rule in `proto::rpc::check_bearer`); given a
+//! TLS identity it serves HTTPS (the same accept loop as gRPC, `proto::tls`), so a scrape's token
+//! never crosses a network in clear text.
 
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::routing::get;
@@ -48,14 +50,20 @@ pub type Refresh = Arc<dyn Fn() + Send + Sync>;
 /// A running `/metrics` endpoint.
 pub struct MetricsServer {
     addr: SocketAddr,
+    scheme: &'static str,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     task: Option<tokio::task::JoinHandle<()>>,
     refused: Arc<AtomicU64>,
 }
 
 impl MetricsServer {
-    /// Install the recorder, bind `addr` and serve on the current tokio runtime.
-    pub async fn start(addr: SocketAddr, token: Option<&str>, refresh: Refresh) -> Result<MetricsServer, MetricsError> {
+    /// Install the recorder, bind `addr` and serve on the current tokio runtime (HTTPS with `tls`).
+    pub async fn start(
+        addr: SocketAddr,
+        token: Option<&str>,
+        tls: Option<proto::tls::ServerTls>,
+        refresh: Refresh,
+    ) -> Result<MetricsServer, MetricsError> {
         if !addr.ip().is_loopback() && token.is_none() {
             return Err(MetricsError::NeedsToken(addr));
         }
@@ -88,6 +96,11 @@ impl MetricsServer {
             }),
         );
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let scheme = if tls.is_some() { "https" } else { "http" };
+        let listener = Incoming {
+            conns: proto::rpc::incoming(listener, tls, Default::default()),
+            local,
+        };
         let task = tokio::spawn(async move {
             let serve = axum::serve(listener, app).with_graceful_shutdown(async {
                 let _ = stopped.await;
@@ -96,9 +109,10 @@ impl MetricsServer {
                 tracing::warn!("metrics endpoint stopped: {e}");
             }
         });
-        tracing::info!("metrics on http://{local}/metrics");
+        tracing::info!("metrics on {scheme}://{local}/metrics");
         Ok(MetricsServer {
             addr: local,
+            scheme,
             stop: Some(stop),
             task: Some(task),
             refused,
@@ -107,6 +121,11 @@ impl MetricsServer {
 
     pub fn addr(&self) -> SocketAddr {
         self.addr
+    }
+
+    /// Where to scrape: `http(s)://ADDR/metrics`.
+    pub fn url(&self) -> String {
+        format!("{}://{}/metrics", self.scheme, self.addr)
     }
 
     /// Scrapes refused for a missing or wrong token.
@@ -122,6 +141,38 @@ impl MetricsServer {
         if let Some(t) = self.task.take() {
             let _ = tokio::time::timeout(std::time::Duration::from_secs(2), t).await;
         }
+    }
+}
+
+/// The accepted (and, with TLS, handshaken) connections as an axum listener.
+struct Incoming {
+    conns: tokio_stream::wrappers::ReceiverStream<std::io::Result<proto::tls::Conn>>,
+    local: SocketAddr,
+}
+
+impl axum::serve::Listener for Incoming {
+    type Io = proto::tls::Conn;
+    type Addr = SocketAddr;
+
+    async fn accept(&mut self) -> (Self::Io, Self::Addr) {
+        use tokio_stream::StreamExt;
+        loop {
+            match self.conns.next().await {
+                Some(Ok(c)) => {
+                    let peer = c.peer_addr().unwrap_or(self.local);
+                    return (c, peer);
+                }
+                Some(Err(e)) => {
+                    tracing::warn!("metrics listener failed: {e}");
+                    std::future::pending::<()>().await;
+                }
+                None => std::future::pending::<()>().await,
+            }
+        }
+    }
+
+    fn local_addr(&self) -> std::io::Result<SocketAddr> {
+        Ok(self.local)
     }
 }
 
@@ -146,7 +197,7 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn serves_what_is_recorded_and_refreshed_and_checks_the_token() {
         let refresh: Refresh = Arc::new(|| metrics::gauge!("ubrl_test_refreshed").set(7.0));
-        let m = MetricsServer::start("127.0.0.1:0".parse().unwrap(), Some("s3cret"), refresh)
+        let m = MetricsServer::start("127.0.0.1:0".parse().unwrap(), Some("s3cret"), None, refresh)
             .await
             .unwrap();
         assert!(m.addr().ip().is_loopback());
@@ -172,7 +223,7 @@ mod tests {
     #[tokio::test]
     async fn a_non_loopback_address_needs_a_token() {
         let refresh: Refresh = Arc::new(|| {});
-        let e = MetricsServer::start("0.0.0.0:0".parse().unwrap(), None, refresh)
+        let e = MetricsServer::start("0.0.0.0:0".parse().unwrap(), None, None, refresh)
             .await
             .err()
             .unwrap();

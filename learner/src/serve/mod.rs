@@ -55,12 +55,16 @@ pub enum ServeError {
 pub struct ServeOptions {
     /// The replay service's gRPC address.
     pub replay: String,
-    /// Token for the replay service.
-    pub replay_token: Option<String>,
+    /// Token and TLS trust anchor for the replay service.
+    pub replay_link: proto::rpc::Link,
     /// Weight-stream listen address (loopback unless told otherwise; anything else needs `token`).
     pub listen: SocketAddr,
     /// Bearer token actors must present.
     pub token: Option<String>,
+    /// TLS identity of the weight stream and the metrics endpoint (off when `None`).
+    pub tls: Option<proto::tls::ServerTls>,
+    /// Accept the token in clear text on a non-loopback listen address (logs a warning).
+    pub insecure: bool,
     /// Publish new weights at most this often (and at every stage).
     pub publish_every: Duration,
     /// Keep retrying the replay service this long before giving up (at start and after it dies).
@@ -77,9 +81,11 @@ impl Default for ServeOptions {
     fn default() -> Self {
         ServeOptions {
             replay: proto::rpc::DEFAULT_REPLAY_ADDR.into(),
-            replay_token: None,
+            replay_link: Default::default(),
             listen: proto::rpc::DEFAULT_LEARNER_ADDR.parse().unwrap(),
             token: None,
+            tls: None,
+            insecure: false,
             publish_every: Duration::from_secs(1),
             replay_timeout: Duration::from_secs(60),
             linger: Duration::from_secs(2),
@@ -103,6 +109,24 @@ impl ServeOptions {
         if let Some(m) = self.metrics.filter(|m| !m.ip().is_loopback() && self.token.is_none()) {
             return Err(ServeError::Metrics(telemetry::MetricsError::NeedsToken(m)));
         }
+        for (role, addr) in [
+            ("learner weight stream", Some(self.listen)),
+            ("learner metrics", self.metrics),
+        ] {
+            if let Some(a) = addr {
+                proto::tls::check_clear_text(
+                    role,
+                    &a.to_string(),
+                    a.ip().is_loopback(),
+                    self.token.is_some(),
+                    self.tls.is_some(),
+                    self.insecure,
+                    "--tls-cert FILE --tls-key FILE",
+                )
+                .map_err(|e| ServeError::Config(e.to_string()))?;
+            }
+        }
+        proto::rpc::check_link(&self.replay, &self.replay_link).map_err(|e| ServeError::Config(e.to_string()))?;
         Ok(())
     }
 }
@@ -178,11 +202,16 @@ pub fn start(
     }
     .to_json();
     let (publisher, shared) = rpc::Publisher::new(&learner, run.frames, json)?;
-    let server = rpc::WeightServer::start(&rt, &shared, opts.listen, opts.token.as_deref())?;
+    let server = rpc::WeightServer::start(&rt, &shared, opts.listen, opts.token.as_deref(), opts.tls.clone())?;
     let metrics = match opts.metrics {
         None => None,
         Some(addr) => {
-            let m = telemetry::MetricsServer::start(addr, opts.token.as_deref(), metrics::refresh(shared.clone()));
+            let m = telemetry::MetricsServer::start(
+                addr,
+                opts.token.as_deref(),
+                opts.tls.clone(),
+                metrics::refresh(shared.clone()),
+            );
             match rt.block_on(m) {
                 Ok(m) => Some(m),
                 Err(e) => {
@@ -194,7 +223,7 @@ pub fn start(
     };
     let client = rt.block_on(prefetch::connect_retry(
         &opts.replay,
-        opts.replay_token.as_deref(),
+        &opts.replay_link,
         opts.replay_timeout,
         &stop,
     ));
@@ -268,6 +297,11 @@ impl Running {
     /// Where Prometheus scrapes, if asked for.
     pub fn metrics_addr(&self) -> Option<SocketAddr> {
         self.metrics.as_ref().map(|m| m.addr())
+    }
+
+    /// Where Prometheus scrapes (`http(s)://ADDR/metrics`), if asked for.
+    pub fn metrics_url(&self) -> Option<String> {
+        self.metrics.as_ref().map(|m| m.url())
     }
 
     /// Train until the frame budget's last stage is written (or `stop` is raised), then shut down.

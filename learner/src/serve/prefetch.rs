@@ -65,13 +65,13 @@ impl Gates {
 /// Connect to the replay service, retrying every 200 ms for `timeout` (or until `stop`).
 pub(super) async fn connect_retry(
     addr: &str,
-    token: Option<&str>,
+    link: &proto::rpc::Link,
     timeout: Duration,
     stop: &AtomicBool,
 ) -> Result<Client, ServeError> {
     let t0 = Instant::now();
     loop {
-        match replay::client::connect(addr, token).await {
+        match replay::client::connect_with(addr, link).await {
             Ok(c) => return Ok(c),
             Err(e) if t0.elapsed() >= timeout || stop.load(Ordering::Relaxed) => {
                 return Err(ServeError::Replay(e.to_string()))

@@ -197,6 +197,7 @@ impl WeightServer {
         shared: &Arc<Shared>,
         listen: SocketAddr,
         token: Option<&str>,
+        tls: Option<proto::tls::ServerTls>,
     ) -> Result<WeightServer, ServeError> {
         let (listener, addr) = rt
             .block_on(proto::rpc::bind(listen))
@@ -207,11 +208,10 @@ impl WeightServer {
             .max_decoding_message_size(proto::rpc::MAX_MESSAGE);
         let svc = tonic::service::interceptor::InterceptedService::new(svc, proto::rpc::Auth::new(token));
         let svc = proto::rpc::CountRefusals::new(svc, shared.refusals.clone());
-        let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
         let handle = rt.spawn(
             tonic::transport::Server::builder()
                 .add_service(svc)
-                .serve_with_incoming_shutdown(incoming, async {
+                .serve_with_incoming_shutdown(proto::rpc::incoming(listener, tls, shared.refusals.clone()), async {
                     let _ = server_stop_rx.await;
                 }),
         );

@@ -18,6 +18,11 @@ pub struct ServeConfig {
     pub grpc_addr: SocketAddr,
     /// Bearer token every gRPC call must carry (`authorization: Bearer <token>`).
     pub token: Option<String>,
+    /// TLS certificate chain and key (PEM) for gRPC and metrics; both or neither.
+    pub tls_cert: Option<PathBuf>,
+    pub tls_key: Option<PathBuf>,
+    /// Accept the token in clear text on a non-loopback address (logs a warning).
+    pub insecure: bool,
     /// iceoryx2 service name of the transition stream.
     pub ipc_service: String,
     pub max_publishers: usize,
@@ -49,6 +54,9 @@ impl Default for ServeConfig {
         ServeConfig {
             grpc_addr: proto::rpc::DEFAULT_REPLAY_ADDR.parse().unwrap(),
             token: None,
+            tls_cert: None,
+            tls_key: None,
+            insecure: false,
             ipc_service: crate::ingest::DEFAULT_SERVICE.to_string(),
             max_publishers: ServiceSizing::default().max_publishers,
             subscriber_buffer: ServiceSizing::default().subscriber_buffer,
@@ -90,6 +98,23 @@ impl ServeConfig {
                 return bad(format!(
                     "metrics address {m} is not loopback: set a token (--token) before exposing it"
                 ));
+            }
+        }
+        if self.tls_cert.is_some() != self.tls_key.is_some() {
+            return bad("tls_cert and tls_key (--tls-cert, --tls-key) go together".into());
+        }
+        for (role, addr) in [("replay gRPC", Some(self.grpc_addr)), ("replay metrics", self.metrics)] {
+            if let Some(a) = addr {
+                proto::tls::check_clear_text(
+                    role,
+                    &a.to_string(),
+                    a.ip().is_loopback(),
+                    self.token.is_some(),
+                    self.tls_cert.is_some(),
+                    self.insecure,
+                    "--tls-cert FILE --tls-key FILE",
+                )
+                .map_err(|e| ServiceError::Config(e.to_string()))?;
             }
         }
         if self.max_publishers < 1 || self.max_publishers > 4096 {

@@ -127,13 +127,22 @@ pub async fn start(cfg: ServeConfig, restore_from: Option<&Path>) -> Result<Runn
             None,
         ),
     };
+    let tls = match (&cfg.tls_cert, &cfg.tls_key) {
+        (Some(c), Some(k)) => Some(proto::tls::ServerTls::load(c, k).map_err(|e| ServiceError::Config(e.to_string()))?),
+        _ => None,
+    };
     let shared: Shared = Arc::new(Mutex::new(State::new(&cfg, buffer, restored)?));
     let stop = Arc::new(AtomicBool::new(false));
     let metrics = match cfg.metrics {
         Some(addr) => Some(
-            telemetry::MetricsServer::start(addr, cfg.token.as_deref(), crate::metrics::refresh(shared.clone()))
-                .await
-                .map_err(|e| ServiceError::Config(e.to_string()))?,
+            telemetry::MetricsServer::start(
+                addr,
+                cfg.token.as_deref(),
+                tls.clone(),
+                crate::metrics::refresh(shared.clone()),
+            )
+            .await
+            .map_err(|e| ServiceError::Config(e.to_string()))?,
         ),
         None => None,
     };
@@ -181,12 +190,13 @@ pub async fn start(cfg: ServeConfig, restore_from: Option<&Path>) -> Result<Runn
     .max_encoding_message_size(MAX_MESSAGE);
     let auth = Auth::counting(cfg.token.as_deref(), shared.lock().unwrap().auth_refused.clone());
     let svc = tonic::service::interceptor::InterceptedService::new(server, auth);
-    let svc = proto::rpc::CountRefusals::new(svc, shared.lock().unwrap().refused_by_code.clone());
+    let refusals = shared.lock().unwrap().refused_by_code.clone();
+    let svc = proto::rpc::CountRefusals::new(svc, refusals.clone());
     let (shutdown_tx, shutdown_rx) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(
         tonic::transport::Server::builder()
             .add_service(svc)
-            .serve_with_incoming_shutdown(proto::rpc::nodelay(listener), async {
+            .serve_with_incoming_shutdown(proto::rpc::incoming(listener, tls, refusals), async {
                 let _ = shutdown_rx.await;
             }),
     );
@@ -206,6 +216,11 @@ impl Running {
     /// Where Prometheus scrapes, if asked for.
     pub fn metrics_addr(&self) -> Option<SocketAddr> {
         self.metrics.as_ref().map(|m| m.addr())
+    }
+
+    /// Where Prometheus scrapes (`http(s)://ADDR/metrics`), if asked for.
+    pub fn metrics_url(&self) -> Option<String> {
+        self.metrics.as_ref().map(|m| m.url())
     }
 
     /// Stop both front ends (and the metrics endpoint), then write the final snapshot (if configured).
