@@ -21,7 +21,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Cmd {
     /// Run the service: iceoryx2 ingest + gRPC (Sample, UpdatePriorities, Stats, Push).
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Synthetic actor: publish N valid transitions over iceoryx2 (tests and load generation).
     Synth(SynthArgs),
     /// Print the service's Stats as JSON.
@@ -265,7 +265,7 @@ fn main() -> Result<()> {
     cli::init_tracing();
     let cli = Cli::parse();
     match cli.cmd {
-        Cmd::Serve(a) => tokio::runtime::Runtime::new()?.block_on(serve(a)),
+        Cmd::Serve(a) => tokio::runtime::Runtime::new()?.block_on(serve(*a)),
         Cmd::Synth(a) => synth(a),
         Cmd::Stats { addr, auth, tls } => tokio::runtime::Runtime::new()?.block_on(async {
             let mut c = replay::client::connect_with(&addr, &tls.link(&auth)?).await?;

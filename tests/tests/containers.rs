@@ -244,8 +244,8 @@ fn compose_trains_across_containers_through_kills_and_a_network_cut() {
         env: vec![
             ("UBRL_IMAGE".into(), image.0.clone()),
             ("UBRL_RUN".into(), "c".into()),
-            ("UBRL_FRAMES".into(), "3000".into()),
-            ("UBRL_STAGE_EVERY".into(), "1000".into()),
+            ("UBRL_FRAMES".into(), "6000".into()),
+            ("UBRL_STAGE_EVERY".into(), "2000".into()),
             ("UBRL_EVAL_EPISODES".into(), "40".into()),
             ("UBRL_RUN_CONFIG".into(), s(&run_cfg)),
             ("UBRL_RUNS".into(), s(&runs)),
@@ -284,16 +284,16 @@ fn compose_trains_across_containers_through_kills_and_a_network_cut() {
     // Kill the remote actor's container and start it again (a new incarnation, not a retry).
     ok(Command::new("docker").args(["kill", &remote]));
     ok(Command::new("docker").args(["start", &remote]));
-    wait_inserted(1200);
+    // Kill the learner's container and start it again: it resumes from its last stage.
+    let learner = p.id("learner");
+    ok(Command::new("docker").args(["kill", &learner]));
+    ok(Command::new("docker").args(["start", &learner]));
+    wait_inserted(1500);
     // Cut the remote actor off its network for 10 s.
     let net = p.network("remote");
     ok(Command::new("docker").args(["network", "disconnect", &net, &remote]));
     std::thread::sleep(Duration::from_secs(10));
     ok(Command::new("docker").args(["network", "connect", &net, &remote]));
-    // Kill the learner's container and start it again: it resumes from its last stage.
-    let learner = p.id("learner");
-    ok(Command::new("docker").args(["kill", &learner]));
-    ok(Command::new("docker").args(["start", &learner]));
 
     assert_eq!(
         p.wait_exit(&learner, Duration::from_secs(400)),
@@ -330,7 +330,7 @@ fn compose_trains_across_containers_through_kills_and_a_network_cut() {
 
     let run_dir = runs.join("c");
     let stages = learner::stage::stage_dirs(&run_dir);
-    assert_eq!(stages.len(), 3, "stages at 1,000, 2,000 and 3,000 frames");
+    assert_eq!(stages.len(), 3, "stages at 2,000, 4,000 and 6,000 frames");
     let m = learner::stage::Stage::load_meta(stages.last().unwrap()).unwrap();
     let due = learner::config::updates_due(&m.run, m.frames);
     let (received, inserted, dups) = (
@@ -351,7 +351,7 @@ fn compose_trains_across_containers_through_kills_and_a_network_cut() {
         stats["received_grpc"].as_u64().unwrap() > 0,
         "the remote actor delivered nothing"
     );
-    assert!(inserted + dups <= received && inserted >= 3000, "{stats}");
+    assert!(inserted + dups <= received && inserted >= 6000, "{stats}");
     assert_eq!(m.updates + m.update_shortfall, due);
     let report = std::fs::read_to_string(run_dir.join("REPORT.md")).unwrap();
     assert!(report.contains("## The paper's claims"), "{report}");

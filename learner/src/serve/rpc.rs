@@ -208,6 +208,8 @@ impl WeightServer {
             .max_decoding_message_size(proto::rpc::MAX_MESSAGE);
         let svc = tonic::service::interceptor::InterceptedService::new(svc, proto::rpc::Auth::new(token));
         let svc = proto::rpc::CountRefusals::new(svc, shared.refusals.clone());
+        // `incoming` spawns its accept loop: it must run inside the serve runtime.
+        let _in_rt = rt.enter();
         let handle = rt.spawn(
             tonic::transport::Server::builder()
                 .add_service(svc)
