@@ -218,14 +218,41 @@ fn logs(id: &str) -> String {
     text(&o)
 }
 
-#[test]
-fn compose_trains_across_containers_through_kills_and_a_network_cut() {
-    if let Some(why) = no_docker() {
-        println!("SKIPPED: {why}");
-        return;
-    }
-    let image = Image::build("compose");
-    let dir = tmp("compose");
+/// One row of the container fault table.
+struct Row {
+    fault: &'static str,
+    received: u64,
+    grpc: u64,
+    inserted: u64,
+    lost: u64,
+    duplicates: u64,
+    due: u64,
+    done: u64,
+    shortfall: u64,
+    trained_s: f64,
+}
+
+/// What a fault does to a running project once 600 transitions are in.
+type Fault = fn(&Project);
+
+fn kill_and_start(p: &Project, service: &str) {
+    let id = p.id(service);
+    ok(Command::new("docker").args(["kill", &id]));
+    ok(Command::new("docker").args(["start", &id]));
+}
+
+fn cut_remote_actor(p: &Project) {
+    let (net, remote) = (p.network("remote"), p.id("remote-actor-0"));
+    ok(Command::new("docker").args(["network", "disconnect", &net, &remote]));
+    std::thread::sleep(Duration::from_secs(10));
+    ok(Command::new("docker").args(["network", "connect", &net, &remote]));
+}
+
+/// A fresh compose project on a 6,000-frame run (stages every 2,000): `fault` once 600
+/// transitions are in, then the run to its end; with `evaluate`, `up eval` afterwards as a user
+/// would (the finished learner exits 0 at once, then eval writes the report).
+fn fault_row(image: &Image, tag: &str, fault: &'static str, apply: Fault, evaluate: bool) -> Row {
+    let dir = tmp(&format!("compose-{tag}"));
     let secrets = dir.join("secrets");
     ok(Command::new("bash")
         .arg(root().join("deploy/tls/make-certs.sh"))
@@ -240,7 +267,7 @@ fn compose_trains_across_containers_through_kills_and_a_network_cut() {
     std::fs::create_dir_all(&runs).unwrap();
     let s = |p: &Path| p.to_str().unwrap().to_string();
     let p = Project {
-        name: format!("ubrltest{}", std::process::id()),
+        name: format!("ubrltest{}{tag}", std::process::id()),
         env: vec![
             ("UBRL_IMAGE".into(), image.0.clone()),
             ("UBRL_RUN".into(), "c".into()),
@@ -264,60 +291,54 @@ fn compose_trains_across_containers_through_kills_and_a_network_cut() {
         "actor-1",
         "remote-actor-0",
     ]));
-    let wait_inserted = |n: u64| {
-        let t = Instant::now();
-        loop {
-            let got = p.stats()["inserted"].as_u64().unwrap();
-            if got >= n {
-                return got;
-            }
-            assert!(
-                t.elapsed() < Duration::from_secs(180),
-                "only {got} inserted:\n{}",
-                logs(&p.id("learner"))
-            );
-            std::thread::sleep(Duration::from_millis(500));
+    let t = Instant::now();
+    loop {
+        let got = p.stats()["inserted"].as_u64().unwrap();
+        if got >= 600 {
+            break;
         }
-    };
-    wait_inserted(600);
-    let remote = p.id("remote-actor-0");
-    // Kill the remote actor's container and start it again (a new incarnation, not a retry).
-    ok(Command::new("docker").args(["kill", &remote]));
-    ok(Command::new("docker").args(["start", &remote]));
-    // Kill the learner's container and start it again: it resumes from its last stage.
+        assert!(
+            t.elapsed() < Duration::from_secs(180),
+            "{fault}: only {got} inserted:\n{}",
+            logs(&p.id("learner"))
+        );
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    apply(&p);
     let learner = p.id("learner");
-    ok(Command::new("docker").args(["kill", &learner]));
-    ok(Command::new("docker").args(["start", &learner]));
-    wait_inserted(1500);
-    // Cut the remote actor off its network for 10 s.
-    let net = p.network("remote");
-    ok(Command::new("docker").args(["network", "disconnect", &net, &remote]));
-    std::thread::sleep(Duration::from_secs(10));
-    ok(Command::new("docker").args(["network", "connect", &net, &remote]));
-
     assert_eq!(
         p.wait_exit(&learner, Duration::from_secs(400)),
         0,
-        "learner:\n{}",
+        "{fault}: learner:\n{}",
         logs(&learner)
     );
     for a in ["actor-0", "actor-1", "remote-actor-0"] {
         let id = p.id(a);
-        assert_eq!(p.wait_exit(&id, Duration::from_secs(120)), 0, "{a}:\n{}", logs(&id));
+        assert_eq!(
+            p.wait_exit(&id, Duration::from_secs(120)),
+            0,
+            "{fault}: {a}:\n{}",
+            logs(&id)
+        );
     }
-    let trained = t0.elapsed();
+    let trained_s = t0.elapsed().as_secs_f64();
     let stats = p.stats();
-    // eval after training, as `up` runs it: the learner (finished) exits 0 at once, then eval.
-    let up = run(&mut p.cmd(&["up", "--no-color", "eval"]));
-    assert!(up.status.success(), "{}", text(&up));
-    let eval = p.id("eval");
-    assert_eq!(
-        p.wait_exit(&eval, Duration::from_secs(600)),
-        0,
-        "eval:\n{}",
-        logs(&eval)
-    );
-    assert!(logs(&learner).contains("is finished"), "{}", logs(&learner));
+    let run_dir = runs.join("c");
+    if evaluate {
+        let up = run(&mut p.cmd(&["up", "--no-color", "eval"]));
+        assert!(up.status.success(), "{}", text(&up));
+        let eval = p.id("eval");
+        assert_eq!(
+            p.wait_exit(&eval, Duration::from_secs(600)),
+            0,
+            "eval:\n{}",
+            logs(&eval)
+        );
+        assert!(logs(&learner).contains("is finished"), "{}", logs(&learner));
+        let report = std::fs::read_to_string(run_dir.join("REPORT.md")).unwrap();
+        assert!(report.contains("## The paper's claims"), "{report}");
+        assert!(run_dir.join("stages.json").is_file());
+    }
     let replay = p.id("replay");
     ok(Command::new("docker").args(["stop", "-t", "60", &replay]));
     let replay_log = logs(&replay);
@@ -326,37 +347,23 @@ fn compose_trains_across_containers_through_kills_and_a_network_cut() {
         .find(|l| l.contains("replay stopped"))
         .and_then(|l| l.split(", ").find(|w| w.ends_with(" lost")))
         .and_then(|w| w.trim_end_matches(" lost").parse::<u64>().ok())
-        .unwrap_or_else(|| panic!("no stop line:\n{replay_log}"));
-
-    let run_dir = runs.join("c");
+        .unwrap_or_else(|| panic!("{fault}: no stop line:\n{replay_log}"));
     let stages = learner::stage::stage_dirs(&run_dir);
-    assert_eq!(stages.len(), 3, "stages at 2,000, 4,000 and 6,000 frames");
+    assert_eq!(stages.len(), 3, "{fault}: stages at 2,000, 4,000 and 6,000 frames");
     let m = learner::stage::Stage::load_meta(stages.last().unwrap()).unwrap();
-    let due = learner::config::updates_due(&m.run, m.frames);
-    let (received, inserted, dups) = (
-        stats["received_ipc"].as_u64().unwrap() + stats["received_grpc"].as_u64().unwrap(),
-        stats["inserted"].as_u64().unwrap(),
-        stats["duplicates"].as_u64().unwrap(),
-    );
-    println!(
-        "containers: received {received} (gRPC {}), inserted {inserted}, lost {lost}, duplicates dropped {dups}, \
-         updates due {due} done {} shortfall {}; trained in {:.0} s",
-        stats["received_grpc"],
-        m.updates,
-        m.update_shortfall,
-        trained.as_secs_f64()
-    );
-    assert_eq!(lost, 0, "{replay_log}");
-    assert!(
-        stats["received_grpc"].as_u64().unwrap() > 0,
-        "the remote actor delivered nothing"
-    );
-    assert!(inserted + dups <= received && inserted >= 6000, "{stats}");
-    assert_eq!(m.updates + m.update_shortfall, due);
-    let report = std::fs::read_to_string(run_dir.join("REPORT.md")).unwrap();
-    assert!(report.contains("## The paper's claims"), "{report}");
-    assert!(run_dir.join("stages.json").is_file());
-
+    let n = |k: &str| stats[k].as_u64().unwrap();
+    let row = Row {
+        fault,
+        received: n("received_ipc") + n("received_grpc"),
+        grpc: n("received_grpc"),
+        inserted: n("inserted"),
+        lost,
+        duplicates: n("duplicates"),
+        due: learner::config::updates_due(&m.run, m.frames),
+        done: m.updates,
+        shortfall: m.update_shortfall,
+        trained_s,
+    };
     let name = p.name.clone();
     drop(p);
     let probe = Project {
@@ -364,8 +371,67 @@ fn compose_trains_across_containers_through_kills_and_a_network_cut() {
         env: vec![],
         dc: compose_cmd(),
     };
-    assert_eq!(probe.leftovers(), "", "containers, networks or volumes left behind");
+    assert_eq!(
+        probe.leftovers(),
+        "",
+        "{fault}: containers, networks or volumes left behind"
+    );
     std::mem::forget(probe);
     // The containers ran as root: their files are removable by this (root) test.
     let _ = std::fs::remove_dir_all(&dir);
+    row
+}
+
+#[test]
+fn compose_trains_across_containers_through_kills_and_a_network_cut() {
+    if let Some(why) = no_docker() {
+        println!("SKIPPED: {why}");
+        return;
+    }
+    let image = Image::build("compose");
+    let rows = [
+        fault_row(
+            &image,
+            "a",
+            "remote actor's container killed, restarted",
+            |p| kill_and_start(p, "remote-actor-0"),
+            true,
+        ),
+        fault_row(
+            &image,
+            "l",
+            "learner's container killed, restarted",
+            |p| kill_and_start(p, "learner"),
+            false,
+        ),
+        fault_row(
+            &image,
+            "n",
+            "remote actor cut off its network 10 s",
+            cut_remote_actor,
+            false,
+        ),
+    ];
+    let mut table = "fault                                        received (gRPC)  inserted  lost  dups  updates due / done / shortfall  trained\n".to_string();
+    for r in &rows {
+        table += &format!(
+            "{:<44} {:>8} ({:>4}) {:>9} {:>5} {:>5}  {} / {} / {}  {:.0} s\n",
+            r.fault, r.received, r.grpc, r.inserted, r.lost, r.duplicates, r.due, r.done, r.shortfall, r.trained_s
+        );
+    }
+    println!("{table}");
+    for r in &rows {
+        assert_eq!(r.lost, 0, "{}\n{table}", r.fault);
+        assert!(r.grpc > 0, "the remote actor delivered nothing\n{table}");
+        assert!(
+            r.inserted + r.duplicates <= r.received && r.inserted >= 6000,
+            "{}\n{table}",
+            r.fault
+        );
+        assert_eq!(r.done + r.shortfall, r.due, "{}\n{table}", r.fault);
+    }
+    // Only a killed learner costs updates (those since its last stage); actors' faults cost none.
+    for r in [&rows[0], &rows[2]] {
+        assert_eq!((r.duplicates, r.shortfall), (0, 0), "{}\n{table}", r.fault);
+    }
 }
