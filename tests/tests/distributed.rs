@@ -517,7 +517,7 @@ impl Drop for Netns {
 }
 
 /// Replay and learner in one network namespace, an actor in another: everything crosses the veth
-/// pair over gRPC with a bearer token (the actor pushes with `--replay-grpc`). Skipped, saying so,
+/// pair over gRPC, TLS and a bearer token (the actor pushes with `--replay-grpc`). Skipped, saying so,
 /// where creating namespaces is not permitted.
 #[test]
 fn actors_in_another_network_namespace_train_over_grpc() {
@@ -532,10 +532,28 @@ fn actors_in_another_network_namespace_train_over_grpc() {
     let before = iceoryx2_artefacts();
     let c = Cluster::new("netns", 2000);
     let token = "netns-secret";
+    // The token crosses the veth pair, so every link is TLS (a certificate for the server's address).
+    let tls = c.dir.join("tls");
+    let made = Command::new("bash")
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/tls/make-certs.sh"))
+        .arg(&tls)
+        .arg("10.77.0.1")
+        .output()
+        .unwrap();
+    assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+    let server_tls = |cmd: &mut Command| {
+        cmd.arg("--tls-cert")
+            .arg(tls.join("server.pem"))
+            .arg("--tls-key")
+            .arg(tls.join("server.key"));
+    };
+    let ca = tls.join("ca.pem");
+    let mut replay_cmd = ns.exec(&ns.a, &bin("replay"));
+    replay_cmd.arg("serve");
+    server_tls(&mut replay_cmd);
     let replay = Proc::spawn(
-        ns.exec(&ns.a, &bin("replay"))
+        replay_cmd
             .args([
-                "serve",
                 "--grpc-addr",
                 "10.77.0.1:50061",
                 "--token",
@@ -547,9 +565,14 @@ fn actors_in_another_network_namespace_train_over_grpc() {
             .arg(&c.replay_cfg),
     );
     replay.wait_line("replay ready", Duration::from_secs(30));
+    let mut learner_cmd = ns.exec(&ns.a, &bin("learner"));
+    learner_cmd.arg("serve");
+    server_tls(&mut learner_cmd);
     let learner = Proc::spawn(
-        ns.exec(&ns.a, &bin("learner"))
-            .args(["serve", "--run", "r", "--runs-dir"])
+        learner_cmd
+            .arg("--tls-ca")
+            .arg(&ca)
+            .args(["--run", "r", "--runs-dir"])
             .arg(c.dir.join("runs"))
             .arg("--config")
             .arg(&c.run_cfg)
@@ -574,6 +597,8 @@ fn actors_in_another_network_namespace_train_over_grpc() {
                 "--replay-grpc",
                 "10.77.0.1:50061",
             ])
+            .arg("--tls-ca")
+            .arg(&ca)
             .args(["--connect-timeout", "3"]),
     );
     let (st, log) = refused.wait(Duration::from_secs(30));
@@ -588,6 +613,8 @@ fn actors_in_another_network_namespace_train_over_grpc() {
                 "--replay-grpc",
                 "10.77.0.1:50061",
             ])
+            .arg("--tls-ca")
+            .arg(&ca)
             .args(["--token", token]),
     );
     let (st, log) = learner.wait(Duration::from_secs(300));
@@ -928,6 +955,8 @@ fn metrics_endpoints_serve_the_documented_names_and_guard_their_address() {
                 "0.0.0.0:0",
                 "--ipc-service",
                 &svc,
+                // Plain HTTP on a non-loopback address: allowed only when asked for.
+                "--insecure",
             ])
             .env("UBRL_TOKEN", "sesame"),
     );
