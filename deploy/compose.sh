@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # `docker compose up` to the end: build the image if it is missing, make the CA, certificate and
 # token if deploy/secrets lacks them, start everything, follow the learner's progress, wait for
-# eval to write the report, then take the containers and networks down (runs/ stays).
+# eval to write the report, then take the containers, networks and the iceoryx2 volume down
+# (runs/ stays).
 #
 #   deploy/compose.sh [--frames F] [--run NAME] [--episodes E]   (the settings of compose.yaml
 #                                                               also apply: UBRL_IMAGE, ...)
@@ -26,7 +27,7 @@ RUN=${UBRL_RUN:-compose}
 RUNS=${UBRL_RUNS:-../runs}
 mkdir -p "$RUNS"
 
-down() { "${DC[@]}" -f compose.yaml down --remove-orphans >/dev/null 2>&1 || true; }
+down() { "${DC[@]}" -f compose.yaml down -v --remove-orphans >/dev/null 2>&1 || true; } # -v: the iceoryx2 tmpfs (runs/ is a bind mount)
 trap down EXIT
 T0=$(date +%s)
 "${DC[@]}" -f compose.yaml up -d --no-color >/dev/null 2>&1 &
