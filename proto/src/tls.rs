@@ -172,6 +172,23 @@ pub fn check_clear_text(
     })
 }
 
+/// The clear-text rule for a server's listen addresses (`role`, address; absent ones skipped):
+/// with a token, every non-loopback one needs TLS unless `insecure`.
+pub fn check_listen(
+    addrs: &[(&'static str, Option<SocketAddr>)],
+    token: bool,
+    tls: bool,
+    insecure: bool,
+) -> Result<(), TlsError> {
+    for (role, addr) in addrs {
+        if let Some(a) = addr {
+            let fix = "--tls-cert FILE --tls-key FILE";
+            check_clear_text(role, &a.to_string(), a.ip().is_loopback(), token, tls, insecure, fix)?;
+        }
+    }
+    Ok(())
+}
+
 /// One accepted connection: plain TCP (no TLS configured) or TLS over TCP.
 pub enum Conn {
     Plain(TcpStream),

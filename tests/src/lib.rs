@@ -139,3 +139,24 @@ pub fn assert_no_leftovers(before: &BTreeSet<String>) {
     let left = replay::ingest::leftovers(before, Duration::from_secs(5));
     assert!(left.is_empty(), "left behind: {left:?}");
 }
+
+/// A port that was free a moment ago (the process under test binds it right after).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Write the tiny run config the whole-run tests train with (narrow network, early learning) to
+/// `dir/run.toml`; returns its path.
+pub fn tiny_run_config(dir: &Path) -> PathBuf {
+    let p = dir.join("run.toml");
+    std::fs::write(
+        &p,
+        "learning_starts = 300\ncapacity = 20000\nbatch_size = 32\nhidden = 32\n",
+    )
+    .unwrap();
+    p
+}

@@ -10,7 +10,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
-use ubrl_tests::{bin, tmp};
+use ubrl_tests::{bin, tiny_run_config, tmp};
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
@@ -257,12 +257,7 @@ fn fault_row(image: &Image, tag: &str, fault: &'static str, apply: Fault, evalua
     ok(Command::new("bash")
         .arg(root().join("deploy/tls/make-certs.sh"))
         .arg(&secrets));
-    let run_cfg = dir.join("run.toml");
-    std::fs::write(
-        &run_cfg,
-        "learning_starts = 300\ncapacity = 20000\nbatch_size = 32\nhidden = 32\n",
-    )
-    .unwrap();
+    let run_cfg = tiny_run_config(&dir);
     let runs = dir.join("runs");
     std::fs::create_dir_all(&runs).unwrap();
     let s = |p: &Path| p.to_str().unwrap().to_string();

@@ -6,16 +6,7 @@ use proto::tfevents::{event_files, read_scalars, Scalar};
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
-use ubrl_tests::{assert_no_leftovers, bin, iceoryx2_artefacts, tmp};
-
-/// A port that was free a moment ago (the script binds it right after).
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
+use ubrl_tests::{assert_no_leftovers, bin, free_port, iceoryx2_artefacts, tiny_run_config, tmp};
 
 #[test]
 fn the_paper_preset_runs_end_to_end_on_a_tiny_budget() {
@@ -25,12 +16,7 @@ fn the_paper_preset_runs_end_to_end_on_a_tiny_budget() {
     for b in ["replay", "actor", "eval"] {
         bin(b);
     }
-    let run_cfg = dir.join("run.toml");
-    std::fs::write(
-        &run_cfg,
-        "learning_starts = 300\ncapacity = 20000\nbatch_size = 32\nhidden = 32\n",
-    )
-    .unwrap();
+    let run_cfg = tiny_run_config(&dir);
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
     let out = Command::new("bash")
         .arg(root.join("deploy/run-local.sh"))

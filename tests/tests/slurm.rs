@@ -7,18 +7,10 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
-use ubrl_tests::{bin, tmp};
+use ubrl_tests::{bin, free_port, tiny_run_config, tmp};
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
 }
 
 /// Two free consecutive ports (slurmctld, slurmd).
@@ -118,12 +110,7 @@ fn sbatch_trains_is_requeued_on_sigterm_resumes_and_reports() {
         println!("SKIPPED: the single-node Slurm did not start: {text}");
         return;
     }
-    let run_cfg = dir.join("run.toml");
-    std::fs::write(
-        &run_cfg,
-        "learning_starts = 300\ncapacity = 20000\nbatch_size = 32\nhidden = 32\n",
-    )
-    .unwrap();
+    let run_cfg = tiny_run_config(&dir);
     let runs = dir.join("runs");
     let bins = bin("learner").parent().unwrap().to_path_buf();
     let t0 = Instant::now();

@@ -109,23 +109,16 @@ impl ServeOptions {
         if let Some(m) = self.metrics.filter(|m| !m.ip().is_loopback() && self.token.is_none()) {
             return Err(ServeError::Metrics(telemetry::MetricsError::NeedsToken(m)));
         }
-        for (role, addr) in [
-            ("learner weight stream", Some(self.listen)),
-            ("learner metrics", self.metrics),
-        ] {
-            if let Some(a) = addr {
-                proto::tls::check_clear_text(
-                    role,
-                    &a.to_string(),
-                    a.ip().is_loopback(),
-                    self.token.is_some(),
-                    self.tls.is_some(),
-                    self.insecure,
-                    "--tls-cert FILE --tls-key FILE",
-                )
-                .map_err(|e| ServeError::Config(e.to_string()))?;
-            }
-        }
+        proto::tls::check_listen(
+            &[
+                ("learner weight stream", Some(self.listen)),
+                ("learner metrics", self.metrics),
+            ],
+            self.token.is_some(),
+            self.tls.is_some(),
+            self.insecure,
+        )
+        .map_err(|e| ServeError::Config(e.to_string()))?;
         proto::rpc::check_link(&self.replay, &self.replay_link).map_err(|e| ServeError::Config(e.to_string()))?;
         Ok(())
     }

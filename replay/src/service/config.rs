@@ -103,20 +103,13 @@ impl ServeConfig {
         if self.tls_cert.is_some() != self.tls_key.is_some() {
             return bad("tls_cert and tls_key (--tls-cert, --tls-key) go together".into());
         }
-        for (role, addr) in [("replay gRPC", Some(self.grpc_addr)), ("replay metrics", self.metrics)] {
-            if let Some(a) = addr {
-                proto::tls::check_clear_text(
-                    role,
-                    &a.to_string(),
-                    a.ip().is_loopback(),
-                    self.token.is_some(),
-                    self.tls_cert.is_some(),
-                    self.insecure,
-                    "--tls-cert FILE --tls-key FILE",
-                )
-                .map_err(|e| ServiceError::Config(e.to_string()))?;
-            }
-        }
+        proto::tls::check_listen(
+            &[("replay gRPC", Some(self.grpc_addr)), ("replay metrics", self.metrics)],
+            self.token.is_some(),
+            self.tls_cert.is_some(),
+            self.insecure,
+        )
+        .map_err(|e| ServiceError::Config(e.to_string()))?;
         if self.max_publishers < 1 || self.max_publishers > 4096 {
             return bad(format!(
                 "max_publishers must be in 1..=4096, got {}",
