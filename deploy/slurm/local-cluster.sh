@@ -47,7 +47,9 @@ SlurmdPort=$(( PORT + 1 ))
 SlurmUser=root
 AuthType=auth/munge
 CredType=cred/munge
-AuthInfo=socket=$DIR/munge/munge.socket
+# A requeued job may start again once its old credential expires (default 120 s, then the
+# requeue waits as long); 10 s keeps a preempt-and-resume cycle short.
+AuthInfo=socket=$DIR/munge/munge.socket,cred_expire=10
 StateSaveLocation=$DIR/state
 SlurmdSpoolDir=$DIR/spool
 SlurmctldPidFile=$DIR/slurmctld.pid

@@ -158,17 +158,8 @@ fn sbatch_trains_is_requeued_on_sigterm_resumes_and_reports() {
         .output()
         .unwrap();
     assert!(sig.status.success(), "{}", String::from_utf8_lossy(&sig.stderr));
-    // Slurm makes a requeued job wait about two minutes (Reason=BeginTime); release it at once.
-    let mut released = false;
+    // The requeued job starts again once its old credential expires (10 s on this cluster).
     loop {
-        if !released && c.job_state(&id) == "PENDING" {
-            let r = c
-                .slurm("scontrol")
-                .args(["update", &format!("JobId={id}"), "StartTime=now"])
-                .output()
-                .unwrap();
-            released = r.status.success();
-        }
         let st = c.job_state(&id);
         if [
             "COMPLETED",
