@@ -2,11 +2,7 @@
 //! tonic clients and servers from the resulting FileDescriptorSet.
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let protos = [
-        "protos/replay.proto",
-        "protos/learner.proto",
-        "protos/tensorboard.proto",
-    ];
+    let protos = ["protos/replay.proto", "protos/learner.proto"];
     for p in protos {
         println!("cargo:rerun-if-changed={p}");
     }

@@ -8,10 +8,10 @@
 //! `actor/weights_version` (the version acted with), `actor/version_lag` (newest version received
 //! minus the version acted with: 0 while the actor keeps up), `actor/episodes`.
 
-use proto::tfevents::{EventWriter, TfEventsError};
 use sim::Outcome;
 use std::path::Path;
 use std::time::Instant;
+use tfevents::{EventWriter, TfEventsError};
 
 /// Default episodes per point.
 pub const DEFAULT_WINDOW: u32 = 20;

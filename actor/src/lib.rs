@@ -9,19 +9,16 @@
 
 pub mod curves;
 
-use learner::config::RunConfig;
-use learner::rollout::{Model, Worker};
-use learner::weights::RunConfigs;
-use proto::learner::learner_client::LearnerClient;
-use proto::learner::{ActorReport, SubscribeRequest};
-use proto::rpc::Bearer;
-use replay::client::GrpcPusher;
-use replay::ingest::{IngestConfig, Publisher};
-use replay::Transition;
+use algo::config::RunConfig;
+use algo::rollout::{Model, Worker};
+use learner::subscriber::{Counters, Latest, Subscriber};
+pub use replay::writer::Transport;
+use replay::writer::{Writer, WriterError, WriterOptions};
+use replay_core::Transition;
 use sim::{Outcome, Scenario};
 use std::collections::VecDeque;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 #[derive(Debug, thiserror::Error)]
@@ -30,25 +27,14 @@ pub enum ActorError {
     Config(String),
     #[error("no weights from the learner at {addr} within {secs:.0} s: {last}")]
     NoLearner { addr: String, secs: f64, last: String },
-    #[error("the learner's configs are unreadable: {0}")]
-    BadConfigs(String),
-    #[error("cannot deliver transitions to the replay service for {secs:.0} s: {last}")]
-    Replay { secs: f64, last: String },
+    #[error(transparent)]
+    Replay(#[from] WriterError),
     #[error("cannot start the runtime: {0}")]
     Runtime(std::io::Error),
     #[error("acting failed: {0}")]
-    Net(#[from] learner::net::NetError),
+    Net(#[from] algo::net::NetError),
     #[error("tensorboard curve: {0}")]
-    Curve(#[from] proto::tfevents::TfEventsError),
-}
-
-/// How transitions reach the replay service.
-#[derive(Clone, Debug)]
-pub enum Transport {
-    /// iceoryx2 shared memory (the replay service runs on this machine).
-    Ipc { service: String },
-    /// The gRPC `Push` stream (another machine).
-    Grpc { addr: String },
+    Curve(#[from] tfevents::TfEventsError),
 }
 
 #[derive(Clone, Debug)]
@@ -102,6 +88,17 @@ impl ActorOptions {
         }
         Ok(())
     }
+
+    /// The replay writer's half of these options.
+    pub fn writer(&self) -> WriterOptions {
+        WriterOptions {
+            id: self.id,
+            transport: self.transport.clone(),
+            link: self.link.clone(),
+            batch: self.batch,
+            timeout: self.replay_timeout,
+        }
+    }
 }
 
 /// What an actor did.
@@ -119,91 +116,12 @@ pub struct ActorSummary {
     pub stopped_by: String,
 }
 
-/// The newest decoded weights, handed from the receiving thread to the acting loop.
-struct Latest {
-    model: Mutex<Option<Arc<Model>>>,
-    /// Bumped on every new model (the acting loop compares it, lock-free, before swapping).
-    seq: AtomicU64,
-    frames: AtomicU64,
-    configs: Mutex<Option<RunConfigs>>,
-    stop: AtomicBool,
-    last_error: Mutex<String>,
-}
-
-/// Progress the acting loop publishes for the reporter.
-#[derive(Default)]
-struct Counters {
-    frames: AtomicU64,
-    episodes: AtomicU64,
-    successes: AtomicU64,
-    recent: Mutex<(u32, u32)>,
-    version: AtomicU64,
-}
-
-enum Sink {
-    Ipc(Box<Publisher>),
-    Grpc(Box<GrpcPusher>),
-}
-
-impl Sink {
-    fn push(&mut self, ts: &[Transition]) -> Result<(), String> {
-        match self {
-            Sink::Ipc(p) => p.push_batch(ts).map_err(|e| e.to_string()),
-            Sink::Grpc(p) => p.push_batch(ts).map(|_| ()).map_err(|e| e.to_string()),
-        }
-    }
-
-    /// The service is there (a failed push was backpressure, not absence).
-    fn present(&self) -> bool {
-        match self {
-            Sink::Ipc(p) => p.service_present(),
-            Sink::Grpc(_) => true,
-        }
-    }
-
-    /// Pushed but not yet taken by the service.
-    fn unacked(&mut self) -> u64 {
-        match self {
-            Sink::Ipc(p) => p.unacked(),
-            Sink::Grpc(_) => 0,
-        }
-    }
-
-    fn flush(&mut self, timeout: Duration) -> Result<(), String> {
-        match self {
-            Sink::Ipc(p) => p.flush(timeout).map_err(|e| e.to_string()),
-            Sink::Grpc(_) => Ok(()),
-        }
-    }
-}
-
 /// Run one actor until the learner reports the budget reached, `max_frames`, or `shutdown`.
 pub fn run(opts: &ActorOptions, shutdown: Arc<AtomicBool>) -> Result<ActorSummary, ActorError> {
     opts.validate()?;
-    let latest = Arc::new(Latest {
-        model: Mutex::new(None),
-        seq: AtomicU64::new(0),
-        frames: AtomicU64::new(0),
-        configs: Mutex::new(None),
-        stop: AtomicBool::new(false),
-        last_error: Mutex::new("not connected yet".into()),
-    });
-    let counters = Arc::new(Counters::default());
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .map_err(ActorError::Runtime)?;
-    let quit = Arc::new(AtomicBool::new(false));
-    let receiver = {
-        let (latest, counters, quit, opts) = (latest.clone(), counters.clone(), quit.clone(), opts.clone());
-        std::thread::Builder::new()
-            .name("weights".into())
-            .spawn(move || rt.block_on(receive(opts, latest, counters, quit)))
-            .expect("spawn the weights thread")
-    };
-    let result = act(opts, &latest, &counters, &shutdown);
-    quit.store(true, Ordering::Relaxed);
-    let _ = receiver.join();
+    let sub = Subscriber::start(&opts.learner, &opts.link, opts.id).map_err(ActorError::Runtime)?;
+    let result = act(opts, &sub.latest, &sub.counters, &shutdown);
+    sub.close();
     result
 }
 
@@ -223,7 +141,7 @@ fn act(
         .seed
         .unwrap_or_else(|| run.seed ^ model.version.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xac7);
     let mut worker = Worker::new(&sc, seed, opts.id, &run);
-    let mut sink = connect_sink(opts)?;
+    let mut sink = Writer::connect(&opts.writer())?;
     let mut pending: Vec<Transition> = Vec::with_capacity(opts.batch);
     let mut recent: VecDeque<bool> = VecDeque::new();
     let mut summary = ActorSummary::default();
@@ -274,7 +192,7 @@ fn act(
         summary.frames += 1;
         ep_len += 1;
         if let Some(c) = tb.as_mut() {
-            c.decision(out.branch != learner::ubrl::ExploreBranch::Baseline);
+            c.decision(out.branch != algo::ubrl::ExploreBranch::Baseline);
         }
         if let Some(o) = out.outcome {
             record_outcome(o, &mut summary, &mut recent, counters);
@@ -295,7 +213,7 @@ fn act(
             ep_len = 0;
         }
         let due = pending.len() >= opts.batch || out.outcome.is_some();
-        if due && !deliver_all(&mut sink, &mut pending, opts, || stop_reason(0).is_some())? {
+        if due && !sink.deliver_all(&mut pending, || stop_reason(0).is_some())? {
             break stop_reason(0).unwrap_or("stopped");
         }
         counters.frames.store(summary.frames, Ordering::Relaxed);
@@ -303,7 +221,11 @@ fn act(
         counters.successes.store(summary.successes, Ordering::Relaxed);
         counters.version.store(model.version, Ordering::Relaxed);
     };
-    let undelivered = finish(&mut sink, &mut pending, worker.flush(), opts, latest)?;
+    pending.extend(worker.flush());
+    let undelivered = sink.finish(&mut pending, || latest.stop.load(Ordering::Relaxed))?;
+    if undelivered > 0 {
+        tracing::info!("{undelivered} transitions collected after the budget were not taken by the service");
+    }
     summary.undelivered = undelivered;
     summary.last_version = model.version;
     summary.stopped_by = stopped_by.into();
@@ -358,250 +280,4 @@ fn record_outcome(o: Outcome, summary: &mut ActorSummary, recent: &mut VecDeque<
         recent.pop_front();
     }
     *counters.recent.lock().unwrap() = (recent.iter().filter(|&&x| x).count() as u32, recent.len() as u32);
-}
-
-/// Deliver what is left when the loop ends (with `tail`, the unfinished episode's n-step window,
-/// spanning to its latest decision) and flush shared memory. Returns the transitions not taken.
-fn finish(
-    sink: &mut Sink,
-    pending: &mut Vec<Transition>,
-    tail: Vec<Transition>,
-    opts: &ActorOptions,
-    latest: &Latest,
-) -> Result<u64, ActorError> {
-    let budget_done = || latest.stop.load(Ordering::Relaxed);
-    pending.extend(tail);
-    deliver_all(sink, pending, opts, budget_done)?;
-    let mut undelivered = pending.len() as u64;
-    // What still sits in shared memory: once the budget is reached the service's rate limit no
-    // longer takes data, so a short flush reports the remainder rather than hiding it.
-    let flush_wait = if budget_done() { 0.5 } else { 5.0 };
-    if let Err(e) = sink.flush(Duration::from_secs_f64(flush_wait)) {
-        if !budget_done() {
-            return Err(ActorError::Replay {
-                secs: flush_wait,
-                last: e,
-            });
-        }
-        undelivered += sink.unacked();
-    }
-    if undelivered > 0 {
-        tracing::info!("{undelivered} transitions collected after the budget were not taken by the service");
-    }
-    Ok(undelivered)
-}
-
-fn connect_sink(opts: &ActorOptions) -> Result<Sink, ActorError> {
-    let t0 = Instant::now();
-    loop {
-        let r = match &opts.transport {
-            Transport::Ipc { service } => Publisher::connect(
-                IngestConfig {
-                    service: service.clone(),
-                    ..Default::default()
-                },
-                opts.id,
-            )
-            .map(|p| Sink::Ipc(Box::new(p)))
-            .map_err(|e| e.to_string()),
-            Transport::Grpc { addr } => GrpcPusher::connect_with(addr, &opts.link, opts.id)
-                .map(|p| Sink::Grpc(Box::new(p)))
-                .map_err(|e| e.to_string()),
-        };
-        match r {
-            Ok(s) => return Ok(s),
-            Err(last) if t0.elapsed() > opts.replay_timeout => {
-                return Err(ActorError::Replay {
-                    secs: opts.replay_timeout.as_secs_f64(),
-                    last,
-                })
-            }
-            Err(_) => std::thread::sleep(Duration::from_millis(200)),
-        }
-    }
-}
-
-/// Deliver `pending` in pushes of at most `opts.batch` records (and the publisher's `max_batch`):
-/// an episode's end adds its whole n-step window at once, which can take `pending` past one push.
-/// Delivered records leave `pending`; what is left when `abandon()` turned true was not delivered.
-fn deliver_all(
-    sink: &mut Sink,
-    pending: &mut Vec<Transition>,
-    opts: &ActorOptions,
-    abandon: impl Fn() -> bool,
-) -> Result<bool, ActorError> {
-    let chunk = opts.batch.min(IngestConfig::default().max_batch).max(1);
-    while !pending.is_empty() {
-        let n = pending.len().min(chunk);
-        if !deliver(sink, &pending[..n], opts, &abandon)? {
-            return Ok(false);
-        }
-        pending.drain(..n);
-    }
-    Ok(true)
-}
-
-/// Push with retries for up to `replay_timeout` (the publisher itself waits boundedly): a replay
-/// restart costs a pause, not data; only a service gone for good ends the actor, with an error.
-/// Returns `false` when `abandon()` turned true while retrying (the run ended).
-fn deliver(
-    sink: &mut Sink,
-    ts: &[Transition],
-    opts: &ActorOptions,
-    abandon: impl Fn() -> bool,
-) -> Result<bool, ActorError> {
-    if ts.is_empty() {
-        return Ok(true);
-    }
-    let t0 = Instant::now();
-    loop {
-        match sink.push(ts) {
-            Ok(()) => return Ok(true),
-            Err(_) if abandon() => return Ok(false),
-            // Held back by a service that is there (the learner is behind or restarting): keep
-            // waiting; only a service that is gone for `replay_timeout` is an error.
-            Err(_) if sink.present() && !matches!(opts.transport, Transport::Grpc { .. }) => {
-                std::thread::sleep(Duration::from_millis(10));
-                continue;
-            }
-            Err(last) if t0.elapsed() > opts.replay_timeout => {
-                return Err(ActorError::Replay {
-                    secs: opts.replay_timeout.as_secs_f64(),
-                    last,
-                })
-            }
-            Err(e) => {
-                tracing::warn!("push failed ({e}); retrying");
-                std::thread::sleep(Duration::from_millis(200));
-                if matches!(opts.transport, Transport::Grpc { .. }) {
-                    if let Ok(s) = connect_sink(opts) {
-                        *sink = s;
-                    }
-                }
-            }
-        }
-    }
-}
-
-/// The receiving thread: subscribe, decode each version, hand it over; reconnect when the learner
-/// goes away (the acting loop keeps its last weights meanwhile). Also reports progress each second.
-async fn receive(opts: ActorOptions, latest: Arc<Latest>, counters: Arc<Counters>, quit: Arc<AtomicBool>) {
-    let mut configs: Option<(u64, learner::config::RunConfig, sim::Config)> = None;
-    let mut have: Option<(u64, u64)> = None;
-    let t0 = Instant::now();
-    while !quit.load(Ordering::Relaxed) {
-        let client = match proto::rpc::channel(&opts.learner, &opts.link).await {
-            Ok(ch) => match opts.link.bearer() {
-                Ok(b) => LearnerClient::with_interceptor(ch, b)
-                    .max_decoding_message_size(proto::rpc::MAX_MESSAGE)
-                    .max_encoding_message_size(proto::rpc::MAX_MESSAGE),
-                Err(e) => {
-                    *latest.last_error.lock().unwrap() = e.to_string();
-                    return;
-                }
-            },
-            Err(e) => {
-                *latest.last_error.lock().unwrap() = e.to_string();
-                tokio::time::sleep(Duration::from_millis(300)).await;
-                continue;
-            }
-        };
-        let reporter = tokio::spawn(report_loop(client.clone(), opts.id, counters.clone(), t0));
-        let mut c = client;
-        match c.subscribe(SubscribeRequest { actor_id: opts.id }).await {
-            Ok(resp) => {
-                let mut stream = resp.into_inner();
-                loop {
-                    let msg = tokio::select! {
-                        m = stream.message() => m,
-                        _ = tokio::time::sleep(Duration::from_millis(200)) => {
-                            if quit.load(Ordering::Relaxed) { break } else { continue }
-                        }
-                    };
-                    match msg {
-                        Ok(Some(w)) => {
-                            if have == Some((w.incarnation, w.version)) && !w.stop {
-                                continue;
-                            }
-                            if configs.as_ref().is_none_or(|c| c.0 != w.incarnation) {
-                                match serde_json::from_str::<RunConfigs>(&w.config_json) {
-                                    Ok(rc) => {
-                                        if configs.is_none() {
-                                            *latest.configs.lock().unwrap() = Some(RunConfigs {
-                                                run: rc.run.clone(),
-                                                scenario: rc.scenario.clone(),
-                                            });
-                                        }
-                                        configs = Some((w.incarnation, rc.run, rc.scenario));
-                                    }
-                                    Err(e) => {
-                                        *latest.last_error.lock().unwrap() =
-                                            ActorError::BadConfigs(e.to_string()).to_string();
-                                        break;
-                                    }
-                                }
-                            }
-                            let (_, run, sc) = configs.as_ref().unwrap();
-                            match learner::weights::decode(&w, run, sc) {
-                                Ok(m) => {
-                                    have = Some((w.incarnation, w.version));
-                                    *latest.model.lock().unwrap() = Some(Arc::new(m));
-                                    latest.frames.store(w.frames, Ordering::Relaxed);
-                                    latest.seq.fetch_add(1, Ordering::Release);
-                                }
-                                Err(e) => {
-                                    tracing::error!("dropping undecodable weights: {e}");
-                                    *latest.last_error.lock().unwrap() = e;
-                                }
-                            }
-                            if w.stop {
-                                latest.stop.store(true, Ordering::Relaxed);
-                            }
-                        }
-                        Ok(None) => break,
-                        Err(e) => {
-                            *latest.last_error.lock().unwrap() = format!("weight stream: {e}");
-                            break;
-                        }
-                    }
-                }
-            }
-            Err(e) => *latest.last_error.lock().unwrap() = format!("subscribe: {}", e.message()),
-        }
-        reporter.abort();
-        if !quit.load(Ordering::Relaxed) {
-            tokio::time::sleep(Duration::from_millis(300)).await;
-        }
-    }
-}
-
-async fn report_loop(
-    mut client: LearnerClient<
-        proto::tonic::service::interceptor::InterceptedService<proto::tonic::transport::Channel, Bearer>,
-    >,
-    id: u32,
-    c: Arc<Counters>,
-    t0: Instant,
-) {
-    loop {
-        tokio::time::sleep(Duration::from_secs(1)).await;
-        let frames = c.frames.load(Ordering::Relaxed);
-        let (rs, rn) = *c.recent.lock().unwrap();
-        // Two separate counters: read so the report can never claim more successes than episodes
-        // (the learner refuses such a report).
-        let successes = c.successes.load(Ordering::Relaxed);
-        let r = ActorReport {
-            actor_id: id,
-            frames,
-            episodes: c.episodes.load(Ordering::Relaxed).max(successes),
-            successes,
-            recent_successes: rs,
-            recent_episodes: rn,
-            version: c.version.load(Ordering::Relaxed),
-            frames_per_s: frames as f64 / t0.elapsed().as_secs_f64(),
-        };
-        if client.report(r).await.is_err() {
-            return;
-        }
-    }
 }

@@ -25,9 +25,9 @@ struct Cli {
     #[arg(long, default_value = replay::ingest::DEFAULT_SERVICE)]
     ipc_service: String,
     #[command(flatten)]
-    auth: cli::Token,
+    auth: proto::args::Token,
     #[command(flatten)]
-    tls: cli::TlsClient,
+    tls: proto::args::TlsClient,
     /// Transitions per push.
     #[arg(long, default_value_t = 64)]
     batch: usize,

@@ -9,13 +9,12 @@
 //! ensemble estimates Q*, which should be at least that, so a small positive bias is expected there
 //! and a bias near 1 − mean return is a runaway.
 
-use crate::stages::stage_dirs;
 use crate::{run_lockstep, LOCKSTEP_SLOTS};
+use algo::net::Ensemble;
+use algo::stage::Stage;
+use algo::ubrl::{drl_action, mean_var};
 use anyhow::Result;
 use indicatif::ProgressBar;
-use learner::net::Ensemble;
-use learner::stage::Stage;
-use learner::ubrl::{drl_action, mean_var};
 use serde::{Deserialize, Serialize};
 use sim::{BatchPolicy, Episode, Outcome};
 use std::collections::HashMap;
@@ -130,7 +129,7 @@ impl BatchPolicy for Recorder<'_> {
         if eps.is_empty() {
             return;
         }
-        learner::policy::gather(eps, &mut self.obs, &mut self.rows);
+        algo::policy::gather(eps, &mut self.obs, &mut self.rows);
         let q = self.net.q_rows(&self.rows).expect("network shapes match the scenario");
         for (ep, q) in eps.iter_mut().zip(&q) {
             let a = match self.driver {
@@ -217,7 +216,7 @@ pub fn calibrate(
     bar: impl Fn(&str) -> ProgressBar,
 ) -> Result<Vec<CalibRow>> {
     let mut rows = Vec::new();
-    for dir in stage_dirs(run)? {
+    for dir in algo::stage::require_stage_dirs(run)? {
         let name = dir.file_name().unwrap().to_string_lossy().to_string();
         let stage = match Stage::load(&dir) {
             Ok(s) => s,

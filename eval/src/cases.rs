@@ -6,10 +6,9 @@
 //! last state of a baseline episode can be tried on a clone of that episode.
 
 use crate::plot::{Chart, Series};
-use crate::stages::stage_dirs;
+use algo::qtable::mean_var;
+use algo::stage::Stage;
 use anyhow::{bail, Result};
-use learner::stage::Stage;
-use learner::ubrl::mean_var;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -118,7 +117,7 @@ fn at_stage(stage: &Stage, name: &str, p: &Pair) -> Result<AtStage> {
 
 /// Find the pairs on the last loadable stage, pick the three cases, and follow them over every stage.
 pub fn cases(run: &Path, episodes: usize, base_seed: u64, n_thres: u32) -> Result<Cases> {
-    let dirs = stage_dirs(run)?;
+    let dirs = algo::stage::require_stage_dirs(run)?;
     let mut stages = Vec::new();
     for d in &dirs {
         let name = d.file_name().unwrap().to_string_lossy().to_string();

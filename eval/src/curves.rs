@@ -9,15 +9,15 @@
 
 use crate::stages::StageRow;
 use anyhow::{Context, Result};
-use proto::tfevents::EventWriter;
 use std::path::{Path, PathBuf};
+use tfevents::EventWriter;
 
 /// Write the curve of `rows` (stages that could not be evaluated are skipped). Returns the file.
 pub fn stages(run: &Path, world: &crate::World, rows: &[StageRow]) -> Result<PathBuf> {
-    let dir = learner::telemetry::tb_dir(run, "eval");
+    let dir = algo::curves::tb_dir(run, "eval");
     let name = format!("ubrl-eval{}", world.suffix());
     // Earlier curves of this world: the new one replaces them.
-    for old in proto::tfevents::event_files(&dir) {
+    for old in tfevents::event_files(&dir) {
         if old.to_string_lossy().ends_with(&format!(".{name}")) {
             std::fs::remove_file(&old).with_context(|| format!("removing {}", old.display()))?;
         }

@@ -9,9 +9,9 @@
 //! tests check it. Grouping by whether the baseline brakes separates the states where deviating means
 //! going on against the planner's collision check.
 
+use algo::qtable::mean_var;
+use algo::stage::Stage;
 use anyhow::Result;
-use learner::stage::Stage;
-use learner::ubrl::mean_var;
 use serde::{Deserialize, Serialize};
 use sim::{Episode, Scenario};
 use std::path::Path;
@@ -113,7 +113,7 @@ pub fn sample_episode(sc: &Scenario, stage: &Stage, seed: u64, every: u32) -> Ve
                 step: ep.steps,
                 a_rb,
                 brakes,
-                stopped: obs[sim::obs::EGO_DIMS - 1],
+                stopped: obs[sim::config::EGO_DIMS - 1],
                 q: (0..n_act).map(|a| mean_var(&q, a).0).collect(),
                 g: (0..n_act).map(|a| deviate(&ep, a, gamma)).collect(),
                 realised: 0.0,
@@ -168,7 +168,7 @@ pub fn summarise(
     let (mut pref, mut better, mut equal, mut worse, mut gain) = (0, 0, 0, 0, 0.0);
     for x in s {
         // Ties to the lower index, as the DRL policy breaks them.
-        let best = (0..x.q.len()).fold(0, |b, a| if x.q[a] > x.q[b] { a } else { b });
+        let best = algo::qtable::argmax(&x.q);
         if best != x.a_rb && x.q[best] > x.q[x.a_rb] {
             pref += 1;
             let d = x.g[best] - x.g[x.a_rb];
@@ -264,10 +264,10 @@ impl Deviations {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use learner::config::RunConfig;
-    use learner::counts::{CountConfig, TrainCounts};
-    use learner::net::Ensemble;
-    use learner::train::Learner;
+    use algo::config::RunConfig;
+    use algo::counts::{CountConfig, TrainCounts};
+    use algo::net::Ensemble;
+    use algo::train::Learner;
 
     fn stage() -> Stage {
         let sc = sim::Config::default();

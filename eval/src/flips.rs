@@ -8,11 +8,11 @@
 
 use crate::stats::{paired, PairedDiff};
 use crate::{par_indexed, run_parallel};
+use algo::counts::TrainCounts;
+use algo::net::Ensemble;
+use algo::policy::decide_at;
+use algo::ubrl::UbrlParams;
 use anyhow::{bail, Result};
-use learner::counts::TrainCounts;
-use learner::net::Ensemble;
-use learner::policy::decide_at;
-use learner::ubrl::UbrlParams;
 use serde::Serialize;
 use sim::{Episode, EpisodeSummary, Outcome, Scenario};
 
@@ -171,7 +171,7 @@ pub fn trace(
         if d.used_rl() {
             let plan = ep.plan();
             let (rb, rl) = (&plan.candidates[d.a_rb], &plan.candidates[d.a_rl]);
-            let (a_rb_brakes, speed_gain) = (rb.kind == sim::planner::TrajKind::Brake, rl.v_end - rb.v_end);
+            let (a_rb_brakes, speed_gain) = (rb.kind == sim::traj::TrajKind::Brake, rl.v_end - rb.v_end);
             let planner_collides_rl = rl.collides;
             // The clone keeps the cached plan, so the baseline from here is the one UBRL overruled.
             let cf = baseline_from(ep.clone());
@@ -426,14 +426,14 @@ impl Flips {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use learner::counts::CountConfig;
-    use learner::net::TrainConfig;
+    use algo::counts::CountConfig;
+    use algo::net::TrainConfig;
 
     fn setup() -> (Scenario, Ensemble, TrainCounts) {
         let mut cfg = sim::Config::default();
         (cfg.sim.decision_dt, cfg.sim.substeps) = (0.5, 5);
         let sc = Scenario::new(cfg.clone());
-        let net_cfg = learner::config::RunConfig {
+        let net_cfg = algo::config::RunConfig {
             hidden: 32,
             ..Default::default()
         }

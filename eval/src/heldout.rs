@@ -5,14 +5,14 @@
 //! policy at its last stage, for the goal "within 1 pp of the better of the baseline and a plain
 //! DQN in every world".
 
-use crate::stages::{run_ubrl, stage_dirs};
+use crate::stages::run_ubrl;
 use crate::stats::{paired, PairedDiff};
 use crate::{run_lockstep, run_parallel, Report, World, LOCKSTEP_SLOTS};
+use algo::policy::Drl;
+use algo::stage::Stage;
+use algo::ubrl::UbrlParams;
 use anyhow::{bail, Context, Result};
 use indicatif::ProgressBar;
-use learner::policy::Drl;
-use learner::stage::Stage;
-use learner::ubrl::UbrlParams;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -111,7 +111,7 @@ pub struct Plan<'a> {
 
 fn load_stages(run: &Path) -> Result<Vec<(String, Stage)>> {
     let mut v = Vec::new();
-    for dir in stage_dirs(run)? {
+    for dir in algo::stage::require_stage_dirs(run)? {
         let name = dir.file_name().unwrap().to_string_lossy().to_string();
         let st = Stage::load(&dir).map_err(|e| anyhow::anyhow!("stage {name}: {e}"))?;
         v.push((name, st));
@@ -158,7 +158,7 @@ pub fn evaluate(
         pb.finish_and_clear();
         let baseline = Report::new("baseline", plan.seed, &r, t.elapsed().as_secs_f64());
         let base_succ = baseline.successes();
-        let score = |net: &learner::net::Ensemble, what: &str| {
+        let score = |net: &algo::net::Ensemble, what: &str| {
             let pb = bar(what, n);
             let t = std::time::Instant::now();
             let r = run_lockstep(

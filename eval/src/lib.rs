@@ -23,12 +23,12 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
 /// A stage folder's name and the stage it holds; the error names the stage.
-pub fn load_stage(dir: &std::path::Path) -> anyhow::Result<(String, learner::stage::Stage)> {
+pub fn load_stage(dir: &std::path::Path) -> anyhow::Result<(String, algo::stage::Stage)> {
     use anyhow::Context;
     let name = dir
         .file_name()
         .map_or_else(String::new, |n| n.to_string_lossy().to_string());
-    let stage = learner::stage::Stage::load(dir)
+    let stage = algo::stage::Stage::load(dir)
         .map_err(anyhow::Error::msg)
         .with_context(|| format!("loading stage {name}"))?;
     Ok((name, stage))
@@ -335,11 +335,6 @@ impl Rate {
     }
 }
 
-/// Write `bytes` to `path` atomically and durably ([`files::write_atomic`]).
-pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {
-    Ok(files::write_atomic(path, bytes)?)
-}
-
 /// The letter `Report::outcomes` uses for an outcome.
 pub fn outcome_letter(o: Outcome) -> char {
     match o {
@@ -632,9 +627,9 @@ pub fn bench_decisions(sc: &Scenario, seconds: f64) -> Bench {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use learner::counts::{CountConfig, TrainCounts};
-    use learner::net::{Ensemble, NetConfig, TrainConfig};
-    use learner::policy::{Drl, Ubrl};
+    use algo::counts::{CountConfig, TrainCounts};
+    use algo::net::{Ensemble, NetConfig, TrainConfig};
+    use algo::policy::{Drl, Ubrl};
 
     /// p_thres = 1 is the baseline, episode for episode, in every world `eval heldout` knows, with
     /// every remedy on; and a library file with a bad entry is refused by that entry.
@@ -650,7 +645,7 @@ mod tests {
         lib.driver.desired_speed = 6.0;
         let file = dir.join("mine.toml");
         std::fs::write(&file, lib.to_toml()).unwrap();
-        let net_cfg = learner::config::RunConfig {
+        let net_cfg = algo::config::RunConfig {
             hidden: 32,
             ..Default::default()
         }
@@ -706,7 +701,7 @@ mod tests {
         assert_eq!(rep.mean_success_time_s.to_bits(), 0f64.to_bits());
         assert!(!rep.render().contains("-0.0"), "{}", rep.render());
     }
-    use learner::ubrl::UbrlParams;
+    use algo::ubrl::UbrlParams;
 
     /// Lockstep evaluation must give every episode exactly the result it has alone, whatever else
     /// shares its batch: same outcomes, lengths and final simulator states, in seed order.
@@ -719,9 +714,9 @@ mod tests {
             hidden: 64,
             obs_dim: scfg.obs_dim(),
             n_actions: scfg.n_actions(),
-            input_affine: learner::net::identity_input(),
+            input_affine: algo::net::identity_input(),
             prior_scale: 0.0,
-            prior_hidden: learner::net::PRIOR_HIDDEN,
+            prior_hidden: algo::net::PRIOR_HIDDEN,
         };
         // Untrained heads disagree and prefer arbitrary actions, so the episodes differ from the
         // baseline's and end at different times (slots refill out of order).

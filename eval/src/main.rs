@@ -1,6 +1,7 @@
 //! `eval`: evaluate driving policies on seeded episodes, dump the planner's candidates for one decision,
 //! and benchmark the simulator. Flag parsing and output only; the work is in the `eval` library.
 
+use algo::ubrl::UbrlParams;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use eval::{run_parallel, Report};
@@ -64,14 +65,14 @@ impl PairedArgs {
     }
 }
 
-/// UBRL's thresholds.
+/// UBRL's thresholds: the flags of `algo::ubrl::UbrlParams`, its defaults, its one range check.
 #[derive(clap::Args)]
 struct UbrlArgs {
     /// P_o must exceed this.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = UbrlParams::default().p_thres)]
     p_thres: f32,
     /// N_t(s, a_rl) and N_t(s, a_rb) must reach this.
-    #[arg(long, default_value_t = 40)]
+    #[arg(long, default_value_t = UbrlParams::default().n_thres)]
     n_thres: u32,
     /// Deployment guard (beyond the paper): the RL action must also pass the planner's own
     /// collision check, as the baseline's does.
@@ -83,8 +84,8 @@ struct UbrlArgs {
 }
 
 impl UbrlArgs {
-    fn params(&self) -> Result<learner::ubrl::UbrlParams> {
-        let p = learner::ubrl::UbrlParams {
+    fn params(&self) -> Result<UbrlParams> {
+        let p = UbrlParams {
             p_thres: self.p_thres,
             n_thres: self.n_thres,
             planner_guard: self.planner_guard,
@@ -321,8 +322,8 @@ fn load_scenario(path: Option<&Path>) -> Result<sim::Scenario> {
 /// The scenario a run's stages were trained in (from the first stage whose meta.json loads), in
 /// `world`.
 fn run_scenario(run: &Path, world: &eval::World) -> Result<sim::Scenario> {
-    for dir in eval::stages::stage_dirs(run)? {
-        if let Ok(meta) = learner::stage::Stage::load_meta(&dir) {
+    for dir in algo::stage::require_stage_dirs(run)? {
+        if let Ok(meta) = algo::stage::Stage::load_meta(&dir) {
             return Ok(sim::Scenario::new(world.apply(&meta.scenario)?));
         }
     }
@@ -355,9 +356,9 @@ fn wait_for_budget(run: &Path) {
     let t0 = Instant::now();
     let mut said = None;
     loop {
-        let last = learner::stage::stage_dirs(run)
+        let last = algo::stage::stage_dirs(run)
             .last()
-            .and_then(|d| learner::stage::Stage::load_meta(d).ok());
+            .and_then(|d| algo::stage::Stage::load_meta(d).ok());
         if let Some(m) = &last {
             if m.frames >= m.run.frames {
                 eprintln!(
@@ -594,10 +595,10 @@ fn dispatch(cli: Cli) -> Result<()> {
             println!("\nwrote {}", p.display());
         }
         Cmd::Library { out } => {
-            let Some(lib) = &sc.library else {
+            let Some(lib) = sc.library() else {
                 bail!("the scenario is open traffic; set [scenario] kind = \"cases\" in --config");
             };
-            eval::write_atomic(&out, lib.to_toml().as_bytes())?;
+            files::write_atomic(&out, lib.to_toml().as_bytes())?;
             println!("{} cases ({}); wrote {}", lib.cases.len(), lib.name, out.display());
         }
         Cmd::Bench { seconds, json } => bench(&sc, seconds, json)?,
@@ -715,7 +716,7 @@ fn render(
     let (name, st) = eval::load_stage(&dir)?;
     let rec = eval::render::record(&st, &name, seed, policy, ubrl.params()?)?;
     let sc = sim::Scenario::new(st.meta.scenario.clone());
-    eval::write_atomic(out, eval::render::svg(&rec, &sc.map).as_bytes())?;
+    files::write_atomic(out, eval::render::svg(&rec, &sc.map).as_bytes())?;
     let json = out.with_extension("json");
     write_json(&json, &rec)?;
     let rl = rec.frames.iter().filter(|f| f.rl).count();

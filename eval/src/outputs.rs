@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 
 /// Pretty JSON, written atomically.
 pub fn json<T: Serialize>(path: &Path, value: &T) -> Result<()> {
-    crate::write_atomic(path, &serde_json::to_vec_pretty(value)?)
+    Ok(files::write_atomic(path, &serde_json::to_vec_pretty(value)?)?)
 }
 
 /// Draw `chart` into `path`; a chart that cannot be drawn is a warning, not a failed command.
@@ -31,7 +31,7 @@ pub fn stages(run: &Path, world: &crate::World, out: Option<PathBuf>, rows: &[St
     let out = out.unwrap_or_else(|| run.join(format!("stages{}.json", world.suffix())));
     json(&out, &rows)?;
     let csv = out.with_extension("csv");
-    crate::write_atomic(&csv, crate::stages::csv(rows).as_bytes())?;
+    files::write_atomic(&csv, crate::stages::csv(rows).as_bytes())?;
     let png = out.with_extension("png");
     plot_or_warn(&png, &crate::stages::chart(rows));
     let tb = crate::curves::stages(run, world, rows)?;
@@ -48,7 +48,7 @@ pub fn stages(run: &Path, world: &crate::World, out: Option<PathBuf>, rows: &[St
 pub fn sweep(run: &Path, param: Param, sw: &Sweep) -> Result<String> {
     let base = run.join(format!("sweep_{}", param.name()));
     json(&base.with_extension("json"), sw)?;
-    crate::write_atomic(&base.with_extension("csv"), sw.csv().as_bytes())?;
+    files::write_atomic(&base.with_extension("csv"), sw.csv().as_bytes())?;
     let (a, b) = sw.charts();
     plot_or_warn(&base.with_extension("png"), &a);
     let act = run.join(format!("sweep_{}_activation.png", param.name()));
@@ -63,7 +63,7 @@ pub fn sweep(run: &Path, param: Param, sw: &Sweep) -> Result<String> {
 /// `eval calibrate`: `RUN/calibrate.{json,csv,png}`.
 pub fn calibrate(run: &Path, rows: &[CalibRow]) -> Result<String> {
     json(&run.join("calibrate.json"), &rows)?;
-    crate::write_atomic(&run.join("calibrate.csv"), crate::calibrate::csv(rows).as_bytes())?;
+    files::write_atomic(&run.join("calibrate.csv"), crate::calibrate::csv(rows).as_bytes())?;
     plot_or_warn(&run.join("calibrate.png"), &crate::calibrate::chart(rows));
     Ok(format!("wrote {}/calibrate.{{json,csv,png}}", run.display()))
 }
@@ -71,14 +71,14 @@ pub fn calibrate(run: &Path, rows: &[CalibRow]) -> Result<String> {
 /// `eval deviations`: `RUN/deviations.{json,csv}`.
 pub fn deviations(run: &Path, d: &Deviations) -> Result<String> {
     json(&run.join("deviations.json"), d)?;
-    crate::write_atomic(&run.join("deviations.csv"), d.csv().as_bytes())?;
+    files::write_atomic(&run.join("deviations.csv"), d.csv().as_bytes())?;
     Ok(format!("wrote {}/deviations.{{json,csv}}", run.display()))
 }
 
 /// `eval cases`: `RUN/cases.{json,csv}`, one Q chart per case and the variance and count charts.
 pub fn cases(run: &Path, c: &Cases) -> Result<String> {
     json(&run.join("cases.json"), c)?;
-    crate::write_atomic(&run.join("cases.csv"), c.csv().as_bytes())?;
+    files::write_atomic(&run.join("cases.csv"), c.csv().as_bytes())?;
     for k in &c.cases {
         plot_or_warn(&run.join(format!("cases_q_{}.png", k.name)), &Cases::q_chart(k));
     }
@@ -93,8 +93,8 @@ pub fn cases(run: &Path, c: &Cases) -> Result<String> {
 pub fn heldout(run: &Path, out: Option<PathBuf>, h: &crate::heldout::Heldout) -> Result<String> {
     let out = out.unwrap_or_else(|| run.join("heldout.json"));
     json(&out, h)?;
-    crate::write_atomic(&out.with_extension("csv"), h.csv().as_bytes())?;
-    crate::write_atomic(&out.with_extension("md"), h.markdown().as_bytes())?;
+    files::write_atomic(&out.with_extension("csv"), h.csv().as_bytes())?;
+    files::write_atomic(&out.with_extension("md"), h.markdown().as_bytes())?;
     Ok(format!("wrote {} and the .csv and .md beside it", out.display()))
 }
 
@@ -103,12 +103,12 @@ pub fn heldout(run: &Path, out: Option<PathBuf>, h: &crate::heldout::Heldout) ->
 pub fn flips(run: &Path, f: &crate::flips::Flips, suffix: &str, svgs: &[(u64, String)]) -> Result<String> {
     let base = run.join(format!("flips_{}{suffix}", f.stage));
     json(&base.with_extension("json"), f)?;
-    crate::write_atomic(&base.with_extension("csv"), f.csv().as_bytes())?;
-    crate::write_atomic(&base.with_extension("md"), f.markdown().as_bytes())?;
+    files::write_atomic(&base.with_extension("csv"), f.csv().as_bytes())?;
+    files::write_atomic(&base.with_extension("md"), f.markdown().as_bytes())?;
     let mut drawn = Vec::new();
     for (key, svg) in svgs {
         let p = PathBuf::from(format!("{}_lost{key}.svg", base.display()));
-        crate::write_atomic(&p, svg.as_bytes())?;
+        files::write_atomic(&p, svg.as_bytes())?;
         drawn.push(p.display().to_string());
     }
     Ok(format!(

@@ -1,6 +1,8 @@
 //! `eval q`: one stage's ten heads' Q-values, their mean and variance, and N_t for every action at
 //! one observation given by hand (debugging a policy without writing code).
 
+use algo::qtable::mean_var;
+use algo::ubrl::drl_action;
 use anyhow::{bail, Result};
 use serde::Serialize;
 use std::path::Path;
@@ -32,16 +34,11 @@ pub fn q_at(dir: &Path, obs: &[f32]) -> Result<QDump> {
         bail!("--obs number {i} is not finite ({})", obs[i]);
     }
     let heads = st.net.q(obs)?;
-    let e = heads.len() as f32;
     let n_act = heads.first().map_or(0, Vec::len);
-    let mean: Vec<f32> = (0..n_act)
-        .map(|a| heads.iter().map(|h| h[a]).sum::<f32>() / e)
-        .collect();
-    let variance: Vec<f32> = (0..n_act)
-        .map(|a| heads.iter().map(|h| (h[a] - mean[a]).powi(2)).sum::<f32>() / e)
-        .collect();
+    let (mean, variance): (Vec<f32>, Vec<f32>) = (0..n_act).map(|a| mean_var(&heads, a)).unzip();
     let n_t = (0..n_act).map(|a| st.counts.count(obs, a)).collect();
-    let greedy = (0..n_act).max_by(|&a, &b| mean[a].total_cmp(&mean[b])).unwrap_or(0);
+    // DRL's choice, ties to the lower index as DRL breaks them.
+    let greedy = drl_action(&heads);
     Ok(QDump {
         stage: name,
         frames: st.meta.frames,

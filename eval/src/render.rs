@@ -2,10 +2,10 @@
 //! candidates, the chosen trajectory), then per decision which branch acted and the ensemble variance
 //! (the paper's example-case figure).
 
+use algo::policy::decide_at;
+use algo::stage::Stage;
+use algo::ubrl::{drl_action, mean_var, UbrlParams};
 use anyhow::{Context, Result};
-use learner::policy::decide_at;
-use learner::stage::Stage;
-use learner::ubrl::{drl_action, mean_var, UbrlParams};
 use serde::Serialize;
 use std::fmt::Write as _;
 

@@ -439,8 +439,8 @@ pub fn write(run: &Path) -> Result<std::path::PathBuf> {
     s += &calib.as_deref().map(calibration_section).unwrap_or_default();
     s += &dev.as_ref().map(deviations_section).unwrap_or_default();
     let path = run.join("REPORT.md");
-    crate::write_atomic(&path, s.as_bytes())?;
-    crate::write_atomic(&run.join("claims.json"), &serde_json::to_vec_pretty(&cl)?)?;
+    files::write_atomic(&path, s.as_bytes())?;
+    files::write_atomic(&run.join("claims.json"), &serde_json::to_vec_pretty(&cl)?)?;
     Ok(path)
 }
 

@@ -2,13 +2,13 @@
 
 use crate::stats::{paired, PairedDiff};
 use crate::{run_lockstep, run_parallel, Report, LOCKSTEP_SLOTS};
+use algo::policy::{Drl, Ubrl, UbrlStats};
+use algo::stage::Stage;
+use algo::ubrl::UbrlParams;
 use anyhow::{bail, Result};
 use indicatif::ProgressBar;
-use learner::policy::{Drl, Ubrl, UbrlStats};
-use learner::stage::Stage;
-use learner::ubrl::UbrlParams;
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct StageRow {
@@ -36,20 +36,6 @@ pub struct StageRow {
     pub error: Option<String>,
 }
 
-/// Complete stage folders of a run, in order of frames ([`learner::stage::stage_dirs`]); none is an
-/// error that says where it looked.
-pub fn stage_dirs(run: &Path) -> Result<Vec<PathBuf>> {
-    let dir = run.join("stages");
-    if !dir.is_dir() {
-        bail!("no stage checkpoints under {} (no such folder)", dir.display());
-    }
-    let v = learner::stage::stage_dirs(run);
-    if v.is_empty() {
-        bail!("no stage checkpoints under {}", dir.display());
-    }
-    Ok(v)
-}
-
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     run: &Path,
@@ -60,7 +46,7 @@ pub fn evaluate(
     params: UbrlParams,
     bar: impl Fn(&str) -> ProgressBar,
 ) -> Result<Vec<StageRow>> {
-    let dirs = stage_dirs(run)?;
+    let dirs = algo::stage::require_stage_dirs(run)?;
     // The scenario comes from the first stage that loads; the baseline is evaluated once.
     let mut baseline: Option<Report> = None;
     let mut rows = Vec::new();
@@ -177,7 +163,7 @@ pub fn run_ubrl(
 }
 
 /// N_t lookups per second on one thread, over the observations of a few baseline episodes.
-fn count_queries_per_s(sc: &sim::Scenario, counts: &learner::counts::TrainCounts) -> f64 {
+fn count_queries_per_s(sc: &sim::Scenario, counts: &algo::counts::TrainCounts) -> f64 {
     let mut states = Vec::new();
     for i in 0..5 {
         let mut ep = sc.episode(sc.episode_key(0xc0, i));

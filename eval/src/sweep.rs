@@ -3,12 +3,11 @@
 //! as the count cells over other vehicles widen (`vehicle_step`, the stage's table re-binned).
 
 use crate::plot::{Chart, Series};
-use crate::stages::stage_dirs;
 use crate::stats::{paired, PairedDiff};
 use crate::{run_parallel, Report};
+use algo::ubrl::UbrlParams;
 use anyhow::{bail, Context, Result};
 use indicatif::ProgressBar;
-use learner::ubrl::UbrlParams;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -49,12 +48,7 @@ impl Param {
     pub fn apply(self, base: UbrlParams, v: f64) -> Result<UbrlParams> {
         let mut p = base;
         match self {
-            Param::PThres => {
-                if !(0.0..=1.0).contains(&v) {
-                    bail!("p_thres must be in [0, 1], got {v}");
-                }
-                p.p_thres = v as f32;
-            }
+            Param::PThres => p.p_thres = v as f32,
             Param::NThres => {
                 if !(v >= 0.0 && v.fract() == 0.0 && v <= u32::MAX as f64) {
                     bail!("n_thres must be a non-negative integer, got {v}");
@@ -68,6 +62,7 @@ impl Param {
                 }
             }
         }
+        p.validate()?;
         Ok(p)
     }
 }
@@ -98,7 +93,7 @@ pub struct Sweep {
 
 /// Resolve `--stage` values: a stage folder name (`00020000`), a frame count (`20000`), or `last`.
 pub fn resolve_stages(run: &Path, wanted: &[String]) -> Result<Vec<PathBuf>> {
-    let dirs = stage_dirs(run)?;
+    let dirs = algo::stage::require_stage_dirs(run)?;
     let mut out = Vec::new();
     for w in wanted {
         let found = if w == "last" {

@@ -29,7 +29,7 @@ fn train_tiny(
     stage_every: u64,
     learning_starts: u64,
 ) -> Vec<PathBuf> {
-    let run = learner::config::RunConfig {
+    let run = algo::config::RunConfig {
         frames,
         stage_every,
         learning_starts,
@@ -37,7 +37,7 @@ fn train_tiny(
         hidden: 16,
         ..Default::default()
     };
-    learner::train::train(scenario, &run, run_dir, learner::train::TrainOptions::default(), |_| {}).unwrap()
+    algo::train::train(scenario, &run, run_dir, algo::train::TrainOptions::default(), |_| {}).unwrap()
 }
 
 /// Run eval, insisting that it succeeds; its stdout.
@@ -246,7 +246,7 @@ fn bad_input_gives_clear_errors() {
 #[test]
 fn stages_reports_every_stage_with_the_count_table_and_survives_a_corrupt_one() {
     let (d, run_dir) = tiny_run("stages", &sim::Config::default(), 600, 300, 100);
-    let stages = learner::stage::stage_dirs(&run_dir);
+    let stages = algo::stage::stage_dirs(&run_dir);
     assert_eq!(stages.len(), 2);
     // Truncate the first stage's tensors: it is reported, the second still evaluates.
     let f = stages[0].join("ensemble.safetensors");

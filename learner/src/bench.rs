@@ -2,7 +2,8 @@
 //! variants side by side in one run, so their ratios are measured together, the TensorBoard
 //! curve's cost, then all-heads inference at batch 1 and batch 32.
 
-use crate::net::{Ensemble, NetConfig, NetError, TargetMode, TrainBatch, TrainConfig};
+use algo::net::{Ensemble, NetConfig, NetError, TrainConfig};
+use algo::td::{TargetMode, TrainBatch};
 use rand::{Rng, SeedableRng};
 use std::time::{Duration, Instant};
 
@@ -64,7 +65,7 @@ pub fn run(hidden: usize, batch: usize, seconds: f64, say: &mut dyn FnMut(String
     let curve = curve_overhead(hidden, batch, seconds / 3.0)?;
     say(format!(
         "with the TensorBoard curve (a point every {} updates): {:.1} vs {:.1} updates/s without ({:+.2}%); time in the curve's own code {:.4}%",
-        crate::telemetry::DEFAULT_EVERY,
+        algo::curves::DEFAULT_EVERY,
         curve.1,
         curve.0,
         100.0 * (curve.1 / curve.0 - 1.0),
@@ -110,9 +111,9 @@ fn bench_net(hidden: usize) -> NetConfig {
         hidden,
         obs_dim: 16,
         n_actions: 8,
-        input_affine: crate::net::identity_input(),
+        input_affine: algo::net::identity_input(),
         prior_scale: 0.0,
-        prior_hidden: crate::net::PRIOR_HIDDEN,
+        prior_hidden: algo::net::PRIOR_HIDDEN,
     }
 }
 
@@ -156,7 +157,7 @@ fn timed_updates(
     net: &mut Ensemble,
     batches: &[TrainBatch],
     seconds: f64,
-    mut curve: Option<(&mut crate::telemetry::LearnerTb, &mut Duration)>,
+    mut curve: Option<(&mut algo::curves::LearnerTb, &mut Duration)>,
 ) -> Result<(u64, f64), NetError> {
     let t0 = Instant::now();
     let mut n = 0u64;
@@ -166,7 +167,7 @@ fn timed_updates(
         if let Some((tb, spent)) = curve.as_mut() {
             let t = Instant::now();
             if tb.add(&rep, net.updates) {
-                let p = crate::telemetry::RunPoint {
+                let p = algo::curves::RunPoint {
                     frames: net.updates * 2,
                     updates: net.updates,
                     ..Default::default()
@@ -193,8 +194,8 @@ pub fn curve_overhead(hidden: usize, batch: usize, seconds: f64) -> Result<(f64,
     let mut net = Ensemble::new(cfg, train, 0)?;
     let batches = random_batches(batch, true);
     let dir = std::env::temp_dir().join(format!("ubrl-bench-curve-{}", std::process::id()));
-    let io = |e: proto::tfevents::TfEventsError| NetError::Config(format!("tensorboard curve: {e}"));
-    let mut tb = crate::telemetry::LearnerTb::create(&dir, crate::telemetry::DEFAULT_EVERY, 0)
+    let io = |e: tfevents::TfEventsError| NetError::Config(format!("tensorboard curve: {e}"));
+    let mut tb = algo::curves::LearnerTb::create(&dir, algo::curves::DEFAULT_EVERY, 0)
         .map_err(io)?
         .expect("a curve every DEFAULT_EVERY updates");
     let (mut off, mut on) = ((0u64, 0f64), (0u64, 0f64));

@@ -1,19 +1,9 @@
-//! The learner: the training-count estimator N_t(s, a), the UBRL decision and exploration rules, and
-//! (in later modules) the ten-head ensemble, training and checkpoints.
-//!
-//! **Invariant**: `counts` and `ubrl` are pure (no IO, no clocks).
+//! The learner as a process: the distributed learner server (`serve`: the replay link, the weight
+//! stream, checkpoints, metrics), the weight-stream wire format and its client (`weights`), and the
+//! update benchmark (`bench`). The algorithm itself is the pure `algo` crate.
 
 pub mod bench;
-pub mod config;
-pub mod counts;
-pub mod net;
-pub mod nstep;
-pub mod policy;
-pub mod rollout;
+pub mod replay_config;
 pub mod serve;
-pub mod stage;
-pub mod td;
-pub mod telemetry;
-pub mod train;
-pub mod ubrl;
+pub mod subscriber;
 pub mod weights;

@@ -1,9 +1,9 @@
 //! `learner`: single-process training (`train`), the distributed learner (`serve`) and the ensemble
 //! benchmark (`bench`). Flag parsing only; the work is in the library.
 
+use algo::config::RunConfig;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use learner::config::RunConfig;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -54,9 +54,9 @@ impl RunArgs {
     fn load(&self, recorded: bool) -> Result<(PathBuf, RunConfig, sim::Config)> {
         let dir = self.runs_dir.join(&self.run);
         let meta = if recorded {
-            learner::stage::stage_dirs(&dir)
+            algo::stage::stage_dirs(&dir)
                 .last()
-                .map(|d| learner::stage::Stage::load_meta(d))
+                .map(|d| algo::stage::Stage::load_meta(d))
                 .transpose()
                 .map_err(anyhow::Error::msg)?
         } else {
@@ -111,7 +111,7 @@ enum Cmd {
         #[arg(long)]
         stop_at: Option<u64>,
         /// A TensorBoard point (runs/NAME/tb/learner) every this many updates; 0 = no curves.
-        #[arg(long, default_value_t = learner::telemetry::DEFAULT_EVERY)]
+        #[arg(long, default_value_t = algo::curves::DEFAULT_EVERY)]
         tb_every: u64,
     },
     /// The distributed learner: samples from the replay service, trains, streams weights to actors,
@@ -126,11 +126,11 @@ enum Cmd {
         #[arg(long, default_value = proto::rpc::DEFAULT_LEARNER_ADDR)]
         listen: std::net::SocketAddr,
         #[command(flatten)]
-        auth: cli::Token,
+        auth: proto::args::Token,
         #[command(flatten)]
-        tls: cli::TlsServer,
+        tls: proto::args::TlsServer,
         #[command(flatten)]
-        tls_client: cli::TlsClient,
+        tls_client: proto::args::TlsClient,
         /// Publish weights at most this often (milliseconds).
         #[arg(long, default_value_t = 1000)]
         publish_every_ms: u64,
@@ -138,7 +138,7 @@ enum Cmd {
         #[arg(long, default_value_t = 60.0)]
         replay_timeout: f64,
         /// A TensorBoard point (runs/NAME/tb/learner) every this many updates; 0 = no curves.
-        #[arg(long, default_value_t = learner::telemetry::DEFAULT_EVERY)]
+        #[arg(long, default_value_t = algo::curves::DEFAULT_EVERY)]
         tb_every: u64,
         /// Serve Prometheus metrics at http://ADDR/metrics (off unless given; non-loopback needs
         /// --token, which every scrape must then present).
@@ -189,7 +189,7 @@ fn main() -> Result<()> {
         } => train(
             cfg,
             actors,
-            learner::train::TrainOptions {
+            algo::train::TrainOptions {
                 resume,
                 stop_at,
                 tb_every,
@@ -225,12 +225,11 @@ fn main() -> Result<()> {
         Cmd::ReplayConfig { cfg, out } => {
             cli::default_sigpipe();
             let (_, rc, sc) = cfg.load(true)?;
-            let text = learner::config::replay_config_toml(&rc, &sc);
+            let text = toml::to_string(&learner::replay_config::replay_config(&rc, &sc))
+                .context("serialising the replay config")?;
             match out {
                 Some(p) => {
-                    let tmp = p.with_extension("toml.tmp");
-                    std::fs::write(&tmp, &text).with_context(|| format!("writing {}", tmp.display()))?;
-                    std::fs::rename(&tmp, &p).with_context(|| format!("writing {}", p.display()))?;
+                    files::write_atomic(&p, text.as_bytes())?;
                     println!("wrote {}", p.display());
                 }
                 None => print!("{text}"),
@@ -239,10 +238,10 @@ fn main() -> Result<()> {
         }
         Cmd::Stages { dir } => {
             cli::default_sigpipe();
-            for d in learner::stage::stage_dirs(&dir) {
+            for d in algo::stage::stage_dirs(&dir) {
                 println!(
                     "{}",
-                    learner::stage::Stage::load_meta(&d).map_err(anyhow::Error::msg)?.frames
+                    algo::stage::Stage::load_meta(&d).map_err(anyhow::Error::msg)?.frames
                 );
             }
             Ok(())
@@ -265,7 +264,7 @@ fn main() -> Result<()> {
 }
 
 /// `learner train`: single-process training with a progress bar (a log line every 10k frames off a terminal).
-fn train(cfg: RunArgs, actors: Option<usize>, opts: learner::train::TrainOptions) -> Result<()> {
+fn train(cfg: RunArgs, actors: Option<usize>, opts: algo::train::TrainOptions) -> Result<()> {
     let (dir, mut rc, sc) = cfg.load(opts.resume)?;
     if let Some(v) = actors {
         rc.actors = v;
@@ -276,7 +275,7 @@ fn train(cfg: RunArgs, actors: Option<usize>, opts: learner::train::TrainOptions
     );
     let t0 = Instant::now();
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let stages = learner::train::train(&sc, &rc, &dir, opts, |p| {
+    let stages = algo::train::train(&sc, &rc, &dir, opts, |p| {
         if !tty && p.frames.is_multiple_of(10_000) {
             eprintln!(
                     "frames {} updates {} episodes {} recent success {:.1}% RL acting {:.1}% IS weight {:.3} grad {:.1e} |TD| {:.3} ({:.0} s)",
@@ -319,10 +318,8 @@ fn serve(cfg: RunArgs, opts: learner::serve::ServeOptions) -> Result<()> {
     opts.validate()?;
     let (dir, rc, sc) = cfg.load(true)?;
     // An orchestrator restarts a Job until it exits 0: a finished run is success, not an error.
-    if let Some(last) = learner::stage::stage_dirs(&dir).last() {
-        let frames = learner::stage::Stage::load_meta(last)
-            .map_err(anyhow::Error::msg)?
-            .frames;
+    if let Some(last) = algo::stage::stage_dirs(&dir).last() {
+        let frames = algo::stage::Stage::load_meta(last).map_err(anyhow::Error::msg)?.frames;
         if frames >= rc.frames {
             println!(
                 "learner: run {} is finished (its last stage holds {frames} frames, budget {}); nothing to train",

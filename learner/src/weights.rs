@@ -5,11 +5,11 @@
 //! **API boundary**: the learner encodes with [`message`], actors decode with [`decode`]; nothing
 //! else reads `Weights.ensemble` or `Weights.counts`.
 
-use crate::config::RunConfig;
-use crate::counts::TrainCounts;
-use crate::net::{Ensemble, Parts};
-use crate::rollout::Model;
-use crate::train::{Learner, TrainError};
+use algo::config::RunConfig;
+use algo::counts::TrainCounts;
+use algo::net::{Ensemble, Parts};
+use algo::rollout::Model;
+use algo::train::{Learner, TrainError};
 use proto::learner::Weights;
 use sim::Config;
 

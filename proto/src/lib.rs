@@ -1,5 +1,5 @@
-//! Protocol buffers and gRPC services shared by replay, learner and actors, and the TensorBoard
-//! event-file format (`tfevents`), which is protobuf too.
+//! Protocol buffers and gRPC services shared by replay, learner and actors, the links between them
+//! (token, TLS) and their command-line settings.
 //!
 //! **API boundary**: this is the only crate that depends on tonic and prost; the others use them
 //! through the re-exports below, so one version is pinned in one place.
@@ -15,11 +15,6 @@ pub mod learner {
     tonic::include_proto!("ubrl.learner.v1");
 }
 
-/// TensorFlow's `Event` / `Summary` (the scalar part), for TensorBoard event files.
-pub mod tensorboard {
-    tonic::include_proto!("tensorboard");
-}
-
+pub mod args;
 pub mod rpc;
-pub mod tfevents;
 pub mod tls;

@@ -425,7 +425,7 @@ impl VecEnv {
 /// A stage checkpoint: the ten heads, the count table, and the UBRL rule over them.
 #[pyclass(module = "ubrl._ubrl", frozen)]
 struct Stage {
-    st: learner::stage::Stage,
+    st: algo::stage::Stage,
 }
 
 #[pymethods]
@@ -433,7 +433,7 @@ impl Stage {
     /// Load and check every file of the stage folder `path` (refused as the Rust tools refuse it).
     #[new]
     fn new(path: &str) -> PyResult<Stage> {
-        let st = learner::stage::Stage::load(Path::new(path)).map_err(PyValueError::new_err)?;
+        let st = algo::stage::Stage::load(Path::new(path)).map_err(PyValueError::new_err)?;
         Ok(Stage { st })
     }
 
@@ -485,23 +485,26 @@ impl Stage {
     }
 
     /// UBRL's decision at one observation: (action, whether the RL action was used, why not).
+    /// Absent thresholds are `UbrlParams`' defaults.
+    #[pyo3(signature = (obs, baseline_action, p_thres=None, n_thres=None))]
     fn ubrl_action(
         &self,
         obs: &[u8],
         baseline_action: usize,
-        p_thres: f32,
-        n_thres: u32,
+        p_thres: Option<f32>,
+        n_thres: Option<u32>,
     ) -> PyResult<(usize, bool, Option<String>)> {
-        let p = learner::ubrl::UbrlParams {
-            p_thres,
-            n_thres,
-            ..Default::default()
+        let d = algo::ubrl::UbrlParams::default();
+        let p = algo::ubrl::UbrlParams {
+            p_thres: p_thres.unwrap_or(d.p_thres),
+            n_thres: n_thres.unwrap_or(d.n_thres),
+            ..d
         };
         p.validate().map_err(|e| PyValueError::new_err(e.to_string()))?;
         self.check_action(baseline_action)?;
         let s = self.one_row(obs)?;
         let q = self.st.net.q(&s).map_err(|e| PyValueError::new_err(e.to_string()))?;
-        let d = learner::ubrl::decide(&q, baseline_action, |a| self.st.counts.count(&s, a), &p);
+        let d = algo::ubrl::decide(&q, baseline_action, |a| self.st.counts.count(&s, a), &p);
         Ok((d.action, d.used_rl(), d.fallback.map(|f| format!("{f:?}"))))
     }
 }

@@ -294,12 +294,17 @@ class StageCheckpoint:
         """The training count N_t(s, a)."""
         return self._s.n_t(self._rows(obs).astype("<f4").tobytes(), int(action))
 
-    def ubrl_decision(self, obs, baseline_action: int, p_thres: float = 0.5, n_thres: int = 40):
-        """(action, used the RL action, why not) by the Rust UBRL rule."""
+    def ubrl_decision(self, obs, baseline_action: int, p_thres: Optional[float] = None,
+                      n_thres: Optional[int] = None):
+        """(action, used the RL action, why not) by the Rust UBRL rule; absent thresholds are the
+        Rust rule's defaults (``UbrlParams::default``)."""
         x = self._rows(obs).astype("<f4").tobytes()
-        return self._s.ubrl_action(x, int(baseline_action), float(p_thres), int(n_thres))
+        p = None if p_thres is None else float(p_thres)
+        n = None if n_thres is None else int(n_thres)
+        return self._s.ubrl_action(x, int(baseline_action), p, n)
 
-    def ubrl_action(self, obs, baseline_action: int, p_thres: float = 0.5, n_thres: int = 40) -> int:
+    def ubrl_action(self, obs, baseline_action: int, p_thres: Optional[float] = None,
+                    n_thres: Optional[int] = None) -> int:
         """UBRL's action: the RL action only where vote, mean Q and both counts allow it."""
         return self.ubrl_decision(obs, baseline_action, p_thres, n_thres)[0]
 

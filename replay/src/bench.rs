@@ -5,7 +5,7 @@ use anyhow::{bail, Context, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use replay::service::{self, ServeConfig};
-use replay::{Batch, BufferConfig, PrioritizedBuffer};
+use replay_core::{Batch, BufferConfig, PrioritizedBuffer};
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -48,9 +48,9 @@ fn buffer(stored: usize) -> Result<(f64, f64)> {
         alpha: 0.6,
         eps: 1e-6,
     })?;
-    let chunk: Vec<replay::Transition> = (0..64)
+    let chunk: Vec<replay_core::Transition> = (0..64)
         .map(|i| {
-            let mut t = replay::synth::transition(0, i, 28);
+            let mut t = replay_core::synth::transition(0, i, 28);
             t.init_priority = rng.gen::<f32>() + 0.01;
             t
         })

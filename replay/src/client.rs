@@ -2,12 +2,12 @@
 //! bearer token come from `proto::rpc`), and a blocking pusher for actors that cannot reach the
 //! service's shared memory.
 
-use crate::record::Transition;
 use crate::wire;
 use proto::replay::replay_client::ReplayClient;
 use proto::replay::PushRequest;
 use proto::rpc::{channel, Bearer, Link, MAX_MESSAGE};
 use proto::tonic::{self, service::interceptor::InterceptedService, transport::Channel};
+use replay_core::record::Transition;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {

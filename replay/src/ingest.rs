@@ -12,10 +12,11 @@
 //!
 //! **API boundary**: this module and `ipc` are the only ones that touch iceoryx2.
 
-use crate::record::{Ack, Transition};
+use crate::ipc::{Ack, Shm};
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::port::BackpressureAction;
 use iceoryx2::prelude::*;
+use replay_core::record::Transition;
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
@@ -88,10 +89,10 @@ fn ipc<E: std::fmt::Debug>(e: E) -> IngestError {
 
 struct Ports {
     // Field order matters: ports drop before their services and node.
-    publisher: iceoryx2::port::publisher::Publisher<ipc::Service, [Transition], ()>,
+    publisher: iceoryx2::port::publisher::Publisher<ipc::Service, [Shm], ()>,
     notifier: iceoryx2::port::notifier::Notifier<ipc::Service>,
     acks: iceoryx2::port::subscriber::Subscriber<ipc::Service, [Ack], ()>,
-    service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [Transition], ()>,
+    service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [Shm], ()>,
 }
 
 /// Publishes one actor's transitions. Stamps `actor_id` and consecutive `seq` numbers itself, so the
@@ -292,12 +293,7 @@ impl Publisher {
 
     fn open_ports(&self) -> Result<Option<Ports>, IngestError> {
         let (data, wake, ack_name) = service_names(&self.cfg.service)?;
-        let service = match self
-            .node
-            .service_builder(&data)
-            .publish_subscribe::<[Transition]>()
-            .open()
-        {
+        let service = match self.node.service_builder(&data).publish_subscribe::<[Shm]>().open() {
             Ok(s) => s,
             Err(_) => return Ok(None),
         };
@@ -454,7 +450,7 @@ impl Publisher {
             self.ensure_connected()?;
             let ports = self.ports.as_ref().unwrap();
             let sample = ports.publisher.loan_slice_uninit(ts.len()).map_err(ipc)?;
-            let sample = sample.write_from_fn(|i| ts[i]);
+            let sample = sample.write_from_fn(|i| Shm(ts[i]));
             let outcome = sample.send();
             if let Ok(n) = outcome {
                 if n > 0 {

@@ -5,15 +5,43 @@
 //! **API boundary**: with `ingest`, the only module that touches iceoryx2.
 
 use crate::ingest::{clean_dead_nodes, service_names, IngestError, ServiceSizing, ACK_BUFFER};
-use crate::record::{Ack, Transition};
 use iceoryx2::prelude::*;
+use replay_core::record::Transition;
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-// SAFETY: both are `#[repr(C)]` plain data (numbers and fixed arrays, no pointers), their sizes
-// are asserted in `record`, and the names change with the layout (`record`'s table says so).
-unsafe impl ZeroCopySend for Transition {
+/// The service's acknowledgement to one publisher: everything of `incarnation` below `next_seq`
+/// has arrived, and everything below `durable_seq` is in the last snapshot written (a restart
+/// restores it; the publisher keeps the rest to send again). Published on `<service>/acks`,
+/// latest value wins.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[repr(C)]
+pub struct Ack {
+    pub next_seq: u64,
+    pub durable_seq: u64,
+    pub actor_id: u32,
+    pub incarnation: u32,
+}
+
+const _: () = assert!(std::mem::size_of::<Ack>() == 24);
+
+/// A transition as it crosses shared memory: [`Transition`]'s layout under iceoryx2's type name.
+/// A wrapper because the orphan rule keeps iceoryx2's trait off the pure core's type.
+#[derive(Clone, Copy, Debug)]
+#[repr(transparent)]
+pub struct Shm(pub Transition);
+
+/// The transitions a shared-memory sample holds.
+pub fn transitions(s: &[Shm]) -> &[Transition] {
+    // SAFETY: `Shm` is `repr(transparent)` over `Transition`: same size, alignment and layout.
+    unsafe { std::slice::from_raw_parts(s.as_ptr().cast::<Transition>(), s.len()) }
+}
+
+// SAFETY: `Transition` and `Ack` are `#[repr(C)]` plain data (numbers and fixed arrays, no
+// pointers), their sizes are asserted, and the names change with the layout (`record`'s table
+// says so).
+unsafe impl ZeroCopySend for Shm {
     unsafe fn type_name() -> &'static str {
         "ubrl::Transition/v1"
     }
@@ -70,11 +98,11 @@ type PubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory
 /// The service side's iceoryx2 ports: the data subscriber, the wake-up listener and the
 /// acknowledgement publisher (the node and services live as long as they do).
 struct Ports {
-    subscriber: iceoryx2::port::subscriber::Subscriber<ipc::Service, [Transition], ()>,
+    subscriber: iceoryx2::port::subscriber::Subscriber<ipc::Service, [Shm], ()>,
     listener: iceoryx2::port::listener::Listener<ipc::Service>,
     acks: iceoryx2::port::publisher::Publisher<ipc::Service, [Ack], ()>,
     _services: (
-        PubSub<[Transition]>,
+        PubSub<[Shm]>,
         iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
         PubSub<[Ack]>,
     ),
@@ -92,7 +120,7 @@ impl Ports {
             .map_err(ipc)?;
         let service = node
             .service_builder(&data)
-            .publish_subscribe::<[Transition]>()
+            .publish_subscribe::<[Shm]>()
             .enable_safe_overflow(false)
             .max_publishers(sizing.max_publishers)
             .max_subscribers(4)
@@ -179,14 +207,14 @@ impl Ports {
             };
             stats.samples += 1;
             if held.is_empty() && matches!(sink.can_take(), Flow::Continue) {
-                sink.ingest(&sample);
+                sink.ingest(transitions(&sample));
             } else {
                 // The limiter holds inserts back. Keep receiving (and release the sample slot)
                 // instead of leaving batches in the queue: the queue serves publishers in a fixed
                 // order, so pausing there starved the later ones, whereas a FIFO of held batches
                 // serves actors in the order they sent. The actors still wait: a held batch is
                 // acknowledged only once it is ingested.
-                held.push_back(sample.to_vec());
+                held.push_back(transitions(&sample).to_vec());
             }
         }
     }

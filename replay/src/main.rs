@@ -30,9 +30,9 @@ enum Cmd {
         #[arg(long, default_value = proto::rpc::DEFAULT_REPLAY_ADDR)]
         addr: String,
         #[command(flatten)]
-        auth: cli::Token,
+        auth: proto::args::Token,
         #[command(flatten)]
-        tls: cli::TlsClient,
+        tls: proto::args::TlsClient,
     },
     /// Buffer, ingest and gRPC benchmarks.
     Bench {
@@ -90,9 +90,9 @@ struct ServeArgs {
     #[arg(long)]
     grpc_addr: Option<std::net::SocketAddr>,
     #[command(flatten)]
-    auth: cli::Token,
+    auth: proto::args::Token,
     #[command(flatten)]
-    tls: cli::TlsServer,
+    tls: proto::args::TlsServer,
     /// iceoryx2 service name of the transition stream.
     #[arg(long)]
     ipc_service: Option<String>,
@@ -237,7 +237,7 @@ fn synth(a: SynthArgs) -> Result<()> {
         let n = ((count - sent) as usize).min(batch);
         for i in 0..n as u64 {
             let seq = sent + i;
-            let mut t = replay::synth::transition(actor_id, seq, obs_dim);
+            let mut t = replay_core::synth::transition(actor_id, seq, obs_dim);
             if garbage_every > 0 && (seq + 1).is_multiple_of(garbage_every) {
                 t.reward = f32::NAN;
             }

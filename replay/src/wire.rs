@@ -1,7 +1,7 @@
 //! Conversions between the record type and the columnar protobuf batch (`proto::replay::Transitions`).
 
-use crate::record::{Transition, OBS_MAX};
 use proto::replay::Transitions;
+use replay_core::record::{Transition, OBS_MAX};
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum WireError {

@@ -194,7 +194,7 @@ fn four_publishers_lose_nothing_and_samples_match() {
             for t in got {
                 // Exactly what the publisher sent for (actor, seq), with the incarnation the
                 // publisher stamped (it travels over gRPC too).
-                let mut want = replay::synth::transition(t.actor_id, t.seq, obs_dim());
+                let mut want = replay_core::synth::transition(t.actor_id, t.seq, obs_dim());
                 assert_ne!(t.incarnation, 0);
                 want.incarnation = t.incarnation;
                 assert_eq!(t, want);
@@ -346,7 +346,7 @@ fn garbage_is_rejected_counted_and_survived() {
         assert_eq!(s.lost, 0, "rejected records arrived; they are not lost");
 
         // A ragged batch over gRPC is refused as malformed; the service keeps serving.
-        let mut cols = replay::wire::to_columns(&[replay::synth::transition(9, 0, obs_dim())]);
+        let mut cols = replay::wire::to_columns(&[replay_core::synth::transition(9, 0, obs_dim())]);
         cols.rewards.clear();
         let e = c
             .push(tokio_stream::iter(vec![PushRequest { batch: Some(cols) }]))
@@ -354,11 +354,11 @@ fn garbage_is_rejected_counted_and_survived() {
             .unwrap_err();
         assert_eq!(e.code(), proto::tonic::Code::InvalidArgument);
         // Out-of-range content is counted per reason.
-        let mut t = replay::synth::transition(9, 0, obs_dim());
+        let mut t = replay_core::synth::transition(9, 0, obs_dim());
         t.action = 99;
-        let mut u = replay::synth::transition(9, 1, obs_dim());
+        let mut u = replay_core::synth::transition(9, 1, obs_dim());
         u.mask = 0xffff;
-        let ok = replay::synth::transition(9, 2, obs_dim());
+        let ok = replay_core::synth::transition(9, 2, obs_dim());
         let r = c
             .push(tokio_stream::iter(vec![PushRequest {
                 batch: Some(replay::wire::to_columns(&[t, u, ok])),
@@ -393,7 +393,7 @@ fn garbage_is_rejected_counted_and_survived() {
             .await
             .unwrap_err();
         assert_eq!(e.code(), proto::tonic::Code::InvalidArgument);
-        let mut huge = replay::wire::to_columns(&[replay::synth::transition(9, 3, obs_dim())]);
+        let mut huge = replay::wire::to_columns(&[replay_core::synth::transition(9, 3, obs_dim())]);
         huge.states = vec![0.5; (proto::rpc::MAX_MESSAGE / 4) + 16];
         // (The service refuses it with OUT_OF_RANGE while the client is still sending, so the
         // client may see the stream reset instead.)
@@ -423,7 +423,9 @@ fn garbage_is_rejected_counted_and_survived() {
     });
     // An actor on another machine pushes over gRPC with the blocking pusher.
     let mut pusher = client::GrpcPusher::connect(&addr, Some("s3cret"), 11).unwrap();
-    let batch: Vec<replay::Transition> = (0..500).map(|i| replay::synth::transition(11, i, obs_dim())).collect();
+    let batch: Vec<replay_core::Transition> = (0..500)
+        .map(|i| replay_core::synth::transition(11, i, obs_dim()))
+        .collect();
     assert_eq!(pusher.push_batch(&batch).unwrap(), (500, 0));
     assert_eq!(pusher.push_batch(&batch[..100]).unwrap(), (100, 0));
     let s = stats_with(&addr, Some("s3cret"));

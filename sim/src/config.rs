@@ -40,6 +40,13 @@ pub struct Config {
     pub obs: ObsConfig,
 }
 
+/// Numbers in the ego slot.
+pub const EGO_DIMS: usize = 7;
+
+/// Longest observation the system carries end to end (the ego plus seven vehicle slots of four
+/// numbers): the transition record's fixed arrays and the network's input map are this long.
+pub const OBS_MAX: usize = 32;
+
 /// Which world episodes come from.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -383,7 +390,7 @@ impl Config {
 
     /// Length of the observation vector.
     pub fn obs_dim(&self) -> usize {
-        crate::obs::EGO_DIMS + self.obs.slot_dims() * (self.obs.left_slots + self.obs.right_slots)
+        EGO_DIMS + self.obs.slot_dims() * (self.obs.left_slots + self.obs.right_slots)
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {
@@ -514,13 +521,13 @@ impl Config {
                 )));
             }
         }
-        if self.obs_dim() > crate::obs::OBS_MAX {
+        if self.obs_dim() > OBS_MAX {
             return Err(ConfigError::Invalid(format!(
                 "obs slots ({} left + {} right) make {} numbers; at most {} fit a transition",
                 o.left_slots,
                 o.right_slots,
                 self.obs_dim(),
-                crate::obs::OBS_MAX
+                OBS_MAX
             )));
         }
         Ok(())

@@ -5,8 +5,9 @@ use crate::cases::CaseLibrary;
 use crate::config::Config;
 use crate::map::Map;
 use crate::obs::observe;
-use crate::planner::{FrenetState, PlanSet, Planner, Trajectory};
+use crate::planner::{FrenetState, PlanSet, Planner};
 use crate::poly::Bc;
+use crate::traj::Trajectory;
 use crate::world::{Event, World};
 use serde::Serialize;
 use std::sync::Arc;
@@ -55,15 +56,27 @@ impl StepInfo {
     }
 }
 
-/// Shared, immutable per-config data: the validated config, the map, the planner and, in the case
-/// world, the library with its evaluation order.
+/// Where a scenario's episodes come from: `ScenarioConfig::kind` resolved, with the data each kind
+/// needs (the one place that tells the worlds apart at run time; a new kind is an arm here).
+#[derive(Clone, Debug)]
+pub enum Source {
+    /// Open traffic: an episode is a seed.
+    Open,
+    /// The case library (jitter applied) and its interleaved evaluation order: an episode is a case.
+    Cases {
+        library: Arc<CaseLibrary>,
+        order: Arc<Vec<u32>>,
+    },
+}
+
+/// Shared, immutable per-config data: the validated config, the map, the planner and where the
+/// episodes come from.
 #[derive(Clone, Debug)]
 pub struct Scenario {
     pub cfg: Arc<Config>,
     pub map: Arc<Map>,
     pub planner: Arc<Planner>,
-    pub library: Option<Arc<CaseLibrary>>,
-    order: Arc<Vec<u32>>,
+    pub source: Source,
 }
 
 impl Scenario {
@@ -71,14 +84,26 @@ impl Scenario {
     pub fn new(cfg: Config) -> Scenario {
         let map = Arc::new(Map::new(&cfg));
         let planner = Arc::new(Planner::new(&cfg));
-        let library = cfg.scenario.library().map(Arc::new);
-        let order = Arc::new(library.as_ref().map_or_else(Vec::new, |l| l.order()));
+        let source = match cfg.scenario.library() {
+            None => Source::Open,
+            Some(l) => Source::Cases {
+                order: Arc::new(l.order()),
+                library: Arc::new(l),
+            },
+        };
         Scenario {
             cfg: Arc::new(cfg),
             map,
             planner,
-            library,
-            order,
+            source,
+        }
+    }
+
+    /// The case library, in the case world.
+    pub fn library(&self) -> Option<&CaseLibrary> {
+        match &self.source {
+            Source::Open => None,
+            Source::Cases { library, .. } => Some(library),
         }
     }
 
@@ -91,21 +116,23 @@ impl Scenario {
     /// seed in open traffic ([`episode_seed`]); in the case world the `i`-th case of the library's
     /// interleaved order, cycling (the base seed plays no part: the cases are the experiment).
     pub fn episode_key(&self, base: u64, i: u64) -> u64 {
-        if self.order.is_empty() {
-            episode_seed(base, i)
-        } else {
-            self.order[(i % self.order.len() as u64) as usize] as u64
+        match &self.source {
+            Source::Open => episode_seed(base, i),
+            Source::Cases { order, .. } => order[(i % order.len() as u64) as usize] as u64,
         }
     }
 
     /// Number of cases in the library (0 in open traffic): one evaluation covers each once.
     pub fn n_cases(&self) -> usize {
-        self.order.len()
+        match &self.source {
+            Source::Open => 0,
+            Source::Cases { order, .. } => order.len(),
+        }
     }
 
     /// Group (vehicle count) of episode `key` in the case world.
     pub fn case_group(&self, key: u64) -> Option<usize> {
-        let lib = self.library.as_ref()?;
+        let lib = self.library()?;
         Some(lib.group((key % lib.cases.len() as u64) as usize))
     }
 }
@@ -126,12 +153,12 @@ pub struct Episode {
 
 impl Episode {
     pub fn new(sc: &Scenario, seed: u64) -> Episode {
-        let world = match &sc.library {
-            Some(lib) => {
-                let case = (seed % lib.cases.len() as u64) as usize;
-                World::from_case(sc.cfg.clone(), sc.map.clone(), lib, case)
+        let world = match &sc.source {
+            Source::Cases { library, .. } => {
+                let case = (seed % library.cases.len() as u64) as usize;
+                World::from_case(sc.cfg.clone(), sc.map.clone(), library, case)
             }
-            None => World::new(sc.cfg.clone(), sc.map.clone(), seed),
+            Source::Open => World::new(sc.cfg.clone(), sc.map.clone(), seed),
         };
         let mut hash = 0xcbf29ce484222325;
         world.hash_into(&mut hash);

@@ -14,12 +14,13 @@ pub mod obs;
 pub mod path;
 pub mod planner;
 pub mod poly;
+pub mod traj;
 pub mod world;
 
 pub use cases::{Case, CaseLibrary, Side};
+pub use config::OBS_MAX;
 pub use config::{Config, ConfigError, WorldKind};
 pub use episode::{
     digest, episode_seed, run_episode, Baseline, BatchPolicy, Episode, EpisodeError, EpisodeSummary, GapRule, Oracle,
-    Outcome, Policy, Scenario, StepInfo,
+    Outcome, Policy, Scenario, Source, StepInfo,
 };
-pub use obs::OBS_MAX;

@@ -67,13 +67,6 @@ pub fn input_affine(cfg: &Config) -> Vec<[f32; 2]> {
     v
 }
 
-/// Numbers in the ego slot.
-pub const EGO_DIMS: usize = 7;
-
-/// Longest observation the system carries end to end (the ego plus seven vehicle slots of four
-/// numbers): the transition record's fixed arrays and the network's input map are this long.
-pub const OBS_MAX: usize = 32;
-
 /// Write the observation of `world` into `out` (cleared first); `stopped_time` is how long (s) the
 /// ego has been below the stuck speed.
 pub fn observe(world: &World, stopped_time: f64, out: &mut Vec<f32>) {
@@ -127,6 +120,7 @@ pub fn observe(world: &World, stopped_time: f64, out: &mut Vec<f32>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::EGO_DIMS;
 
     #[test]
     fn vehicle_accel_adds_one_number_per_slot() {

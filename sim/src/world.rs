@@ -9,7 +9,7 @@ use crate::config::Config;
 use crate::control::{pure_pursuit, Bicycle, BicycleLimits, SpeedPid};
 use crate::geom::{wrap_angle, Obb};
 use crate::map::{Approach, Map, EAST_RIGHT, EAST_STRAIGHT, WEST_LEFT, WEST_STRAIGHT};
-use crate::planner::Trajectory;
+use crate::traj::Trajectory;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::sync::Arc;

@@ -343,9 +343,9 @@ fn fault_row(image: &Image, tag: &str, fault: &'static str, apply: Fault, evalua
         .and_then(|l| l.split(", ").find(|w| w.ends_with(" lost")))
         .and_then(|w| w.trim_end_matches(" lost").parse::<u64>().ok())
         .unwrap_or_else(|| panic!("{fault}: no stop line:\n{replay_log}"));
-    let stages = learner::stage::stage_dirs(&run_dir);
+    let stages = algo::stage::stage_dirs(&run_dir);
     assert_eq!(stages.len(), 3, "{fault}: stages at 2,000, 4,000 and 6,000 frames");
-    let m = learner::stage::Stage::load_meta(stages.last().unwrap()).unwrap();
+    let m = algo::stage::Stage::load_meta(stages.last().unwrap()).unwrap();
     let n = |k: &str| stats[k].as_u64().unwrap();
     let row = Row {
         fault,
@@ -354,7 +354,7 @@ fn fault_row(image: &Image, tag: &str, fault: &'static str, apply: Fault, evalua
         inserted: n("inserted"),
         lost,
         duplicates: n("duplicates"),
-        due: learner::config::updates_due(&m.run, m.frames),
+        due: algo::config::updates_due(&m.run, m.frames),
         done: m.updates,
         shortfall: m.update_shortfall,
         trained_s,

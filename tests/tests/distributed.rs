@@ -130,7 +130,7 @@ impl Cluster {
     }
 
     fn stages(&self) -> Vec<PathBuf> {
-        learner::stage::stage_dirs(&self.dir.join("runs/r"))
+        algo::stage::stage_dirs(&self.dir.join("runs/r"))
     }
 
     fn stats(&self) -> proto::replay::StatsReply {
@@ -209,12 +209,12 @@ fn a_small_run_trains_end_to_end_and_cleans_up() {
     assert!(s.rejected.values().all(|&v| v == 0), "{s:?}");
     let stages = c.stages();
     assert_eq!(stages.len(), 3, "{stages:?}");
-    let last = learner::stage::Stage::load(stages.last().unwrap()).unwrap();
+    let last = algo::stage::Stage::load(stages.last().unwrap()).unwrap();
     assert_eq!(last.meta.frames, 3000);
     // Every stage holds exactly the updates due at its frames (0.5 per frame after learning_starts).
     for dir in &stages {
-        let m = learner::stage::Stage::load_meta(dir).unwrap();
-        let due = learner::config::updates_due(&m.run, m.frames);
+        let m = algo::stage::Stage::load_meta(dir).unwrap();
+        let due = algo::config::updates_due(&m.run, m.frames);
         assert_eq!((m.updates, m.update_shortfall), (due, 0), "stage {}", m.frames);
     }
     assert!(last.counts.total() > 0);
@@ -273,8 +273,8 @@ fn killed_actor_and_learner_recover() {
     assert_eq!(c.stages().last().unwrap().file_name().unwrap(), "00005000");
     // Batches the killed learner drew after its last stage are not redone: whatever the final
     // stage lacks is recorded in its meta.json and said in the log, never silent.
-    let m = learner::stage::Stage::load_meta(c.stages().last().unwrap()).unwrap();
-    let due = learner::config::updates_due(&m.run, 5000);
+    let m = algo::stage::Stage::load_meta(c.stages().last().unwrap()).unwrap();
+    let due = algo::config::updates_due(&m.run, 5000);
     assert_eq!(
         m.updates + m.update_shortfall,
         due,
@@ -681,7 +681,7 @@ fn fault_row(fault: &'static str, grpc: bool, apply: impl FnOnce(&mut Cluster, &
         assert!(st.success(), "{fault}: actor: {log}");
     }
     let s = c.stats();
-    let m = learner::stage::Stage::load_meta(c.stages().last().unwrap()).unwrap();
+    let m = algo::stage::Stage::load_meta(c.stages().last().unwrap()).unwrap();
     let log = stop_replay(live.replay);
     let row = FaultRow {
         fault,
@@ -689,7 +689,7 @@ fn fault_row(fault: &'static str, grpc: bool, apply: impl FnOnce(&mut Cluster, &
         inserted: s.inserted,
         lost: lost_in(&log),
         duplicates: s.duplicates,
-        updates_due: learner::config::updates_due(&m.run, m.frames),
+        updates_due: algo::config::updates_due(&m.run, m.frames),
         updates: m.updates,
         shortfall: m.update_shortfall,
     };

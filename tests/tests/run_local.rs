@@ -2,10 +2,10 @@
 //! built: replay service, learner and an actor over iceoryx2 and loopback gRPC, then every `eval`
 //! step the preset runs (held-out worlds included) and REPORT.md.
 
-use proto::tfevents::{event_files, read_scalars, Scalar};
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
+use tfevents::{event_files, read_scalars, Scalar};
 use ubrl_tests::{assert_no_leftovers, bin, free_port, iceoryx2_artefacts, tiny_run_config, tmp};
 
 #[test]

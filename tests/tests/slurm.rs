@@ -143,7 +143,7 @@ fn sbatch_trains_is_requeued_on_sigterm_resumes_and_reports() {
     let job_log = || std::fs::read_to_string(dir.join(format!("job-{id}.out"))).unwrap_or_default();
     // Preempt it once its first stage is written: SIGTERM to the batch script, as Slurm sends
     // before the time limit (--signal=B:TERM@120) or on preemption.
-    while learner::stage::stage_dirs(&run).is_empty() {
+    while algo::stage::stage_dirs(&run).is_empty() {
         assert!(
             t0.elapsed() < Duration::from_secs(300),
             "no stage: {}\n{}",
@@ -184,7 +184,7 @@ fn sbatch_trains_is_requeued_on_sigterm_resumes_and_reports() {
     let wall = t0.elapsed();
     let log = job_log();
     assert!(log.contains("requeueing"), "{log}");
-    let stages = learner::stage::stage_dirs(&run);
+    let stages = algo::stage::stage_dirs(&run);
     assert_eq!(stages.len(), 3, "{log}");
     // The second start resumed (a restart count of 1) and the replay service restored its snapshot.
     let logs: Vec<String> = std::fs::read_dir(run.join("logs"))

@@ -1,8 +1,10 @@
-//! The repository's shape, checked on every `cargo test` (after rust-analyzer's `tidy.rs`): no
+//! The repository's shape, checked on every `cargo test` (after rust-analyzer's `tidy.rs`): the
+//! pure crates' dependency trees free of servers (read from `cargo metadata`, not by grep), no
 //! tracked binary files, no file or network IO in the simulator, iceoryx2 and tonic/prost only in
 //! their modules, a `//!` line atop every Rust file, and every dependency declared once in the
 //! workspace. Each rule lists every offender, so one run says everything that is wrong.
 
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -132,7 +134,9 @@ fn tonic_and_prost_stay_in_the_grpc_modules() {
         "replay/src/client.rs",
         "replay/src/wire.rs",
         "learner/src/serve/rpc.rs",
-        "actor/src/lib.rs",
+        "learner/src/subscriber.rs",
+        // TensorBoard's event files are protobuf.
+        "tfevents/",
         // Tests talk to the services as independent clients would.
         "replay/tests/",
         "tests/tests/",
@@ -171,6 +175,115 @@ fn every_dependency_is_declared_once_in_the_workspace() {
     }
     check(
         "member dependencies not taken from [workspace.dependencies] (write `name.workspace = true`)",
+        bad,
+    );
+}
+
+/// The workspace's resolved dependency graph: package name → the names it depends on for building
+/// (normal and build dependencies; dev-dependencies never reach a user's build).
+fn dependency_graph() -> BTreeMap<String, BTreeSet<String>> {
+    let rustc = Command::new("rustc").arg("-vV").output().expect("run rustc -vV");
+    let host = String::from_utf8(rustc.stdout).unwrap();
+    let host = host
+        .lines()
+        .find_map(|l| l.strip_prefix("host: "))
+        .expect("rustc names its host");
+    let out = Command::new(env!("CARGO"))
+        .args(["metadata", "--format-version", "1", "--filter-platform", host])
+        .current_dir(root())
+        .output()
+        .expect("run cargo metadata");
+    assert!(
+        out.status.success(),
+        "cargo metadata: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let m: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let name_of: BTreeMap<&str, &str> = m["packages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| (p["id"].as_str().unwrap(), p["name"].as_str().unwrap()))
+        .collect();
+    let mut g: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+    for node in m["resolve"]["nodes"].as_array().unwrap() {
+        let from = name_of[node["id"].as_str().unwrap()].to_string();
+        let deps = g.entry(from).or_default();
+        for d in node["deps"].as_array().unwrap() {
+            let kinds = d["dep_kinds"].as_array().unwrap();
+            if kinds.iter().any(|k| k["kind"].as_str() != Some("dev")) {
+                deps.insert(name_of[d["pkg"].as_str().unwrap()].to_string());
+            }
+        }
+    }
+    g
+}
+
+/// Every package `root` builds on, each with the chain that pulls it in (`a -> b -> c`).
+fn closure(g: &BTreeMap<String, BTreeSet<String>>, root: &str) -> BTreeMap<String, String> {
+    let mut seen = BTreeMap::from([(root.to_string(), root.to_string())]);
+    let mut queue = VecDeque::from([root.to_string()]);
+    while let Some(p) = queue.pop_front() {
+        for d in g.get(&p).into_iter().flatten() {
+            if !seen.contains_key(d) {
+                let chain = format!("{} -> {d}", seen[&p]);
+                seen.insert(d.clone(), chain);
+                queue.push_back(d.clone());
+            }
+        }
+    }
+    seen
+}
+
+/// The crates that hold no server: the algorithm, the replay core, the simulator and the formats.
+const PURE: [&str; 5] = ["algo", "replay-core", "sim", "files", "tfevents"];
+
+#[test]
+fn the_pure_crates_build_on_no_server_runtime() {
+    let g = dependency_graph();
+    let servers = [
+        "tokio",
+        "tonic",
+        "iceoryx2",
+        "clap",
+        "indicatif",
+        "axum",
+        "hyper",
+        "rustls",
+    ];
+    let mut bad = Vec::new();
+    for c in PURE {
+        assert!(g.contains_key(c), "no package {c} in the workspace");
+        for (dep, chain) in closure(&g, c) {
+            if servers.contains(&dep.as_str()) {
+                bad.push(chain);
+            }
+        }
+    }
+    check("a pure crate builds on a server runtime or a CLI parser", bad);
+}
+
+#[test]
+fn eval_and_python_build_on_pure_crates_only() {
+    let g = dependency_graph();
+    let workspace: BTreeSet<&str> = ["actor", "learner", "replay", "proto", "telemetry", "cli", "eval"]
+        .into_iter()
+        .chain(PURE)
+        .collect();
+    // eval's binary parses flags (clap) and shows progress; it needs no network stack.
+    let allowed: BTreeSet<&str> = PURE.into_iter().chain(["cli", "eval"]).collect();
+    let mut bad = Vec::new();
+    for c in ["eval", "ubrl-python"] {
+        assert!(g.contains_key(c), "no package {c} in the workspace");
+        for (dep, chain) in closure(&g, c) {
+            let process_crate = workspace.contains(dep.as_str()) && !allowed.contains(dep.as_str());
+            if process_crate || ["tokio", "tonic", "iceoryx2", "axum", "hyper"].contains(&dep.as_str()) {
+                bad.push(chain);
+            }
+        }
+    }
+    check(
+        "eval or the Python module builds on a process crate or a network stack",
         bad,
     );
 }

@@ -2,11 +2,11 @@
 //! stage is due, and writing it.
 
 use super::ServeError;
-use crate::config::{updates_due, RunConfig};
-use crate::counts::TrainCounts;
-use crate::net::Ensemble;
-use crate::stage::{stage_dir, stage_dirs, Stage};
-use crate::train::{Learner, TrainError};
+use algo::config::{updates_due, RunConfig};
+use algo::counts::TrainCounts;
+use algo::net::Ensemble;
+use algo::stage::{stage_dir, stage_dirs, Stage};
+use algo::train::{Learner, TrainError};
 use proto::learner::ActorReport;
 use sim::Config;
 use std::path::{Path, PathBuf};

@@ -18,10 +18,10 @@ mod rpc;
 
 pub use rpc::MAX_ACTORS;
 
-use crate::config::RunConfig;
-use crate::telemetry::{LearnerTb, RunPoint};
-use crate::train::{Diag, Learner, TrainError};
 use crate::weights::RunConfigs;
+use algo::config::RunConfig;
+use algo::curves::{LearnerTb, RunPoint};
+use algo::train::{Diag, Learner, TrainError};
 use boundary::Boundary;
 use proto::learner::ActorReport;
 use sim::Config;
@@ -37,7 +37,7 @@ pub enum ServeError {
     #[error("invalid learner options: {0}")]
     Config(String),
     #[error(transparent)]
-    Train(#[from] crate::train::TrainError),
+    Train(#[from] algo::train::TrainError),
     #[error("cannot resume from {path}: {reason}")]
     Resume { path: String, reason: String },
     #[error("cannot listen on {addr}: {source}")]
@@ -89,7 +89,7 @@ impl Default for ServeOptions {
             publish_every: Duration::from_secs(1),
             replay_timeout: Duration::from_secs(60),
             linger: Duration::from_secs(2),
-            tb_every: crate::telemetry::DEFAULT_EVERY,
+            tb_every: algo::curves::DEFAULT_EVERY,
             metrics: None,
         }
     }
@@ -135,7 +135,7 @@ pub struct ServeProgress {
     pub version: u64,
     pub actors: Vec<ActorReport>,
     /// Means of the updates since the previous report (loss, gradient norm, IS weight, |TD|).
-    pub diag: crate::train::DiagMeans,
+    pub diag: algo::train::DiagMeans,
 }
 
 impl ServeProgress {
@@ -394,7 +394,7 @@ impl Running {
         let point = RunPoint {
             frames: f,
             updates: self.learner.net.updates,
-            beta: crate::config::beta_at(run, f),
+            beta: algo::config::beta_at(run, f),
             replay_size: f.min(run.capacity as u64),
             samples_per_insert: (self.gates.sampled_batches.load(Ordering::Relaxed) * run.batch_size as u64) as f64
                 / f.max(1) as f64,

@@ -2,7 +2,7 @@
 //! batch waiting while the current one trains, and send priorities back without blocking training.
 
 use super::ServeError;
-use crate::config::{beta_at, updates_due, RunConfig};
+use algo::config::{beta_at, updates_due, RunConfig};
 use proto::replay::{SampleReply, SampleRequest, StatsRequest, UpdatePrioritiesRequest};
 use replay::client::Client;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -12,7 +12,7 @@ use tokio::sync::mpsc;
 
 /// A sampled batch decoded and ready to train on.
 pub(super) struct Sampled {
-    pub items: Vec<replay::Transition>,
+    pub items: Vec<replay_core::Transition>,
     pub keys: Vec<u64>,
     pub weights: Vec<f32>,
     /// The replay's (inserted, sampled) counters once this batch was drawn.

@@ -3,7 +3,7 @@
 //! that feeds the stream.
 
 use super::ServeError;
-use crate::train::{Learner, TrainError};
+use algo::train::{Learner, TrainError};
 use proto::learner::learner_server::{Learner as LearnerRpc, LearnerServer};
 use proto::learner::{ActorReport, ReportReply, StatusReply, StatusRequest, SubscribeRequest, Weights};
 use proto::tonic::{self, Request, Response, Status};

@@ -1,10 +1,10 @@
 //! `replay serve`'s settings: loaded from TOML (unknown fields refused) and/or flags, validated once.
 
 use super::*;
-use crate::buffer::BufferConfig;
 use crate::ingest::{IngestConfig, ServiceSizing};
-use crate::ratelimit::RateLimitConfig;
-use crate::record::Shape;
+use replay_core::buffer::BufferConfig;
+use replay_core::ratelimit::RateLimitConfig;
+use replay_core::record::Shape;
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -119,20 +119,20 @@ impl ServeConfig {
         if self.subscriber_buffer < 1 {
             return bad("subscriber_buffer must be at least 1".into());
         }
-        if self.obs_dim == 0 || self.obs_dim > crate::OBS_MAX {
+        if self.obs_dim == 0 || self.obs_dim > replay_core::OBS_MAX {
             return bad(format!(
                 "obs_dim must be in 1..={}, got {}",
-                crate::OBS_MAX,
+                replay_core::OBS_MAX,
                 self.obs_dim
             ));
         }
         if self.n_actions == 0 || self.n_actions > 256 {
             return bad(format!("n_actions must be in 1..=256, got {}", self.n_actions));
         }
-        if self.n_heads == 0 || self.n_heads > crate::HEADS_MAX {
+        if self.n_heads == 0 || self.n_heads > replay_core::HEADS_MAX {
             return bad(format!(
                 "n_heads must be in 1..={}, got {}",
-                crate::HEADS_MAX,
+                replay_core::HEADS_MAX,
                 self.n_heads
             ));
         }

@@ -1,7 +1,6 @@
 //! The replay service's gRPC API (`Sample`, `UpdatePriorities`, `Stats`, `Push`) over the shared state.
 
 use super::*;
-use crate::record::Reject;
 use crate::wire;
 use proto::replay::replay_server::Replay;
 use proto::replay::{
@@ -9,6 +8,7 @@ use proto::replay::{
     UpdatePrioritiesRequest,
 };
 use proto::tonic::{self, Request, Response, Status, Streaming};
+use replay_core::record::Reject;
 use std::time::{Duration, Instant};
 
 #[derive(Clone)]
@@ -43,7 +43,7 @@ impl Replay for ReplayGrpc {
                 .try_sample(n, r.beta)
                 .map_err(|e| Status::invalid_argument(e.to_string()))?
             {
-                crate::metrics::sample_took(t0.elapsed());
+                super::scrape::sample_took(t0.elapsed());
                 return Ok(Response::new(reply));
             }
             if !std::mem::replace(&mut waited, true) {
@@ -70,7 +70,7 @@ impl Replay for ReplayGrpc {
         let mut st = self.shared.lock().unwrap();
         match st.buffer.update_priorities(&r.keys, &r.priorities) {
             Ok((applied, stale)) => {
-                crate::metrics::update_priorities_took(t0.elapsed());
+                super::scrape::update_priorities_took(t0.elapsed());
                 Ok(Response::new(UpdatePrioritiesReply { applied, stale }))
             }
             Err(e) => {

@@ -4,18 +4,20 @@
 
 mod config;
 mod grpc;
+mod scrape;
 mod state;
 
 pub use config::ServeConfig;
 pub use grpc::ReplayGrpc;
 pub use state::{restore, snapshot, IngestOutcome, Refusal, ServiceStats, Shared, Source, State, MAX_SEQ_GAP};
 
-use crate::buffer::PrioritizedBuffer;
 use crate::ipc;
-use crate::record::{Ack, Transition};
+use crate::ipc::Ack;
 use proto::replay::replay_server::ReplayServer;
 use proto::rpc::{Auth, MAX_MESSAGE};
 use proto::tonic;
+use replay_core::buffer::PrioritizedBuffer;
+use replay_core::record::Transition;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -135,14 +137,9 @@ pub async fn start(cfg: ServeConfig, restore_from: Option<&Path>) -> Result<Runn
     let stop = Arc::new(AtomicBool::new(false));
     let metrics = match cfg.metrics {
         Some(addr) => Some(
-            telemetry::MetricsServer::start(
-                addr,
-                cfg.token.as_deref(),
-                tls.clone(),
-                crate::metrics::refresh(shared.clone()),
-            )
-            .await
-            .map_err(|e| ServiceError::Config(e.to_string()))?,
+            telemetry::MetricsServer::start(addr, cfg.token.as_deref(), tls.clone(), scrape::refresh(shared.clone()))
+                .await
+                .map_err(|e| ServiceError::Config(e.to_string()))?,
         ),
         None => None,
     };

@@ -2,12 +2,13 @@
 //! incarnations, restarts), the buffer and its rate limiter, acknowledgements, and snapshots.
 
 use super::*;
-use crate::buffer::{Batch, PrioritizedBuffer};
-use crate::ratelimit::RateLimiter;
-use crate::record::{Ack, Reject, Shape, Transition};
-use crate::sequence::{Admit, Sequences};
-use crate::snapshot::{self, Accounting};
+use crate::ipc::Ack;
 use crate::wire;
+use replay_core::buffer::{Batch, PrioritizedBuffer};
+use replay_core::ratelimit::RateLimiter;
+use replay_core::record::{Reject, Shape, Transition};
+use replay_core::sequence::{Admit, Sequences};
+use replay_core::snapshot::{self, Accounting};
 
 use proto::replay::{SampleReply, StatsReply};
 use rand::SeedableRng;
@@ -96,7 +97,7 @@ impl Refusal {
     ];
 }
 
-pub use crate::sequence::MAX_SEQ_GAP;
+pub use replay_core::sequence::MAX_SEQ_GAP;
 
 /// The buffer plus everything guarded by the same lock.
 pub struct State {
@@ -246,7 +247,7 @@ impl State {
     }
 
     /// Sample under the rate limiter; `None` when it (or the minimum size) says wait.
-    pub fn try_sample(&mut self, n: usize, beta: f32) -> Result<Option<SampleReply>, crate::BufferError> {
+    pub fn try_sample(&mut self, n: usize, beta: f32) -> Result<Option<SampleReply>, replay_core::BufferError> {
         if !self.limiter.can_sample(n as u64) || self.buffer.is_empty() {
             return Ok(None);
         }

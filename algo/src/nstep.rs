@@ -7,7 +7,7 @@
 //! **Invariant**: every one-step record pushed comes out exactly once, as the start of one n-step
 //! record, in order; an episode's end flushes its window, so no record spans two episodes.
 
-use replay::Transition;
+use replay_core::Transition;
 use std::collections::VecDeque;
 
 /// Largest n a run may ask for (the record's `horizon` is one byte; longer spans gain nothing at

@@ -1,9 +1,159 @@
-//! The temporal-difference maths of one update, pure and unit-tested alone: the per-transition
-//! discount γ^n, the target (baseline, Double DQN or count-bounded next action, clipped to the Q
-//! bounds), each head's Huber loss and its gradient with respect to Q(s, a), and the priorities
-//! the replay receives. `net::Ensemble::step` runs the networks and calls these.
+//! The update's maths in one place, pure and unit-tested alone: the TD target by mode (baseline,
+//! Double DQN, count-bounded, with the bounded target's allowed next actions), the batch a step
+//! trains on, the per-transition discount γ^n, each head's Huber loss and its gradient with
+//! respect to Q(s, a), and the priorities the replay receives. `net::Ensemble::step` runs the
+//! networks and calls these; `train::Learner::update` assembles the batch.
+//!
+//! A new target is one [`TargetMode`] arm and its case in [`TargetMode::next_action`] (plus
+//! [`TargetMode::uses_online_next`] / [`TargetMode::uses_allowed`] if it needs those inputs).
 
-use crate::net::{TargetMode, TrainBatch};
+use crate::counts::TrainCounts;
+use crate::qtable::{argmax, argmax_allowed, head_mean_var};
+use replay_core::Transition;
+
+/// How the TD target picks the next action.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TargetMode {
+    /// r + γ·Q'(s', π_rb(s')): the paper's Methods equation, with the stored next baseline action.
+    Baseline,
+    /// Double DQN: r + γ·Q'(s', argmax_a Q(s', a)), per head (the authors' code, the paper's case study).
+    Double,
+    /// Double DQN whose argmax ranges only over π_rb(s') and the actions trained at least
+    /// `target_n_thres` times at s' (N_t, the paper's count estimator): the training-count bound of
+    /// UBRL applied to the backup. An action never tried in a situation gets its Q from the network's
+    /// extrapolation, and the max over those extrapolations is what ran plain Double DQN up to the
+    /// clip (`eval calibrate`: mean Q 0.98 on baseline states whose mean return is 0.45).
+    Bounded,
+}
+
+impl TargetMode {
+    /// The target picks the next action with the online network at s' (that pass is then run).
+    pub fn uses_online_next(self) -> bool {
+        match self {
+            TargetMode::Baseline => false,
+            TargetMode::Double | TargetMode::Bounded => true,
+        }
+    }
+
+    /// The target restricts the next action to [`allowed_next`]'s mask (the batch carries one).
+    pub fn uses_allowed(self) -> bool {
+        self == TargetMode::Bounded
+    }
+
+    /// The action at s' the target bootstraps from: `online_next` is the online Q-row at s' when
+    /// [`uses_online_next`](Self::uses_online_next), `allowed` the mask when
+    /// [`uses_allowed`](Self::uses_allowed), `baseline` π_rb(s').
+    pub fn next_action(self, online_next: Option<&[f32]>, allowed: u16, baseline: usize) -> usize {
+        match (self, online_next) {
+            (TargetMode::Bounded, Some(qo)) => argmax_allowed(qo, allowed).unwrap_or(baseline),
+            (TargetMode::Double, Some(qo)) => argmax(qo),
+            _ => baseline,
+        }
+    }
+}
+
+/// The bounded target's candidates at s': π_rb(s') always, the other actions once trained at least
+/// `n_min` times there (N_t, read into `scratch`). Bit a = action a.
+pub fn allowed_next(
+    counts: &TrainCounts,
+    next_state: &[f32],
+    baseline: u8,
+    n_min: u32,
+    n_actions: usize,
+    scratch: &mut Vec<u32>,
+) -> u16 {
+    counts.count_actions(next_state, n_actions, scratch);
+    (0..n_actions)
+        .filter(|&a| scratch[a] >= n_min)
+        .fold(1u16 << baseline, |m, a| m | 1 << a)
+}
+
+/// One batch for a training step, column by column (row-major states).
+#[derive(Clone, Debug, Default)]
+pub struct TrainBatch {
+    pub states: Vec<f32>,
+    pub next_states: Vec<f32>,
+    pub actions: Vec<u8>,
+    pub rewards: Vec<f32>,
+    pub dones: Vec<bool>,
+    pub next_baseline_actions: Vec<u8>,
+    /// Decisions each transition spans (n-step returns): the bootstrap is discounted by γ^n. Empty
+    /// means every transition is one-step.
+    pub horizons: Vec<u32>,
+    /// Bootstrap masks, bit e = head e learns from this transition.
+    pub masks: Vec<u16>,
+    /// `bounded` target only: bit a = action a may be the next action at s' (one per transition).
+    pub next_allowed: Vec<u16>,
+    /// Importance-sampling weights.
+    pub weights: Vec<f32>,
+}
+
+impl TrainBatch {
+    pub fn len(&self) -> usize {
+        self.actions.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+
+    /// Refill with `items` and their importance `weights` (`obs_dim` numbers of each state). A
+    /// target that [`uses_allowed`](TargetMode::uses_allowed) gets each s′'s mask from `bound`
+    /// (the counts and the threshold). Errors name a transition of the wrong shape.
+    pub fn fill(
+        &mut self,
+        items: &[Transition],
+        weights: &[f32],
+        obs_dim: usize,
+        n_actions: usize,
+        bound: Option<(&TrainCounts, u32)>,
+        scratch: &mut Vec<u32>,
+    ) -> Result<(), String> {
+        self.clear();
+        for (t, &w) in items.iter().zip(weights) {
+            if t.obs_dim as usize != obs_dim {
+                return Err(format!(
+                    "a sampled transition has {} observation numbers, the network expects {obs_dim}",
+                    t.obs_dim
+                ));
+            }
+            self.states.extend_from_slice(&t.state[..obs_dim]);
+            self.next_states.extend_from_slice(&t.next_state[..obs_dim]);
+            self.actions.push(t.action);
+            self.rewards.push(t.reward);
+            self.dones.push(t.done != 0);
+            self.next_baseline_actions.push(t.next_baseline_action);
+            self.horizons.push(t.horizon());
+            self.masks.push(t.mask);
+            self.weights.push(w);
+            if let Some((counts, n_min)) = bound {
+                let s1 = &t.next_state[..obs_dim];
+                self.next_allowed.push(allowed_next(
+                    counts,
+                    s1,
+                    t.next_baseline_action,
+                    n_min,
+                    n_actions,
+                    scratch,
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    fn clear(&mut self) {
+        self.states.clear();
+        self.next_states.clear();
+        self.actions.clear();
+        self.rewards.clear();
+        self.dones.clear();
+        self.next_baseline_actions.clear();
+        self.horizons.clear();
+        self.masks.clear();
+        self.weights.clear();
+        self.next_allowed.clear();
+    }
+}
 
 /// Huber loss with δ = 1.
 pub fn huber(td: f32) -> f32 {
@@ -18,21 +168,6 @@ pub fn huber(td: f32) -> f32 {
 /// d huber / d td.
 pub fn huber_grad(td: f32) -> f32 {
     td.clamp(-1.0, 1.0)
-}
-
-/// The first index of the largest value.
-pub fn argmax(v: &[f32]) -> usize {
-    (0..v.len()).fold(0, |b, a| if v[a] > v[b] { a } else { b })
-}
-
-/// The argmax over the actions whose bit is set in `allowed` (ties to the lower index), if any.
-pub fn argmax_allowed(v: &[f32], allowed: u16) -> Option<usize> {
-    (0..v.len())
-        .filter(|&a| allowed >> a & 1 == 1)
-        .fold(None, |b: Option<usize>, a| match b {
-            Some(b) if v[b] >= v[a] => Some(b),
-            _ => Some(a),
-        })
 }
 
 /// γ^n for each transition's bootstrap (`horizons` empty: every transition one-step).
@@ -83,13 +218,12 @@ pub fn head_loss(
     let mut loss = 0f32;
     for i in 0..bsz {
         let row = i * a_n..(i + 1) * a_n;
-        let a_next = match (hq.online_next, mode) {
-            (Some(qo), TargetMode::Bounded) => {
-                argmax_allowed(&qo[row], batch.next_allowed[i]).unwrap_or(batch.next_baseline_actions[i] as usize)
-            }
-            (Some(qo), _) => argmax(&qo[row]),
-            (None, _) => batch.next_baseline_actions[i] as usize,
-        };
+        let allowed = batch.next_allowed.get(i).copied().unwrap_or(0);
+        let a_next = mode.next_action(
+            hq.online_next.map(|qo| &qo[row]),
+            allowed,
+            batch.next_baseline_actions[i] as usize,
+        );
         let not_done = if batch.dones[i] { 0.0 } else { 1.0 };
         let y = (batch.rewards[i] + discounts[i] * not_done * hq.target_next[i * a_n + a_next]).clamp(q_lo, q_hi);
         let a = batch.actions[i] as usize;
@@ -132,9 +266,9 @@ pub fn mean_and_head_variance(q: &[&[f32]]) -> (f32, f32) {
     }
     let (mut sum, mut var) = (0f64, 0f64);
     for i in 0..n {
-        let m = q.iter().map(|h| h[i] as f64).sum::<f64>() / e as f64;
-        sum += m;
-        var += q.iter().map(|h| (h[i] as f64 - m).powi(2)).sum::<f64>() / e as f64;
+        let (m, v) = head_mean_var(q.iter().map(|h| h[i]));
+        sum += m as f64;
+        var += v as f64;
     }
     ((sum / n as f64) as f32, (var / n as f64) as f32)
 }

@@ -12,9 +12,9 @@
 //! `actors/recent_success`.
 
 use crate::net::StepReport;
-use proto::tfevents::{EventWriter, TfEventsError};
 use std::path::Path;
 use std::time::Instant;
+use tfevents::{EventWriter, TfEventsError};
 
 /// Default: a point every 50 updates (a 300k-frame run at replay ratio 0.5 gives ~3,000 points).
 pub const DEFAULT_EVERY: u64 = 50;

@@ -15,6 +15,8 @@ pub enum StageError {
     Write(files::FileError),
     #[error(transparent)]
     Net(#[from] crate::net::NetError),
+    #[error("no stage checkpoints under {}", .0.display())]
+    NoStages(PathBuf),
 }
 
 /// Metadata written next to every stage's tensors.
@@ -53,6 +55,15 @@ pub fn stage_dirs(run_dir: &Path) -> Vec<PathBuf> {
         .collect();
     v.sort();
     v
+}
+
+/// [`stage_dirs`], where none is an error that says where it looked (for commands that read stages).
+pub fn require_stage_dirs(run_dir: &Path) -> Result<Vec<PathBuf>, StageError> {
+    let v = stage_dirs(run_dir);
+    if v.is_empty() {
+        return Err(StageError::NoStages(run_dir.join("stages")));
+    }
+    Ok(v)
 }
 
 /// Write one stage: tensors, counts (and the counted keys), then `meta.json` last (its presence

@@ -9,7 +9,7 @@ use crate::nstep::NStep;
 use crate::ubrl::{explore, ExploreBranch, ExploreParams, Held};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use replay::Transition;
+use replay_core::Transition;
 use sim::{episode_seed, Episode, Outcome, Scenario};
 
 /// The weights and counts an actor acts with, and the version they carry.

@@ -128,7 +128,7 @@ impl SumMinTree {
         for level in 1..=self.depth() {
             let row = &self.sum[level];
             for node in out.iter() {
-                crate::buffer::prefetch_line(row.as_ptr().wrapping_add(*node * FAN));
+                prefetch(row.as_ptr().wrapping_add(*node * FAN), 1);
             }
             for (node, u) in out.iter_mut().zip(rem.iter_mut()) {
                 let c = *node * FAN;
@@ -161,8 +161,8 @@ impl SumMinTree {
         scratch.dedup();
         for level in (0..d).rev() {
             for &k in scratch.iter() {
-                crate::buffer::prefetch_line(self.sum[level + 1].as_ptr().wrapping_add(k * FAN));
-                crate::buffer::prefetch_line(self.min[level + 1].as_ptr().wrapping_add(k * FAN));
+                prefetch(self.sum[level + 1].as_ptr().wrapping_add(k * FAN), 1);
+                prefetch(self.min[level + 1].as_ptr().wrapping_add(k * FAN), 1);
             }
             for &k in scratch.iter() {
                 self.repair(level, k);
@@ -188,6 +188,22 @@ impl SumMinTree {
             })
         })
     }
+}
+
+/// Hint the CPU to start loading `bytes` bytes at `p` into cache. Sampling reads 64 random items from
+/// a buffer far larger than any cache; issuing every load before using any of them turns 64
+/// sequential DRAM latencies into one.
+#[inline(always)]
+pub(crate) fn prefetch<T>(p: *const T, bytes: usize) {
+    #[cfg(target_arch = "x86_64")]
+    for off in (0..bytes).step_by(64) {
+        // SAFETY: prefetch never faults, even on an invalid address; SSE is baseline on x86_64.
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>((p as *const i8).wrapping_add(off))
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (p, bytes);
 }
 
 #[cfg(test)]

@@ -14,7 +14,7 @@
 mod checkpoint;
 mod kernels;
 
-use crate::td;
+use crate::td::{self, TargetMode, TrainBatch};
 use kernels::{add_prior, head_backward, head_forward, infer_rows, sum_sq};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -75,22 +75,6 @@ pub fn identity_input() -> [[f32; 2]; OBS_MAX] {
     [[1.0, 0.0]; OBS_MAX]
 }
 
-/// How the TD target picks the next action.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum TargetMode {
-    /// r + γ·Q'(s', π_rb(s')): the paper's Methods equation, with the stored next baseline action.
-    Baseline,
-    /// Double DQN: r + γ·Q'(s', argmax_a Q(s', a)), per head (the authors' code, the paper's case study).
-    Double,
-    /// Double DQN whose argmax ranges only over π_rb(s') and the actions trained at least
-    /// `bound_n_thres` times at s' (N_t, the paper's count estimator): the training-count bound of
-    /// UBRL applied to the backup. An action never tried in a situation gets its Q from the network's
-    /// extrapolation, and the max over those extrapolations is what ran plain Double DQN up to the
-    /// clip (`eval calibrate`: mean Q 0.98 on baseline states whose mean return is 0.45).
-    Bounded,
-}
-
 /// Optimizer and TD settings (paper Table I; Adam ε and clipping from the authors' code).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -112,8 +96,10 @@ pub struct TrainConfig {
     /// so every true Q-value lies in [0, 1]; without the clip, bootstrapping at γ = 0.995 drifted to
     /// Q ≈ 3 within 20k frames in Double-DQN mode.
     pub q_bounds: [f32; 2],
-    /// `bounded` target: N_t(s', a) must reach this for a to be a candidate next action.
-    pub bound_n_thres: u32,
+    /// The bounded target's count: N_t(s', a) must reach this for a to be a candidate next action
+    /// of the backup. Named `bound_n_thres` in older configs.
+    #[serde(alias = "bound_n_thres")]
+    pub target_n_thres: u32,
 }
 
 impl Default for TrainConfig {
@@ -129,7 +115,7 @@ impl Default for TrainConfig {
             target_tau: 0.005,
             target_mode: TargetMode::Bounded,
             q_bounds: [0.0, 1.0],
-            bound_n_thres: 40,
+            target_n_thres: 40,
         }
     }
 }
@@ -225,16 +211,13 @@ impl Head {
         let (d, a_n, affine) = (dims(cfg), cfg.n_actions, &cfg.input_affine);
         // The states come first in `both`, so the stored layer inputs the backward pass reads
         // are their rows.
-        let (mut q, mut qo) = match pass.mode {
-            TargetMode::Double | TargetMode::Bounded => {
-                let mut q = head_forward(&self.online, &d, affine, &pass.both, 2 * bsz, &mut self.acts);
-                let qo = q.split_off(bsz * a_n);
-                (q, Some(qo))
-            }
-            TargetMode::Baseline => (
-                head_forward(&self.online, &d, affine, &batch.states, bsz, &mut self.acts),
-                None,
-            ),
+        let (mut q, mut qo) = if pass.mode.uses_online_next() {
+            let mut q = head_forward(&self.online, &d, affine, &pass.both, 2 * bsz, &mut self.acts);
+            let qo = q.split_off(bsz * a_n);
+            (q, Some(qo))
+        } else {
+            let q = head_forward(&self.online, &d, affine, &batch.states, bsz, &mut self.acts);
+            (q, None)
         };
         let mut scratch: [Vec<f32>; LAYERS] = Default::default();
         let mut qt = head_forward(&self.target, &d, affine, &batch.next_states, bsz, &mut scratch);
@@ -318,35 +301,6 @@ impl Head {
     }
 }
 
-/// One batch for a training step, column by column (row-major states).
-#[derive(Clone, Debug, Default)]
-pub struct TrainBatch {
-    pub states: Vec<f32>,
-    pub next_states: Vec<f32>,
-    pub actions: Vec<u8>,
-    pub rewards: Vec<f32>,
-    pub dones: Vec<bool>,
-    pub next_baseline_actions: Vec<u8>,
-    /// Decisions each transition spans (n-step returns): the bootstrap is discounted by γ^n. Empty
-    /// means every transition is one-step.
-    pub horizons: Vec<u32>,
-    /// Bootstrap masks, bit e = head e learns from this transition.
-    pub masks: Vec<u16>,
-    /// `bounded` target only: bit a = action a may be the next action at s' (one per transition).
-    pub next_allowed: Vec<u16>,
-    /// Importance-sampling weights.
-    pub weights: Vec<f32>,
-}
-
-impl TrainBatch {
-    pub fn len(&self) -> usize {
-        self.actions.len()
-    }
-    pub fn is_empty(&self) -> bool {
-        self.actions.is_empty()
-    }
-}
-
 /// What one update reports.
 #[derive(Clone, Debug, Default)]
 pub struct StepReport {
@@ -405,7 +359,7 @@ impl Ensemble {
                 cfg.prior_scale, cfg.prior_hidden
             )));
         }
-        if train.target_mode == TargetMode::Bounded && cfg.n_actions > 16 {
+        if train.target_mode.uses_allowed() && cfg.n_actions > 16 {
             return Err(NetError::Config(format!(
                 "the bounded target keeps next-action masks in 16 bits, but the planner gives {} actions \
                  (use target_mode = \"double\" or \"baseline\", or fewer candidates)",
@@ -518,10 +472,12 @@ impl Ensemble {
             mode: self.train.target_mode,
             bounds: self.train.q_bounds,
             discounts: td::discounts(self.train.gamma, &batch.horizons, bsz),
-            // Double DQN runs the online network on states and next states in one pass.
-            both: match self.train.target_mode {
-                TargetMode::Double | TargetMode::Bounded => [batch.states.as_slice(), &batch.next_states].concat(),
-                TargetMode::Baseline => Vec::new(),
+            // A target that picks the next action online runs the online network on states and
+            // next states in one pass.
+            both: if self.train.target_mode.uses_online_next() {
+                [batch.states.as_slice(), &batch.next_states].concat()
+            } else {
+                Vec::new()
             },
         };
         // Phase 1 (parallel over heads): forward, TD errors, backward.
@@ -574,9 +530,10 @@ impl Ensemble {
                 batch.horizons.len()
             )));
         }
-        if self.train.target_mode == TargetMode::Bounded && batch.next_allowed.len() != bsz {
+        if self.train.target_mode.uses_allowed() && batch.next_allowed.len() != bsz {
             return Err(NetError::Config(format!(
-                "the bounded target needs one allowed-action mask per transition, got {} for {bsz}",
+                "the {:?} target needs one allowed-action mask per transition, got {} for {bsz}",
+                self.train.target_mode,
                 batch.next_allowed.len()
             )));
         }
@@ -598,7 +555,7 @@ impl Ensemble {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::td::argmax_allowed;
+    use crate::qtable::argmax_allowed;
 
     /// Checkpoints, weight broadcasts and resumes all load through `from_bytes`: a non-finite value
     /// anywhere is refused, naming the tensor.

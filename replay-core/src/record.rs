@@ -55,21 +55,6 @@ pub struct Transition {
 
 const _: () = assert!(std::mem::size_of::<Transition>() == 312);
 
-/// The service's acknowledgement to one publisher: everything of `incarnation` below `next_seq`
-/// has arrived, and everything below `durable_seq` is in the last snapshot written (a restart
-/// restores it; the publisher keeps the rest to send again). Published on `<service>/acks`,
-/// latest value wins.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-#[repr(C)]
-pub struct Ack {
-    pub next_seq: u64,
-    pub durable_seq: u64,
-    pub actor_id: u32,
-    pub incarnation: u32,
-}
-
-const _: () = assert!(std::mem::size_of::<Ack>() == 24);
-
 impl Default for Transition {
     fn default() -> Self {
         Transition {

@@ -8,7 +8,7 @@
 //! whole records; `flush` pushes them to the OS), so a reader of a live file sees at most one
 //! partial trailing record, reported as [`TruncatedTail`](TfEventsError::TruncatedTail).
 
-use crate::tensorboard::{event, summary, Event, Summary};
+use pb::{event, summary, Event, Summary};
 use prost::Message;
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -222,6 +222,58 @@ impl EventWriter {
 impl Drop for EventWriter {
     fn drop(&mut self) {
         let _ = self.file.flush();
+    }
+}
+
+/// The part of TensorFlow's `Event` and `Summary` (tensorflow/core/util/event.proto and
+/// tensorflow/core/framework/summary.proto) that scalar curves use, with their field numbers, so
+/// TensorBoard and any TFRecord reader read these files. Declared with prost's derive rather than
+/// generated: three messages do not need a build script.
+pub mod pb {
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct Event {
+        /// Seconds since the Unix epoch.
+        #[prost(double, tag = "1")]
+        pub wall_time: f64,
+        #[prost(int64, tag = "2")]
+        pub step: i64,
+        #[prost(oneof = "event::What", tags = "3, 5")]
+        pub what: Option<event::What>,
+    }
+
+    pub mod event {
+        #[derive(Clone, PartialEq, prost::Oneof)]
+        pub enum What {
+            /// "brain.Event:2" in a file's first event.
+            #[prost(string, tag = "3")]
+            FileVersion(String),
+            #[prost(message, tag = "5")]
+            Summary(super::Summary),
+        }
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct Summary {
+        #[prost(message, repeated, tag = "1")]
+        pub value: Vec<summary::Value>,
+    }
+
+    pub mod summary {
+        #[derive(Clone, PartialEq, prost::Message)]
+        pub struct Value {
+            #[prost(string, tag = "1")]
+            pub tag: String,
+            #[prost(oneof = "value::Value", tags = "2")]
+            pub value: Option<value::Value>,
+        }
+
+        pub mod value {
+            #[derive(Clone, PartialEq, prost::Oneof)]
+            pub enum Value {
+                #[prost(float, tag = "2")]
+                SimpleValue(f32),
+            }
+        }
     }
 }
 

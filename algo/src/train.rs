@@ -6,14 +6,15 @@
 
 use crate::config::{beta_at, updates_due, RunConfig};
 use crate::counts::{CountWhat, KeySet, TrainCounts};
-use crate::net::{Ensemble, StepReport, TrainBatch};
+use crate::curves::{LearnerTb, RunPoint};
+use crate::net::{Ensemble, StepReport};
 use crate::rollout::{ModelRef, Worker, WorkerState};
 use crate::stage::{stage_dir, stage_dirs, Stage, StageMeta};
-use crate::telemetry::{LearnerTb, RunPoint};
+use crate::td::TrainBatch;
 use crate::ubrl::ExploreBranch;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use replay::{Batch, BufferConfig, PrioritizedBuffer, Transition};
+use replay_core::{Batch, BufferConfig, PrioritizedBuffer, Transition};
 use serde::{Deserialize, Serialize};
 use sim::{Config, Outcome, Scenario};
 use std::collections::VecDeque;
@@ -33,13 +34,15 @@ pub enum TrainError {
     #[error(transparent)]
     Counts(#[from] crate::counts::CountError),
     #[error(transparent)]
-    Buffer(#[from] replay::BufferError),
+    Buffer(#[from] replay_core::BufferError),
     #[error("cannot resume: {0}")]
     Resume(String),
     #[error("tensorboard curve: {0}")]
-    Tb(#[from] proto::tfevents::TfEventsError),
+    Tb(#[from] tfevents::TfEventsError),
     #[error("cannot write {path}: {source}")]
     Io { path: String, source: std::io::Error },
+    #[error(transparent)]
+    File(#[from] files::FileError),
 }
 
 /// Progress callback data.
@@ -118,14 +121,6 @@ fn log_row(p: &Progress, beta: f32) -> String {
         d.mean_weight,
         d.mean_abs_td
     )
-}
-
-/// Write `bytes` atomically and durably ([`files::write_atomic`]).
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
-    files::write_atomic(path, bytes).map_err(|e| TrainError::Io {
-        path: path.display().to_string(),
-        source: std::io::Error::other(e.to_string()),
-    })
 }
 
 /// The learning half of Alg. 1, shared by the single-process trainer and the `learner` process:
@@ -211,47 +206,16 @@ impl Learner {
             )));
         }
         let d = self.net.cfg.obs_dim;
-        let tb = &mut self.tb;
-        tb.states.clear();
-        tb.next_states.clear();
-        tb.actions.clear();
-        tb.rewards.clear();
-        tb.dones.clear();
-        tb.next_baseline_actions.clear();
-        tb.horizons.clear();
-        tb.masks.clear();
-        tb.weights.clear();
-        tb.next_allowed.clear();
-        let bounded = self.net.train.target_mode == crate::net::TargetMode::Bounded;
-        let n_actions = self.net.cfg.n_actions;
-        for (t, &w) in items.iter().zip(weights) {
-            if t.obs_dim as usize != d {
-                return Err(TrainError::Config(format!(
-                    "a sampled transition has {} observation numbers, the network expects {d}",
-                    t.obs_dim
-                )));
-            }
-            tb.states.extend_from_slice(&t.state[..d]);
-            tb.next_states.extend_from_slice(&t.next_state[..d]);
-            tb.actions.push(t.action);
-            tb.rewards.push(t.reward);
-            tb.dones.push(t.done != 0);
-            tb.next_baseline_actions.push(t.next_baseline_action);
-            tb.horizons.push(t.horizon());
-            tb.masks.push(t.mask);
-            tb.weights.push(w);
-            if bounded {
-                // π_rb(s') is always a candidate; the others once trained often enough at s'.
-                self.counts
-                    .count_actions(&t.next_state[..d], n_actions, &mut self.next_counts);
-                let n_min = self.net.train.bound_n_thres;
-                let allowed = (0..n_actions)
-                    .filter(|&a| self.next_counts[a] >= n_min)
-                    .fold(1u16 << t.next_baseline_action, |m, a| m | 1 << a);
-                tb.next_allowed.push(allowed);
-            }
-        }
-        let rep = self.net.step(tb)?;
+        let bound = self
+            .net
+            .train
+            .target_mode
+            .uses_allowed()
+            .then_some((&self.counts, self.net.train.target_n_thres));
+        self.tb
+            .fill(items, weights, d, self.net.cfg.n_actions, bound, &mut self.next_counts)
+            .map_err(TrainError::Config)?;
+        let rep = self.net.step(&self.tb)?;
         // N_t counts training uses, or stored samples the first time they are trained (counted once
         // the update has succeeded).
         let samples = self.counts.config().count == CountWhat::Samples;
@@ -543,8 +507,8 @@ impl Single {
             rl_steps: self.rl_steps,
             steps: self.steps,
         };
-        write_atomic(&dir.join(BUFFER_FILE), &self.buffer.encode())?;
-        write_atomic(
+        files::write_atomic(&dir.join(BUFFER_FILE), &self.buffer.encode())?;
+        files::write_atomic(
             &dir.join(RESUME_FILE),
             &serde_json::to_vec(&rs).expect("resume state serialises"),
         )?;
@@ -604,7 +568,7 @@ mod tests {
     /// (s', a) pairs are trained often enough, they join.
     #[test]
     fn bounded_masks_follow_the_count_table() {
-        use crate::net::TargetMode;
+        use crate::td::TargetMode;
         let cfg = NetConfig {
             heads: 3,
             hidden: 8,
@@ -626,7 +590,7 @@ mod tests {
         let learner = |mode| {
             let train = TrainConfig {
                 target_mode: mode,
-                bound_n_thres: 3,
+                target_n_thres: 3,
                 ..Default::default()
             };
             let counts = TrainCounts::new(CountConfig::default(), 4).unwrap();

@@ -3,7 +3,7 @@
 //! snapshot encoding. Pure: no IO, no clocks; randomness comes from the caller's generator.
 
 use crate::record::Transition;
-use crate::sumtree::SumMinTree;
+use crate::sumtree::{prefetch, SumMinTree};
 use rand::Rng;
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -76,28 +76,6 @@ pub struct Batch {
 }
 
 const EMPTY: u64 = u64::MAX;
-
-/// Hint the CPU to start loading `bytes` bytes at `p` into cache. Sampling reads 64 random items from
-/// a buffer far larger than any cache; issuing every load before using any of them turns 64
-/// sequential DRAM latencies into one.
-/// Prefetch the cache line at `p`.
-#[inline(always)]
-pub(crate) fn prefetch_line<T>(p: *const T) {
-    prefetch(p, 1)
-}
-
-#[inline(always)]
-fn prefetch<T>(p: *const T, bytes: usize) {
-    #[cfg(target_arch = "x86_64")]
-    for off in (0..bytes).step_by(64) {
-        // SAFETY: prefetch never faults, even on an invalid address; SSE is baseline on x86_64.
-        unsafe {
-            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>((p as *const i8).wrapping_add(off))
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = (p, bytes);
-}
 
 #[derive(Clone, Debug)]
 pub struct PrioritizedBuffer {

@@ -68,7 +68,7 @@ pub struct CountConfig {
     pub bins: u32,
     /// Query a box of ±radius cells around the pair (0 = the pair's own cell).
     pub radius: u32,
-    /// Other vehicles' numbers (every dimension from `sim::obs::EGO_DIMS` on) are counted in cells
+    /// Other vehicles' numbers (every dimension from `sim::config::EGO_DIMS` on) are counted in cells
     /// this many times wider than the ego's; it must divide `bins`. 1 = every dimension alike (the
     /// paper). `eval sweep --param vehicle_step` re-bins a trained table this way, which measures
     /// what a coarser bound over the traffic admits (see ARCHITECTURE, Training counts).
@@ -238,7 +238,7 @@ impl TrainCounts {
         let step = self.cfg.vehicle_step as f32;
         for (k, &v) in s.iter().take(self.obs_dim).enumerate() {
             c[k] = ((v.clamp(0.0, 1.0) * b).floor()).min(b - 1.0);
-            if k >= sim::obs::EGO_DIMS {
+            if k >= sim::config::EGO_DIMS {
                 c[k] = (c[k] / step).floor();
             }
         }
@@ -314,7 +314,7 @@ impl TrainCounts {
         let f = (vehicle_step / old) as u16;
         for (k, &n) in &self.cells {
             let mut c = *k;
-            for v in c.iter_mut().take(self.obs_dim).skip(sim::obs::EGO_DIMS) {
+            for v in c.iter_mut().take(self.obs_dim).skip(sim::config::EGO_DIMS) {
                 *v /= f;
             }
             *t.cells.entry(c).or_insert(0) += n;
@@ -409,7 +409,7 @@ impl TrainCounts {
             let a = o + 2 * obs_dim;
             c[CELL_DIMS - 1] = u16::from_le_bytes(body[a..a + 2].try_into().unwrap());
             let outside = c.iter().take(obs_dim).enumerate().any(|(k, &v)| {
-                let cells = if k >= sim::obs::EGO_DIMS {
+                let cells = if k >= sim::config::EGO_DIMS {
                     cfg.bins / cfg.vehicle_step
                 } else {
                     cfg.bins

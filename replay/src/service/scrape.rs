@@ -13,7 +13,7 @@
 //! calls that had to wait), `ubrl_replay_sample_seconds` and
 //! `ubrl_replay_update_priorities_seconds` (histograms).
 
-use crate::service::Shared;
+use super::Shared;
 use std::time::Duration;
 
 /// What a scrape reads first.

@@ -123,8 +123,8 @@ impl RunConfig {
         if !(0.0..=1.0).contains(&self.bootstrap_p) || !(0.0..=1.0).contains(&self.beta_start) {
             return bad("bootstrap_p and beta_start must lie in [0, 1]".into());
         }
-        if self.heads == 0 || self.heads > replay::HEADS_MAX {
-            return bad(format!("heads must be in 1..={}", replay::HEADS_MAX));
+        if self.heads == 0 || self.heads > replay_core::HEADS_MAX {
+            return bad(format!("heads must be in 1..={}", replay_core::HEADS_MAX));
         }
         if self.beta_frames == 0 {
             return bad("beta_frames must be positive".into());
@@ -194,24 +194,16 @@ pub fn updates_due(run: &RunConfig, frames: u64) -> u64 {
     }
 }
 
-/// The replay service settings a run needs (TOML for `replay serve --config`): capacity, α and
-/// heads from the run, the scenario's shapes, and a samples-per-insert limit of
-/// `replay_ratio × batch_size` with about 1,000 frames of slack (so actors cannot outrun the learner
-/// by more, yet neither side waits on the other's round trips, as it did with 64),
-/// and a short shared-memory queue (8 samples per actor) so a held-back push blocks the actor instead
-/// of piling up stale transitions.
-pub fn replay_config_toml(run: &RunConfig, sc: &Config) -> String {
-    let spi = run.replay_ratio * run.batch_size as f64;
-    let max_batch = (run.batch_size * 4).max(64);
-    let error_buffer = spi.max(1.0) + max_batch as f64 + 1000.0 * spi.max(1.0);
-    format!(
-        "capacity = {}\nalpha = {}\nsamples_per_insert = {spi}\nmin_size_to_sample = {}\nerror_buffer = {error_buffer}\nmax_sample_batch = {max_batch}\nsubscriber_buffer = 8\nobs_dim = {}\nn_actions = {}\nn_heads = {}\nseed = {}\n",
-        run.capacity,
-        run.alpha,
-        run.learning_starts.max(run.batch_size as u64),
-        sc.obs_dim(),
-        sc.n_actions(),
-        run.heads,
-        run.seed
-    )
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Stages and run files written before the thresholds were renamed still load.
+    #[test]
+    fn the_thresholds_older_names_still_load() {
+        let old: RunConfig = toml::from_str("[explore]\nn_thres = 12\n[train]\nbound_n_thres = 7\n").unwrap();
+        assert_eq!((old.explore.gate_n_thres, old.train.target_n_thres), (12, 7));
+        let new: RunConfig = toml::from_str("[explore]\ngate_n_thres = 12\n[train]\ntarget_n_thres = 7\n").unwrap();
+        assert_eq!(old, new);
+    }
 }

@@ -2,11 +2,10 @@
 //! and the lattice-guarded exploration rule (Alg. 1). Pure functions of a Q table (heads × actions),
 //! the baseline action and the training counts.
 
+use crate::qtable::argmax;
+pub use crate::qtable::{mean_var, QTable};
 use rand::Rng;
 use serde::Serialize;
-
-/// Q-values of every head for every action at one state: `q[head][action]`.
-pub type QTable<'a> = &'a [Vec<f32>];
 
 /// Thresholds of the bound.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
@@ -14,7 +13,8 @@ pub type QTable<'a> = &'a [Vec<f32>];
 pub struct UbrlParams {
     /// P_o must exceed this (the share of heads that prefer a_rl to a_rb). 1 ⇒ never RL.
     pub p_thres: f32,
-    /// Both N_t(s, a_rl) and N_t(s, a_rb) must reach this.
+    /// The deployment bound (the paper's n_thres): both N_t(s, a_rl) and N_t(s, a_rb) must reach
+    /// this for UBRL to take the RL action.
     pub n_thres: u32,
     /// Deployment guard (not in the paper; off by default): the RL action must also pass the
     /// planner's own collision check against constant-velocity predictions over the horizon, as
@@ -115,13 +115,6 @@ impl Decision {
     }
 }
 
-pub fn mean_var(q: QTable, a: usize) -> (f32, f32) {
-    let n = q.len() as f32;
-    let mean = q.iter().map(|h| h[a]).sum::<f32>() / n;
-    let var = q.iter().map(|h| (h[a] - mean).powi(2)).sum::<f32>() / n;
-    (mean, var)
-}
-
 /// a_rl by vote: the action the most heads rate strictly above a_rb. Ties go to the higher mean Q,
 /// then to the lower index; a_rb itself gets no votes, so with no vote at all a_rl = a_rb.
 pub fn vote(q: QTable, a_rb: usize) -> (usize, u32) {
@@ -198,11 +191,8 @@ pub fn decide_guarded(
 
 /// The paper's DRL comparison policy: argmax of the heads' mean Q (ties to the lower index).
 pub fn drl_action(q: QTable) -> usize {
-    let n_actions = q[0].len();
-    (0..n_actions)
-        .map(|a| (a, mean_var(q, a).0))
-        .fold((0, f32::NEG_INFINITY), |b, (a, m)| if m > b.1 { (a, m) } else { b })
-        .0
+    let means: Vec<f32> = (0..q[0].len()).map(|a| mean_var(q, a).0).collect();
+    argmax(&means)
 }
 
 /// Exploration settings (paper Alg. 1 and Table I).
@@ -211,8 +201,10 @@ pub fn drl_action(q: QTable) -> usize {
 pub struct ExploreParams {
     /// Variance threshold on Q(s, a_rb) across heads (the authors threshold the variance: 0.05).
     pub sigma_thres: f32,
-    /// N_t(s, a_rb) must exceed this (the authors used 30 while training).
-    pub n_thres: u32,
+    /// The gate's count: N_t(s, a_rb) must exceed this before exploration leaves the baseline
+    /// (the authors used 30 while training). Named `n_thres` in older configs.
+    #[serde(alias = "n_thres")]
+    pub gate_n_thres: u32,
     /// ε-greedy schedule: ε = max(eps_end, eps_start · (1 − frames / eps_frames)).
     pub eps_start: f32,
     pub eps_end: f32,
@@ -250,7 +242,7 @@ impl Default for ExploreParams {
     fn default() -> Self {
         ExploreParams {
             sigma_thres: 0.05,
-            n_thres: 30,
+            gate_n_thres: 30,
             eps_start: 0.2,
             eps_end: 0.01,
             eps_frames: 300_000,
@@ -279,7 +271,7 @@ pub enum ExploreBranch {
 }
 
 /// Lattice-guarded exploration: the baseline action until the ensemble agrees on Q(s, a_rb)
-/// (variance below `sigma_thres`) and the pair has been trained more than `n_thres` times; then
+/// (variance below `sigma_thres`) and the pair has been trained more than `gate_n_thres` times; then
 /// ε-greedy on the episode's head `k`. `held` carries a random action still being held across
 /// decisions (`None` at an episode's start); a hold runs its course whatever the gate says.
 #[allow(clippy::too_many_arguments)]
@@ -301,7 +293,7 @@ pub fn explore(
         return ((h.action as usize).min(q[0].len() - 1), ExploreBranch::Random);
     }
     let (_, var) = mean_var(q, a_rb);
-    let open = var < p.sigma_thres && n_rb > p.n_thres;
+    let open = var < p.sigma_thres && n_rb > p.gate_n_thres;
     let hold = p.hold.max(1);
     let start = p.epsilon(frames) * 2.0 / (hold + 1) as f32;
     if (open || p.eps_mode == EpsMode::Always) && rng.gen::<f32>() < start {
@@ -320,9 +312,7 @@ pub fn explore(
     if !open {
         return (a_rb, ExploreBranch::Baseline);
     }
-    let head = &q[k];
-    let a = (0..head.len()).fold(0, |b, a| if head[a] > head[b] { a } else { b });
-    (a, ExploreBranch::Greedy)
+    (argmax(&q[k]), ExploreBranch::Greedy)
 }
 
 #[cfg(test)]
