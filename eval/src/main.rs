@@ -443,27 +443,7 @@ fn dispatch(cli: Cli) -> Result<()> {
         wait,
     } = &cli.cmd
     {
-        if let Some(p) = &cli.config {
-            bail!(
-                "--config {} has no effect on `protocol`: it evaluates the scenario the run recorded",
-                p.display()
-            );
-        }
-        if *wait {
-            wait_for_budget(run);
-        }
-        let t0 = Instant::now();
-        for args in protocol_steps(run, episodes.0, *held_out) {
-            eprintln!("== {}", args.join(" "));
-            let step = Cli::try_parse_from(&args).with_context(|| format!("protocol step {args:?}"))?;
-            dispatch(step).with_context(|| format!("`{}`", args.join(" ")))?;
-        }
-        println!(
-            "evaluation took {:.0} s; report: {}",
-            t0.elapsed().as_secs_f64(),
-            run.join("REPORT.md").display()
-        );
-        return Ok(());
+        return protocol(cli.config.as_deref(), run, episodes.0, *held_out, *wait);
     }
     let uses_config = matches!(
         cli.cmd,
@@ -477,35 +457,16 @@ fn dispatch(cli: Cli) -> Result<()> {
     }
     let sc = load_scenario(cli.config.as_deref())?;
     match cli.cmd {
-        Cmd::Baseline { paired, policy, json } => baseline(&sc, paired, policy, json)?,
-        Cmd::Trajectories { seed, step, json } => {
-            let dump = eval::dump_trajectories(&sc, seed, step)?;
-            write_json(&json, &dump)?;
-            println!(
-                "decision {} of seed {}: {} candidates, baseline picks {}; wrote {}",
-                dump.step,
-                seed,
-                dump.candidates.len(),
-                dump.baseline_action,
-                json.display()
-            );
-        }
+        Cmd::Baseline { paired, policy, json } => baseline(&sc, paired, policy, json),
+        Cmd::Trajectories { seed, step, json } => trajectories(&sc, seed, step, &json),
         Cmd::Stages {
             run,
             paired,
             ubrl,
             json,
             world,
-        } => {
-            let worlds = eval::World::parse_list(&world).map_err(anyhow::Error::msg)?;
-            if worlds.len() > 1 && json.is_some() {
-                bail!("--json names one file; with several worlds each writes stages_<world>.json");
-            }
-            for w in &worlds {
-                stages(&run, &paired, &ubrl, json.clone(), w)?;
-            }
-        }
-        Cmd::Heldout(h) => heldout(&h)?,
+        } => stages_in(&run, &paired, &ubrl, json, &world),
+        Cmd::Heldout(h) => heldout(&h),
         Cmd::Flips {
             run,
             stage,
@@ -513,7 +474,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             paired,
             ubrl,
             draw,
-        } => flips(&run, &stage, &world, &paired, &ubrl, draw)?,
+        } => flips(&run, &stage, &world, &paired, &ubrl, draw),
         Cmd::Sweep {
             run,
             stage,
@@ -521,40 +482,14 @@ fn dispatch(cli: Cli) -> Result<()> {
             values,
             paired,
             ubrl,
-        } => {
-            let (episodes, seed, threads) = paired.checked(&run_scenario(&run, &eval::World::Trained)?)?;
-            let values = if values.is_empty() {
-                param.default_values()
-            } else {
-                values
-            };
-            let fixed = ubrl.params()?;
-            let sw = eval::sweep::sweep(&run, &stage, param, &values, episodes, seed, threads, fixed, |w| {
-                progress(episodes, w)
-            })?;
-            print!("{}", sw.render());
-            println!("{}", eval::outputs::sweep(&run, param, &sw)?);
-        }
-        Cmd::Calibrate { run, paired } => {
-            let (episodes, seed, threads) = paired.checked(&run_scenario(&run, &eval::World::Trained)?)?;
-            let rows = eval::calibrate::calibrate(&run, episodes, seed, threads, |w| progress(episodes, w))?;
-            print!("{}", eval::calibrate::render(&rows));
-            println!("{}", eval::outputs::calibrate(&run, &rows)?);
-        }
+        } => sweep(&run, &stage, param, values, &paired, &ubrl),
+        Cmd::Calibrate { run, paired } => calibrate(&run, &paired),
         Cmd::Deviations {
             run,
             stage,
             every,
             paired,
-        } => {
-            let (episodes, seed, threads) = paired.checked(&run_scenario(&run, &eval::World::Trained)?)?;
-            let dir = eval::sweep::resolve_stages(&run, &[stage])?.remove(0);
-            let pb = progress(episodes, "deviations");
-            let d = eval::deviations::deviations(&dir, episodes, seed, every, threads, || pb.inc(1))?;
-            pb.finish_and_clear();
-            print!("{}", d.render());
-            println!("{}", eval::outputs::deviations(&run, &d)?);
-        }
+        } => deviations(&run, stage, every, &paired),
         Cmd::Cases {
             run,
             episodes,
@@ -564,6 +499,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             let c = eval::cases::cases(&run, episodes, seed, n_thres)?;
             print!("{}", c.render());
             println!("{}", eval::outputs::cases(&run, &c)?);
+            Ok(())
         }
         Cmd::Render {
             run,
@@ -572,38 +508,133 @@ fn dispatch(cli: Cli) -> Result<()> {
             policy,
             ubrl,
             out,
-        } => render(&run, stage, seed, policy, ubrl, &out)?,
-        Cmd::Q { run, stage, obs, json } => {
-            let dir = eval::sweep::resolve_stages(&run, &[stage])?.remove(0);
-            let d = eval::q::q_at(&dir, &obs)?;
-            print!("{}", d.render());
-            if let Some(p) = json {
-                write_json(&p, &d)?;
-                println!("wrote {}", p.display());
-            }
-        }
-        Cmd::Report { run } => {
-            let p = eval::report::write(&run)?;
-            print!(
-                "{}",
-                std::fs::read_to_string(&p)?
-                    .lines()
-                    .take(14)
-                    .collect::<Vec<_>>()
-                    .join("\n")
-            );
-            println!("\nwrote {}", p.display());
-        }
-        Cmd::Library { out } => {
-            let Some(lib) = sc.library() else {
-                bail!("the scenario is open traffic; set [scenario] kind = \"cases\" in --config");
-            };
-            files::write_atomic(&out, lib.to_toml().as_bytes())?;
-            println!("{} cases ({}); wrote {}", lib.cases.len(), lib.name, out.display());
-        }
-        Cmd::Bench { seconds, json } => bench(&sc, seconds, json)?,
+        } => render(&run, stage, seed, policy, ubrl, &out),
+        Cmd::Q { run, stage, obs, json } => q(&run, stage, &obs, json),
+        Cmd::Report { run } => report(&run),
+        Cmd::Library { out } => library(&sc, &out),
+        Cmd::Bench { seconds, json } => bench(&sc, seconds, json),
         Cmd::Protocol { .. } => unreachable!("handled above"),
     }
+}
+
+/// `eval protocol`: the paper's whole evaluation, one step after another.
+fn protocol(config: Option<&Path>, run: &Path, episodes: Option<usize>, held_out: bool, wait: bool) -> Result<()> {
+    if let Some(p) = config {
+        bail!(
+            "--config {} has no effect on `protocol`: it evaluates the scenario the run recorded",
+            p.display()
+        );
+    }
+    if wait {
+        wait_for_budget(run);
+    }
+    let t0 = Instant::now();
+    for args in protocol_steps(run, episodes, held_out) {
+        eprintln!("== {}", args.join(" "));
+        let step = Cli::try_parse_from(&args).with_context(|| format!("protocol step {args:?}"))?;
+        dispatch(step).with_context(|| format!("`{}`", args.join(" ")))?;
+    }
+    println!(
+        "evaluation took {:.0} s; report: {}",
+        t0.elapsed().as_secs_f64(),
+        run.join("REPORT.md").display()
+    );
+    Ok(())
+}
+
+fn trajectories(sc: &sim::Scenario, seed: u64, step: u32, json: &Path) -> Result<()> {
+    let dump = eval::dump_trajectories(sc, seed, step)?;
+    write_json(json, &dump)?;
+    println!(
+        "decision {} of seed {}: {} candidates, baseline picks {}; wrote {}",
+        dump.step,
+        seed,
+        dump.candidates.len(),
+        dump.baseline_action,
+        json.display()
+    );
+    Ok(())
+}
+
+/// `eval stages` over one world or a list of them.
+fn stages_in(run: &Path, paired: &PairedArgs, ubrl: &UbrlArgs, json: Option<PathBuf>, world: &str) -> Result<()> {
+    let worlds = eval::World::parse_list(world).map_err(anyhow::Error::msg)?;
+    if worlds.len() > 1 && json.is_some() {
+        bail!("--json names one file; with several worlds each writes stages_<world>.json");
+    }
+    for w in &worlds {
+        stages(run, paired, ubrl, json.clone(), w)?;
+    }
+    Ok(())
+}
+
+fn sweep(
+    run: &Path,
+    stage: &[String],
+    param: eval::sweep::Param,
+    values: Vec<f64>,
+    paired: &PairedArgs,
+    ubrl: &UbrlArgs,
+) -> Result<()> {
+    let (episodes, seed, threads) = paired.checked(&run_scenario(run, &eval::World::Trained)?)?;
+    let values = if values.is_empty() {
+        param.default_values()
+    } else {
+        values
+    };
+    let fixed = ubrl.params()?;
+    let sw = eval::sweep::sweep(run, stage, param, &values, episodes, seed, threads, fixed, |w| {
+        progress(episodes, w)
+    })?;
+    print!("{}", sw.render());
+    println!("{}", eval::outputs::sweep(run, param, &sw)?);
+    Ok(())
+}
+
+fn calibrate(run: &Path, paired: &PairedArgs) -> Result<()> {
+    let (episodes, seed, threads) = paired.checked(&run_scenario(run, &eval::World::Trained)?)?;
+    let rows = eval::calibrate::calibrate(run, episodes, seed, threads, |w| progress(episodes, w))?;
+    print!("{}", eval::calibrate::render(&rows));
+    println!("{}", eval::outputs::calibrate(run, &rows)?);
+    Ok(())
+}
+
+fn deviations(run: &Path, stage: String, every: u32, paired: &PairedArgs) -> Result<()> {
+    let (episodes, seed, threads) = paired.checked(&run_scenario(run, &eval::World::Trained)?)?;
+    let dir = eval::sweep::resolve_stages(run, &[stage])?.remove(0);
+    let pb = progress(episodes, "deviations");
+    let d = eval::deviations::deviations(&dir, episodes, seed, every, threads, || pb.inc(1))?;
+    pb.finish_and_clear();
+    print!("{}", d.render());
+    println!("{}", eval::outputs::deviations(run, &d)?);
+    Ok(())
+}
+
+fn q(run: &Path, stage: String, obs: &[f32], json: Option<PathBuf>) -> Result<()> {
+    let dir = eval::sweep::resolve_stages(run, &[stage])?.remove(0);
+    let d = eval::q::q_at(&dir, obs)?;
+    print!("{}", d.render());
+    if let Some(p) = json {
+        write_json(&p, &d)?;
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+fn report(run: &Path) -> Result<()> {
+    let p = eval::report::write(run)?;
+    let head: Vec<String> = std::fs::read_to_string(&p)?.lines().take(14).map(String::from).collect();
+    print!("{}", head.join("\n"));
+    println!("\nwrote {}", p.display());
+    Ok(())
+}
+
+fn library(sc: &sim::Scenario, out: &Path) -> Result<()> {
+    let Some(lib) = sc.library() else {
+        bail!("the scenario is open traffic; set [scenario] kind = \"cases\" in --config");
+    };
+    files::write_atomic(out, lib.to_toml().as_bytes())?;
+    println!("{} cases ({}); wrote {}", lib.cases.len(), lib.name, out.display());
     Ok(())
 }
 
