@@ -97,6 +97,7 @@ impl ActorOptions {
             link: self.link.clone(),
             batch: self.batch,
             timeout: self.replay_timeout,
+            budget: None,
         }
     }
 }
@@ -141,7 +142,10 @@ fn act(
         .seed
         .unwrap_or_else(|| run.seed ^ model.version.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xac7);
     let mut worker = Worker::new(&sc, seed, opts.id, &run);
-    let mut sink = Writer::connect(&opts.writer())?;
+    let mut sink = Writer::connect(&WriterOptions {
+        budget: Some(run.frames),
+        ..opts.writer()
+    })?;
     let mut pending: Vec<Transition> = Vec::with_capacity(opts.batch);
     let mut recent: VecDeque<bool> = VecDeque::new();
     let mut summary = ActorSummary::default();
@@ -173,15 +177,7 @@ fn act(
         while sink.unacked() > 0 && stop_reason(summary.frames).is_none() && sink.present() {
             std::thread::sleep(Duration::from_micros(200));
         }
-        // Swap in newer weights between decisions (an Arc clone; decoding happened elsewhere).
-        let s = latest.seq.load(Ordering::Acquire);
-        if s != seen {
-            seen = s;
-            if let Some(m) = latest.model.lock().unwrap().clone() {
-                model = m;
-                summary.swaps += 1;
-            }
-        }
+        summary.swaps += swap_newer(latest, &mut seen, &mut model) as u64;
         let out = worker.step(
             &sc,
             Some(model.view()),
@@ -196,25 +192,16 @@ fn act(
         }
         if let Some(o) = out.outcome {
             record_outcome(o, &mut summary, &mut recent, counters);
-            if let Some(c) = tb.as_mut() {
-                let newest = latest
-                    .model
-                    .lock()
-                    .unwrap()
-                    .as_ref()
-                    .map_or(model.version, |m| m.version);
-                let frames = latest.frames.load(Ordering::Relaxed);
-                if let Err(e) = c.episode(o, ep_len, frames, (model.version, newest)) {
-                    // The curve is an aid; collecting goes on without it.
-                    tracing::error!("actor {}: tensorboard curve stopped: {e}", opts.id);
-                    tb = None;
-                }
-            }
+            curve_episode(&mut tb, o, ep_len, latest, model.version, opts.id);
             ep_len = 0;
         }
         let due = pending.len() >= opts.batch || out.outcome.is_some();
         if due && !sink.deliver_all(&mut pending, || stop_reason(0).is_some())? {
-            break stop_reason(0).unwrap_or("stopped");
+            break match stop_reason(0) {
+                Some(r) => r,
+                None if sink.budget_collected() => "the replay service holds the run's budget",
+                None => "stopped",
+            };
         }
         counters.frames.store(summary.frames, Ordering::Relaxed);
         counters.episodes.store(summary.episodes, Ordering::Relaxed);
@@ -230,6 +217,35 @@ fn act(
     summary.last_version = model.version;
     summary.stopped_by = stopped_by.into();
     Ok(summary)
+}
+
+/// Swap in newer weights between decisions (an Arc clone; decoding happened elsewhere); whether
+/// there were any.
+fn swap_newer(latest: &Latest, seen: &mut u64, model: &mut Arc<Model>) -> bool {
+    let s = latest.seq.load(Ordering::Acquire);
+    if s == *seen {
+        return false;
+    }
+    *seen = s;
+    match latest.model.lock().unwrap().clone() {
+        Some(m) => {
+            *model = m;
+            true
+        }
+        None => false,
+    }
+}
+
+/// A finished episode's point on the actor's curve (acting with `version`).
+fn curve_episode(tb: &mut Option<curves::ActorTb>, o: Outcome, len: u64, latest: &Latest, version: u64, id: u32) {
+    let Some(c) = tb.as_mut() else { return };
+    let newest = latest.model.lock().unwrap().as_ref().map_or(version, |m| m.version);
+    let frames = latest.frames.load(Ordering::Relaxed);
+    if let Err(e) = c.episode(o, len, frames, (version, newest)) {
+        // The curve is an aid; collecting goes on without it.
+        tracing::error!("actor {id}: tensorboard curve stopped: {e}");
+        *tb = None;
+    }
 }
 
 /// The run, the scenario, the model and the weights sequence number an actor starts from.

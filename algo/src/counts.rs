@@ -71,7 +71,7 @@ pub struct CountConfig {
     /// Other vehicles' numbers (every dimension from `sim::config::EGO_DIMS` on) are counted in cells
     /// this many times wider than the ego's; it must divide `bins`. 1 = every dimension alike (the
     /// paper). `eval sweep --param vehicle_step` re-bins a trained table this way, which measures
-    /// what a coarser bound over the traffic admits (see ARCHITECTURE, Training counts).
+    /// what a coarser bound over the traffic admits (README, "Choices where the paper is open").
     pub vehicle_step: u32,
     /// What one count is: every training use of a sample (`uses`, the authors' code: about
     /// replay_ratio × batch_size uses per stored transition) or each stored sample once, the first

@@ -623,7 +623,11 @@ fn q(run: &Path, stage: String, obs: &[f32], json: Option<PathBuf>) -> Result<()
 
 fn report(run: &Path) -> Result<()> {
     let p = eval::report::write(run)?;
-    let head: Vec<String> = std::fs::read_to_string(&p)?.lines().take(14).map(String::from).collect();
+    let head: Vec<String> = std::fs::read_to_string(&p)?
+        .lines()
+        .take(14)
+        .map(String::from)
+        .collect();
     print!("{}", head.join("\n"));
     println!("\nwrote {}", p.display());
     Ok(())

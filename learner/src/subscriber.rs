@@ -163,11 +163,18 @@ async fn receive(
                                 }
                             }
                             if w.stop {
+                                tracing::info!("the learner reports its budget reached (version {})", w.version);
                                 latest.stop.store(true, Ordering::Relaxed);
                             }
                         }
-                        Ok(None) => break,
+                        Ok(None) => {
+                            if !latest.stop.load(Ordering::Relaxed) {
+                                tracing::warn!("the learner closed the weight stream; reconnecting");
+                            }
+                            break;
+                        }
                         Err(e) => {
+                            tracing::warn!("weight stream: {e}; reconnecting");
                             *latest.last_error.lock().unwrap() = format!("weight stream: {e}");
                             break;
                         }

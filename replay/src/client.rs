@@ -4,10 +4,11 @@
 
 use crate::wire;
 use proto::replay::replay_client::ReplayClient;
-use proto::replay::PushRequest;
+use proto::replay::{PushRequest, StatsRequest};
 use proto::rpc::{channel, Bearer, Link, MAX_MESSAGE};
 use proto::tonic::{self, service::interceptor::InterceptedService, transport::Channel};
 use replay_core::record::Transition;
+use std::time::Duration;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
@@ -17,7 +18,14 @@ pub enum ClientError {
     Rpc(#[from] tonic::Status),
     #[error("cannot start the client runtime: {0}")]
     Runtime(std::io::Error),
+    #[error("no answer to a push within {0:?}")]
+    Deadline(Duration),
 }
+
+/// The longest a `Push` may take before the pusher calls it failed. The service answers within
+/// about 2 s even when its rate limiter holds inserts back, so a call this old is a stalled
+/// connection; without a deadline an actor waited on one forever after the learner had finished.
+pub const PUSH_DEADLINE: Duration = Duration::from_secs(15);
 
 pub type Client = ReplayClient<InterceptedService<Channel, Bearer>>;
 
@@ -51,6 +59,7 @@ pub struct GrpcPusher {
     actor_id: u32,
     incarnation: u32,
     next_seq: u64,
+    deadline: Duration,
 }
 
 impl GrpcPusher {
@@ -75,7 +84,21 @@ impl GrpcPusher {
             actor_id,
             incarnation: crate::ingest::new_incarnation(),
             next_seq: 0,
+            deadline: PUSH_DEADLINE,
         })
+    }
+
+    /// Transitions the service has inserted (its `Stats`), within the push deadline.
+    pub fn inserted(&mut self) -> Result<u64, ClientError> {
+        let (client, deadline) = (&mut self.client, self.deadline);
+        let call = async move { tokio::time::timeout(deadline, client.stats(StatsRequest {})).await };
+        let reply = self.rt.block_on(call).map_err(|_| ClientError::Deadline(deadline))??;
+        Ok(reply.into_inner().inserted)
+    }
+
+    /// A shorter (or longer) deadline per push (tests).
+    pub fn with_deadline(self, deadline: Duration) -> GrpcPusher {
+        GrpcPusher { deadline, ..self }
     }
 
     /// Send a batch; returns (accepted, rejected).
@@ -92,11 +115,44 @@ impl GrpcPusher {
                 batch: Some(wire::to_columns(c)),
             })
             .collect();
+        let (client, deadline) = (&mut self.client, self.deadline);
+        let call = async move { tokio::time::timeout(deadline, client.push(tokio_stream::iter(msgs))).await };
         let reply = self
             .rt
-            .block_on(self.client.push(tokio_stream::iter(msgs)))?
+            .block_on(call)
+            .map_err(|_| ClientError::Deadline(deadline))??
             .into_inner();
         self.next_seq += ts.len() as u64;
         Ok((reply.accepted, reply.rejected))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::Read;
+
+    /// A server that accepts and then never answers: the push fails at its deadline instead of
+    /// waiting forever (what kept an actor alive after its run had ended).
+    #[test]
+    fn a_push_nobody_answers_fails_at_its_deadline() {
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let addr = listener.local_addr().unwrap().to_string();
+        std::thread::spawn(move || {
+            let mut held = Vec::new();
+            for c in listener.incoming().flatten() {
+                let mut c2 = c.try_clone().unwrap();
+                // Read (and drop) whatever the client sends, so its writes never block.
+                std::thread::spawn(move || while c2.read(&mut [0u8; 4096]).is_ok_and(|n| n > 0) {});
+                held.push(c);
+            }
+        });
+        let mut p = GrpcPusher::connect(&addr, None, 1)
+            .unwrap()
+            .with_deadline(Duration::from_millis(300));
+        let t0 = std::time::Instant::now();
+        let e = p.push_batch(&[replay_core::synth::transition(1, 0, 19)]).unwrap_err();
+        assert!(matches!(e, ClientError::Deadline(_)), "{e}");
+        assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());
     }
 }

@@ -36,6 +36,11 @@ pub struct WriterOptions {
     pub batch: usize,
     /// Keep retrying a push (or the connection) this long before giving up.
     pub timeout: Duration,
+    /// The run's frame budget, once known. A gRPC writer whose pushes are refused asks the service
+    /// how much it holds: at the budget the run's data is collected and the writer stops retrying,
+    /// whatever the learner's weight stream said (an actor whose stream stalled never heard its
+    /// `stop` and retried until it gave up with an error).
+    pub budget: Option<u64>,
 }
 
 enum Sink {
@@ -47,6 +52,7 @@ enum Sink {
 pub struct Writer {
     opts: WriterOptions,
     sink: Sink,
+    budget_collected: bool,
 }
 
 impl Writer {
@@ -55,7 +61,24 @@ impl Writer {
         Ok(Writer {
             sink: connect_sink(opts)?,
             opts: opts.clone(),
+            budget_collected: false,
         })
+    }
+
+    /// The service was found holding the run's whole budget (see [`WriterOptions::budget`]).
+    pub fn budget_collected(&self) -> bool {
+        self.budget_collected
+    }
+
+    /// Ask a gRPC service whether it holds the run's budget (remembered once true).
+    fn check_budget(&mut self) -> bool {
+        if let (Sink::Grpc(p), Some(b), false) = (&mut self.sink, self.opts.budget, self.budget_collected) {
+            self.budget_collected = p.inserted().is_ok_and(|n| n >= b);
+            if self.budget_collected {
+                tracing::info!("the replay service holds the run's {b} frames: the run's data is collected");
+            }
+        }
+        self.budget_collected
     }
 
     /// The service is there (a failed push was backpressure, not absence).
@@ -120,7 +143,7 @@ impl Writer {
         loop {
             match self.push(ts) {
                 Ok(()) => return Ok(true),
-                Err(_) if abandon() => return Ok(false),
+                Err(_) if abandon() || self.check_budget() => return Ok(false),
                 // Held back by a service that is there (the learner is behind or restarting): keep
                 // waiting; only a service that is gone for `timeout` is an error.
                 Err(_) if self.present() && !grpc => std::thread::sleep(Duration::from_millis(10)),
@@ -152,10 +175,11 @@ impl Writer {
         budget_done: impl Fn() -> bool,
     ) -> Result<u64, WriterError> {
         self.deliver_all(pending, &budget_done)?;
+        let done = budget_done() || self.budget_collected;
         let mut undelivered = pending.len() as u64;
-        let flush_wait = if budget_done() { 0.5 } else { 5.0 };
+        let flush_wait = if done { 0.5 } else { 5.0 };
         if let Err(e) = self.flush(Duration::from_secs_f64(flush_wait)) {
-            if !budget_done() {
+            if !done {
                 return Err(WriterError::Gone {
                     secs: flush_wait,
                     last: e,

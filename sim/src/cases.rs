@@ -81,7 +81,7 @@ pub struct CaseDriver {
 }
 
 impl Default for CaseDriver {
-    /// Calibrated once against the lattice baseline alone (ARCHITECTURE.md, "Case library").
+    /// Calibrated once against the lattice baseline alone (`docs/scenario.md`, "Case library").
     fn default() -> Self {
         CaseDriver {
             desired_speed: 30.0 / 3.6,

@@ -171,7 +171,9 @@ impl Project {
             if st == "exited" {
                 return code;
             }
-            assert!(t0.elapsed() < limit, "{id} still {st} after {limit:?}:\n{}", logs(id));
+            if t0.elapsed() > limit {
+                panic!("{id} still {st} after {limit:?}:\n{}\n{}", logs(id), self.all_logs());
+            }
             std::thread::sleep(Duration::from_millis(500));
         }
     }
@@ -187,6 +189,25 @@ impl Project {
             "localhost:50051",
         ]));
         serde_json::from_str(&out).unwrap_or_else(|e| panic!("{e}: {out}"))
+    }
+
+    /// Every service's last log lines (what a failure report needs).
+    fn all_logs(&self) -> String {
+        let mut out = String::new();
+        for s in ["replay", "learner", "actor-0", "actor-1", "remote-actor-0"] {
+            let id = self.id(s);
+            // Repeated retry warnings say nothing new: keep the other lines.
+            let all = text(&run(Command::new("docker").args(["logs", &id])));
+            let mut kept: Vec<&str> = all.lines().filter(|l| !l.contains("push failed")).collect();
+            let skipped = all.lines().count() - kept.len();
+            kept.drain(..kept.len().saturating_sub(30));
+            out += &format!(
+                "--- {s} ({:?}, {skipped} retry warnings left out):\n{}\n",
+                self.state(&id),
+                kept.join("\n")
+            );
+        }
+        out
     }
 
     fn network(&self, which: &str) -> String {
@@ -237,7 +258,13 @@ type Fault = fn(&Project);
 
 fn kill_and_start(p: &Project, service: &str) {
     let id = p.id(service);
-    ok(Command::new("docker").args(["kill", &id]));
+    let kill = run(Command::new("docker").args(["kill", &id]));
+    assert!(
+        kill.status.success(),
+        "docker kill {service}: {}\n{}",
+        text(&kill),
+        p.all_logs()
+    );
     ok(Command::new("docker").args(["start", &id]));
 }
 
