@@ -165,16 +165,22 @@ fn stop_replay(p: Proc) -> String {
 }
 
 fn lost_in(log: &str) -> u64 {
-    // "replay stopped: S stored, I inserted, X sampled, L lost, ..."
+    stopped_count(log, "lost")
+}
+
+/// A count from the replay's final line ("replay stopped: S stored, I inserted, X sampled, L lost, ...").
+fn stopped_count(log: &str, what: &str) -> u64 {
     let l = log
         .lines()
         .find(|l| l.contains("replay stopped"))
         .expect("replay's final line");
+    let suffix = format!(" {what}");
     l.split(", ")
-        .find(|p| p.ends_with(" lost"))
+        .map(|p| p.rsplit(": ").next().unwrap_or(p))
+        .find(|p| p.ends_with(&suffix))
         .and_then(|p| p.split(' ').next())
         .and_then(|n| n.parse().ok())
-        .unwrap()
+        .unwrap_or_else(|| panic!("no `{what}` count in {l:?}"))
 }
 
 #[test]
@@ -625,7 +631,13 @@ fn actors_in_another_network_namespace_train_over_grpc() {
     replay.signal(libc::SIGTERM);
     let (st, log) = replay.wait(Duration::from_secs(20));
     assert!(st.success(), "{log}");
-    assert!(log.contains("received_grpc") || log.contains("replay stopped"), "{log}");
+    // The only actor pushed over gRPC from the other namespace: everything inserted came that way.
+    let inserted = stopped_count(&log, "inserted");
+    assert!(
+        inserted >= 2_000,
+        "only {inserted} transitions arrived over gRPC: {log}"
+    );
+    assert_eq!(lost_in(&log), 0, "{log}");
     drop(ns);
     assert_no_leftovers(&before);
     std::fs::remove_dir_all(&c.dir).unwrap();
