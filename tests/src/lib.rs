@@ -26,6 +26,8 @@ pub fn bin(name: &str) -> PathBuf {
 pub struct Proc {
     child: Option<Child>,
     lines: Receiver<String>,
+    /// One message per pipe reader that has reached the end of its pipe.
+    drained: Receiver<()>,
     pub log: std::sync::Arc<std::sync::Mutex<Vec<String>>>,
 }
 
@@ -39,22 +41,25 @@ impl Proc {
             .spawn()
             .unwrap_or_else(|e| panic!("spawning {cmd:?}: {e}"));
         let (tx, rx) = channel();
+        let (done_tx, drained) = channel();
         let log = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
         for r in [
             Box::new(c.stdout.take().unwrap()) as Box<dyn std::io::Read + Send>,
             Box::new(c.stderr.take().unwrap()),
         ] {
-            let (tx, log) = (tx.clone(), log.clone());
+            let (tx, log, done) = (tx.clone(), log.clone(), done_tx.clone());
             std::thread::spawn(move || {
                 for line in BufReader::new(r).lines().map_while(Result::ok) {
                     log.lock().unwrap().push(line.clone());
                     let _ = tx.send(line);
                 }
+                let _ = done.send(());
             });
         }
         Proc {
             child: Some(c),
             lines: rx,
+            drained,
             log,
         }
     }
@@ -99,7 +104,13 @@ impl Proc {
         let t0 = Instant::now();
         loop {
             if let Some(st) = c.try_wait().unwrap() {
-                std::thread::sleep(Duration::from_millis(50));
+                // Both pipes end once the process (and anything that inherited them) is gone:
+                // wait for both readers, so the log holds every line the process wrote.
+                for _ in 0..2 {
+                    if self.drained.recv_timeout(Duration::from_secs(10)).is_err() {
+                        panic!("a pipe of an exited process stayed open 10 s; log:\n{}", self.tail(40));
+                    }
+                }
                 return (st, self.tail(60));
             }
             if t0.elapsed() > limit {
