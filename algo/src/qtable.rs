@@ -21,8 +21,8 @@ pub fn argmax_allowed(v: &[f32], allowed: u16) -> Option<usize> {
 }
 
 /// Mean and population variance of one value across heads (f32, summed in head order).
-pub fn head_mean_var(values: impl Iterator<Item = f32> + Clone) -> (f32, f32) {
-    let n = values.clone().count() as f32;
+pub fn head_mean_var(values: impl ExactSizeIterator<Item = f32> + Clone) -> (f32, f32) {
+    let n = values.len() as f32;
     let mean = values.clone().sum::<f32>() / n;
     let var = values.map(|x| (x - mean).powi(2)).sum::<f32>() / n;
     (mean, var)

@@ -191,8 +191,17 @@ pub fn decide_guarded(
 
 /// The paper's DRL comparison policy: argmax of the heads' mean Q (ties to the lower index).
 pub fn drl_action(q: QTable) -> usize {
-    let means: Vec<f32> = (0..q[0].len()).map(|a| mean_var(q, a).0).collect();
-    argmax(&means)
+    // `argmax`'s rule over the means, without collecting them (this runs at every DRL decision).
+    (1..q[0].len())
+        .fold((0, mean_var(q, 0).0), |(b, mb), a| {
+            let m = mean_var(q, a).0;
+            if m > mb {
+                (a, m)
+            } else {
+                (b, mb)
+            }
+        })
+        .0
 }
 
 /// Exploration settings (paper Alg. 1 and Table I).
