@@ -275,7 +275,11 @@ fn cut_remote_actor(p: &Project) {
     ok(Command::new("docker").args(["network", "connect", &net, &remote]));
 }
 
-/// A fresh compose project on a 6,000-frame run (stages every 2,000): `fault` once 600
+/// Decisions each row trains for: long enough that a fault applied at 600 lands mid-run on a fast
+/// machine (6,000 took about 10 s here, and a loaded `docker exec` poll could arrive after the end).
+const FRAMES: u64 = 18_000;
+
+/// A fresh compose project on a `FRAMES`-decision run (three stages): `fault` once 600
 /// transitions are in, then the run to its end; with `evaluate`, `up eval` afterwards as a user
 /// would (the finished learner exits 0 at once, then eval writes the report).
 fn fault_row(image: &Image, tag: &str, fault: &'static str, apply: Fault, evaluate: bool) -> Row {
@@ -293,8 +297,8 @@ fn fault_row(image: &Image, tag: &str, fault: &'static str, apply: Fault, evalua
         env: vec![
             ("UBRL_IMAGE".into(), image.0.clone()),
             ("UBRL_RUN".into(), "c".into()),
-            ("UBRL_FRAMES".into(), "6000".into()),
-            ("UBRL_STAGE_EVERY".into(), "2000".into()),
+            ("UBRL_FRAMES".into(), FRAMES.to_string()),
+            ("UBRL_STAGE_EVERY".into(), (FRAMES / 3).to_string()),
             ("UBRL_EVAL_EPISODES".into(), "40".into()),
             ("UBRL_RUN_CONFIG".into(), s(&run_cfg)),
             ("UBRL_RUNS".into(), s(&runs)),
@@ -371,7 +375,7 @@ fn fault_row(image: &Image, tag: &str, fault: &'static str, apply: Fault, evalua
         .and_then(|w| w.trim_end_matches(" lost").parse::<u64>().ok())
         .unwrap_or_else(|| panic!("{fault}: no stop line:\n{replay_log}"));
     let stages = algo::stage::stage_dirs(&run_dir);
-    assert_eq!(stages.len(), 3, "{fault}: stages at 2,000, 4,000 and 6,000 frames");
+    assert_eq!(stages.len(), 3, "{fault}: three stages, the last at {FRAMES} frames");
     let m = algo::stage::Stage::load_meta(stages.last().unwrap()).unwrap();
     let n = |k: &str| stats[k].as_u64().unwrap();
     let row = Row {
@@ -446,7 +450,7 @@ fn compose_trains_across_containers_through_kills_and_a_network_cut() {
         assert_eq!(r.lost, 0, "{}\n{table}", r.fault);
         assert!(r.grpc > 0, "the remote actor delivered nothing\n{table}");
         assert!(
-            r.inserted + r.duplicates <= r.received && r.inserted >= 6000,
+            r.inserted + r.duplicates <= r.received && r.inserted >= FRAMES,
             "{}\n{table}",
             r.fault
         );
