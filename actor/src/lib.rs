@@ -113,6 +113,12 @@ pub struct ActorSummary {
     pub last_version: u64,
     /// Transitions collected after the run's budget that the service no longer took.
     pub undelivered: u64,
+    /// This start's stream id and how many transitions it pushed (sequence numbers 0..pushed):
+    /// with `undelivered` the actor's own account of what the service must hold from it.
+    pub incarnation: u32,
+    pub pushed: u64,
+    /// Transitions sent again to a restarted replay service.
+    pub resent: u64,
     /// Why it stopped.
     pub stopped_by: String,
 }
@@ -214,6 +220,7 @@ fn act(
         tracing::info!("{undelivered} transitions collected after the budget were not taken by the service");
     }
     summary.undelivered = undelivered;
+    (summary.incarnation, summary.pushed, summary.resent) = (sink.incarnation(), sink.pushed(), sink.resent());
     summary.last_version = model.version;
     summary.stopped_by = stopped_by.into();
     Ok(summary)

@@ -56,6 +56,25 @@ impl ActorId {
     }
 }
 
+/// A test that cannot run on this machine (no root, no Docker, no font) says so where CI shows
+/// it: the reason goes to stdout and is appended to the file `$UBRL_SKIP_LOG`, which `.ci/run`
+/// prints at the end (libtest hides a passing test's output). With `UBRL_REQUIRE_ALL=1` a skip
+/// fails the test instead.
+pub fn skip_test(test: &str, why: &str) {
+    if std::env::var_os("UBRL_REQUIRE_ALL").is_some_and(|v| v == "1") {
+        panic!("{test} cannot run here ({why}), and UBRL_REQUIRE_ALL=1 forbids skipping it");
+    }
+    println!("SKIPPED {test}: {why}");
+    if let Some(p) = std::env::var_os("UBRL_SKIP_LOG") {
+        use std::io::Write;
+        let line = format!("SKIPPED {test}: {why}\n");
+        let f = std::fs::OpenOptions::new().create(true).append(true).open(&p);
+        if let Err(e) = f.and_then(|mut f| f.write_all(line.as_bytes())) {
+            panic!("cannot record the skip in {}: {e}", std::path::Path::new(&p).display());
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -238,8 +238,12 @@ mod tests {
                 let bytes = std::fs::read(&p).unwrap();
                 assert_eq!(&bytes[1..4], b"PNG");
             }
-            // A machine without fonts gets the documented error, not a panic.
-            Err(PlotError::NoFont(_)) => {}
+            // A machine without fonts gets the documented error, not a panic; the test says it
+            // drew nothing where CI shows it.
+            Err(PlotError::NoFont(why)) => {
+                assert!(PlotError::NoFont(why.clone()).to_string().contains("UBRL_FONT"));
+                cli::skip_test("plot::tests (drawing)", &format!("no font ({why})"));
+            }
             Err(e) => panic!("{e}"),
         }
         std::fs::remove_dir_all(&dir).unwrap();

@@ -342,6 +342,7 @@ fn serve(cfg: RunArgs, opts: learner::serve::ServeOptions) -> Result<()> {
     if let Some(m) = running.metrics_url() {
         println!("learner metrics on {m}");
     }
+    let refusals = running.refusals();
     let stages = running
         .run(|p| {
             let line = format!(
@@ -368,11 +369,22 @@ fn serve(cfg: RunArgs, opts: learner::serve::ServeOptions) -> Result<()> {
     if tty {
         eprintln!();
     }
+    let refused: Vec<String> = refusals
+        .by_code()
+        .into_iter()
+        .filter(|(_, n)| *n > 0)
+        .map(|(c, n)| format!("{n} {c}"))
+        .collect();
     println!(
-        "learner done in {:.1} s: {} stages under {}",
+        "learner done in {:.1} s: {} stages under {}; refused calls: {}",
         t0.elapsed().as_secs_f64(),
         stages.len(),
-        dir.join("stages").display()
+        dir.join("stages").display(),
+        if refused.is_empty() {
+            "none".into()
+        } else {
+            refused.join(", ")
+        }
     );
     Ok(())
 }

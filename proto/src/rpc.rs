@@ -256,10 +256,17 @@ struct RefusalCounts {
 pub const TLS_REFUSAL: &str = "tls_handshake";
 
 impl Refusals {
-    /// Count a response status (as its decimal code); anything not a refusal is ignored.
-    pub fn observe(&self, code: i32) {
+    /// Count a response status (as its decimal code) of a call to `method`; anything not a
+    /// refusal is ignored. Logged for the first few of each code and at powers of two, so an
+    /// operator sees refusals in the log as well as in the counters, and a flood of bad calls
+    /// cannot flood the log.
+    pub fn observe(&self, code: i32, method: &str) {
         if let Some(k) = REFUSAL_CODES.iter().position(|c| *c as i32 == code) {
-            self.0.codes[k].fetch_add(1, Ordering::Relaxed);
+            let n = self.0.codes[k].fetch_add(1, Ordering::Relaxed) + 1;
+            if n <= 5 || n.is_power_of_two() {
+                let code = snake(REFUSAL_CODES[k]);
+                tracing::warn!(count = n, "refused a call to {method}: {code}");
+            }
         }
     }
 
@@ -323,6 +330,9 @@ where
     }
 
     fn call(&mut self, req: http::Request<B>) -> Self::Future {
+        // The path names the method (`/package.Service/Method`); it carries no secret. Bounded,
+        // since a hostile client chooses it.
+        let method: String = req.uri().path().chars().take(80).collect();
         let (fut, refusals) = (self.inner.call(req), self.refusals.clone());
         Box::pin(async move {
             let resp = fut.await?;
@@ -333,7 +343,7 @@ where
                 .get("grpc-status")
                 .and_then(|v| v.to_str().ok()?.parse().ok());
             if let Some(code) = code {
-                refusals.observe(code);
+                refusals.observe(code, &method);
             }
             Ok(resp)
         })
@@ -381,9 +391,9 @@ mod tests {
             Code::Unavailable,
             Code::Unauthenticated,
         ] {
-            r.observe(code as i32);
+            r.observe(code as i32, "/t.T/M");
         }
-        r.observe(999);
+        r.observe(999, "/t.T/M");
         let m: std::collections::BTreeMap<_, _> = r.by_code().into_iter().collect();
         assert_eq!(m["out_of_range"], 2);
         assert_eq!(m["unauthenticated"], 1);

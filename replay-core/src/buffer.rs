@@ -306,6 +306,11 @@ impl PrioritizedBuffer {
         Ok((applied, stale))
     }
 
+    /// Every stored item, in slot order (audits: which streams a buffer holds).
+    pub fn items(&self) -> impl Iterator<Item = &Transition> {
+        self.items[..self.len].iter()
+    }
+
     /// The stored item with key `k`, if it is still in the buffer.
     pub fn get(&self, k: u64) -> Option<&Transition> {
         let slot = (k % self.cfg.capacity as u64) as usize;

@@ -58,6 +58,19 @@ impl Sequences {
         Admit::New { lost: gap }
     }
 
+    /// Where a stream that is about to send `seq` should start instead, when `seq` lies past what
+    /// this accounting holds of it (within [`MAX_SEQ_GAP`]): a service restored from a snapshot
+    /// older than what it had acknowledged asks the sender for the rest again rather than count
+    /// it lost. An unknown stream is expected at 0, unless first numbers set baselines.
+    pub fn resend_from(&self, actor: u32, incarnation: u32, seq: u64) -> Option<u64> {
+        let expected = match self.actors.get(&actor) {
+            Some(&(inc, next)) if inc == incarnation => next,
+            _ if self.baseline_from_first => return None,
+            _ => 0,
+        };
+        (seq > expected && seq - expected <= MAX_SEQ_GAP).then_some(expected)
+    }
+
     /// (incarnation, next expected) of `actor`, if seen.
     pub fn get(&self, actor: u32) -> Option<(u32, u64)> {
         self.actors.get(&actor).copied()
@@ -110,6 +123,31 @@ mod tests {
         assert_eq!(s.admit(4, 9, 0), Admit::New { lost: 0 });
         assert_eq!(s.get(3), Some((2, 1)));
         assert_eq!(s.len(), 2);
+    }
+
+    #[test]
+    fn a_stream_ahead_of_the_accounting_is_asked_to_resend_and_nothing_else_is() {
+        let mut s = Sequences::default();
+        for i in 0..5 {
+            s.admit(1, 7, i);
+        }
+        assert_eq!(s.resend_from(1, 7, 5), None);
+        assert_eq!(s.resend_from(1, 7, 3), None, "a retry is a duplicate, not a resend");
+        assert_eq!(s.resend_from(1, 7, 9), Some(5));
+        assert_eq!(
+            s.resend_from(1, 8, 4),
+            Some(0),
+            "an incarnation the accounting never saw"
+        );
+        assert_eq!(s.resend_from(2, 1, 0), None);
+        assert_eq!(
+            s.resend_from(1, 7, 6 + MAX_SEQ_GAP),
+            None,
+            "implausible: refused elsewhere"
+        );
+        let known = s.to_map();
+        assert_eq!(Sequences::new(&known, true).resend_from(3, 1, 40), None);
+        assert_eq!(s.get(1), Some((7, 5)), "asking moves nothing");
     }
 
     #[test]

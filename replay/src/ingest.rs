@@ -286,6 +286,11 @@ impl Publisher {
         self.actor_id
     }
 
+    /// This start's stream id (a restarted actor is a new stream).
+    pub fn incarnation(&self) -> u32 {
+        self.incarnation
+    }
+
     /// Sequence number the next transition will carry (= transitions delivered so far).
     pub fn next_seq(&self) -> u64 {
         self.next_seq

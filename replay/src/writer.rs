@@ -81,6 +81,30 @@ impl Writer {
         self.budget_collected
     }
 
+    /// This start's stream id, stamped on every transition (a restarted actor is a new stream).
+    pub fn incarnation(&self) -> u32 {
+        match &self.sink {
+            Sink::Ipc(p) => p.incarnation(),
+            Sink::Grpc(p) => p.incarnation(),
+        }
+    }
+
+    /// Transitions pushed so far (the next sequence number), delivered or still queued.
+    pub fn pushed(&self) -> u64 {
+        match &self.sink {
+            Sink::Ipc(p) => p.next_seq(),
+            Sink::Grpc(p) => p.next_seq(),
+        }
+    }
+
+    /// Transitions sent again to a restarted service.
+    pub fn resent(&self) -> u64 {
+        match &self.sink {
+            Sink::Ipc(p) => p.resent,
+            Sink::Grpc(p) => p.resent,
+        }
+    }
+
     /// The service is there (a failed push was backpressure, not absence).
     pub fn present(&self) -> bool {
         match &self.sink {
@@ -156,10 +180,10 @@ impl Writer {
                 Err(e) => {
                     tracing::warn!("push failed ({e}); retrying");
                     std::thread::sleep(Duration::from_millis(200));
-                    if grpc {
-                        if let Ok(s) = connect_sink(&self.opts) {
-                            self.sink = s;
-                        }
+                    // A new connection, the same stream: a new incarnation would orphan what
+                    // the old one had pushed but the service had not yet made durable.
+                    if let Sink::Grpc(p) = &mut self.sink {
+                        let _ = p.reconnect();
                     }
                 }
             }

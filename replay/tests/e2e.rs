@@ -349,7 +349,10 @@ fn garbage_is_rejected_counted_and_survived() {
         let mut cols = replay::wire::to_columns(&[replay_core::synth::transition(9, 0, obs_dim())]);
         cols.rewards.clear();
         let e = c
-            .push(tokio_stream::iter(vec![PushRequest { batch: Some(cols) }]))
+            .push(tokio_stream::iter(vec![PushRequest {
+                batch: Some(cols),
+                ..Default::default()
+            }]))
             .await
             .unwrap_err();
         assert_eq!(e.code(), proto::tonic::Code::InvalidArgument);
@@ -362,6 +365,7 @@ fn garbage_is_rejected_counted_and_survived() {
         let r = c
             .push(tokio_stream::iter(vec![PushRequest {
                 batch: Some(replay::wire::to_columns(&[t, u, ok])),
+                ..Default::default()
             }]))
             .await
             .unwrap()
@@ -398,7 +402,10 @@ fn garbage_is_rejected_counted_and_survived() {
         // (The service refuses it with OUT_OF_RANGE while the client is still sending, so the
         // client may see the stream reset instead.)
         let e = c
-            .push(tokio_stream::iter(vec![PushRequest { batch: Some(huge) }]))
+            .push(tokio_stream::iter(vec![PushRequest {
+                batch: Some(huge),
+                ..Default::default()
+            }]))
             .await
             .unwrap_err();
         assert!(

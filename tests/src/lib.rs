@@ -9,10 +9,17 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc::{channel, Receiver};
 use std::time::{Duration, Instant};
 
-/// A workspace binary (`replay`, `learner`, `actor`) next to the test executable's target folder.
+pub mod chaos;
+pub mod cluster;
+
+/// A workspace binary (`replay`, `learner`, `actor`) in the target folder of the running test
+/// (`target/<profile>/deps/…`) or binary (`target/<profile>/chaos`).
 pub fn bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
-    let dir = exe.parent().and_then(Path::parent).expect("target/<profile>/deps");
+    let mut dir = exe.parent().expect("target/<profile>");
+    if dir.file_name().is_some_and(|n| n == "deps") {
+        dir = dir.parent().expect("target/<profile>/deps");
+    }
     let p = dir.join(name);
     assert!(
         p.is_file(),
@@ -89,18 +96,38 @@ impl Proc {
         }
     }
 
+    /// Wait until a line containing `pat` is in the log (from either pipe: unlike
+    /// [`Proc::wait_line`], it also finds lines already read). Panics with the log on timeout.
+    pub fn wait_log(&self, pat: &str, limit: Duration) {
+        let t0 = Instant::now();
+        while !self.log.lock().unwrap().iter().any(|l| l.contains(pat)) {
+            assert!(
+                t0.elapsed() < limit,
+                "no line with {pat:?} within {limit:?}; log:\n{}",
+                self.tail(40)
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
     pub fn tail(&self, n: usize) -> String {
         let l = self.log.lock().unwrap();
         l[l.len().saturating_sub(n)..].join("\n")
     }
 
     pub fn alive(&mut self) -> bool {
-        self.child.as_mut().unwrap().try_wait().unwrap().is_none()
+        self.child.as_mut().is_some_and(|c| c.try_wait().unwrap().is_none())
     }
 
     /// Wait for exit; panics (after killing it) past `limit`.
     pub fn wait(mut self, limit: Duration) -> (std::process::ExitStatus, String) {
-        let mut c = self.child.take().unwrap();
+        self.reap(limit)
+    }
+
+    /// [`Proc::wait`] in place: after it the process is gone (its ports and sockets closed), so a
+    /// successor can take its address at once.
+    pub fn reap(&mut self, limit: Duration) -> (std::process::ExitStatus, String) {
+        let mut c = self.child.take().expect("a process is reaped once");
         let t0 = Instant::now();
         loop {
             if let Some(st) = c.try_wait().unwrap() {

@@ -86,7 +86,7 @@ impl Drop for Image {
 #[test]
 fn the_image_is_from_scratch_and_runs_every_binary() {
     if let Some(why) = no_docker() {
-        println!("SKIPPED: {why}");
+        cli::skip_test("the_image_is_from_scratch_and_runs_every_binary", &why);
         return;
     }
     let image = Image::build("scratch");
@@ -411,7 +411,7 @@ fn fault_row(image: &Image, tag: &str, fault: &'static str, apply: Fault, evalua
 #[test]
 fn compose_trains_across_containers_through_kills_and_a_network_cut() {
     if let Some(why) = no_docker() {
-        println!("SKIPPED: {why}");
+        cli::skip_test("compose_trains_across_containers_through_kills_and_a_network_cut", &why);
         return;
     }
     let image = Image::build("compose");

@@ -4,183 +4,23 @@
 //! each checks that it left no process or iceoryx2 artefact behind.
 
 use proto::replay::StatsRequest;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
-use ubrl_tests::{assert_no_leftovers, bin, iceoryx2_artefacts, tmp, Proc};
+use ubrl_tests::cluster::{lost_in, shortfall_bound, stop_replay, stopped_count, strs, wait_file, Cluster};
+use ubrl_tests::{assert_no_leftovers, bin, iceoryx2_artefacts, Proc};
 
 static SERIAL: Mutex<()> = Mutex::new(());
 
-/// A small, fast run: narrow network, short budget.
-fn write_run_config(dir: &Path, frames: u64) -> PathBuf {
-    let p = dir.join("run.toml");
-    std::fs::write(
-        &p,
-        format!(
-            "frames = {frames}\nstage_every = 1000\nlearning_starts = 300\ncapacity = 50000\nbatch_size = 32\nhidden = 32\n"
-        ),
-    )
-    .unwrap();
-    p
-}
-
-struct Cluster {
-    dir: PathBuf,
-    service: String,
-    run_cfg: PathBuf,
-    replay_cfg: PathBuf,
-    replay_addr: String,
-    learner_addr: String,
-}
-
-impl Cluster {
-    fn new(tag: &str, frames: u64) -> Cluster {
-        let dir = tmp(tag);
-        let run_cfg = write_run_config(&dir, frames);
-        let out = Command::new(bin("learner"))
-            .args(["replay-config", "--run", "r", "--runs-dir"])
-            .arg(dir.join("runs"))
-            .arg("--config")
-            .arg(&run_cfg)
-            .output()
-            .unwrap();
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-        let replay_cfg = dir.join("replay.toml");
-        std::fs::write(&replay_cfg, &out.stdout).unwrap();
-        Cluster {
-            service: format!("ubrl/test/{}/{tag}", std::process::id()),
-            dir,
-            run_cfg,
-            replay_cfg,
-            replay_addr: String::new(),
-            learner_addr: String::new(),
-        }
-    }
-
-    fn replay(&mut self, extra: &[&str]) -> Proc {
-        let addr = if self.replay_addr.is_empty() {
-            "127.0.0.1:0".to_string()
-        } else {
-            self.replay_addr.clone()
-        };
-        let p = Proc::spawn(
-            Command::new(bin("replay"))
-                .args([
-                    "serve",
-                    "--grpc-addr",
-                    &addr,
-                    "--ipc-service",
-                    &self.service,
-                    "--config",
-                ])
-                .arg(&self.replay_cfg)
-                .args(extra),
-        );
-        let line = p.wait_line("replay ready: grpc ", Duration::from_secs(30));
-        self.replay_addr = line
-            .split("grpc ")
-            .nth(1)
-            .and_then(|r| r.split_whitespace().next())
-            .unwrap()
-            .to_string();
-        p
-    }
-
-    fn learner(&mut self, extra: &[&str]) -> Proc {
-        let listen = if self.learner_addr.is_empty() {
-            "127.0.0.1:0".to_string()
-        } else {
-            self.learner_addr.clone()
-        };
-        let p = Proc::spawn(
-            Command::new(bin("learner"))
-                .args(["serve", "--run", "r", "--runs-dir"])
-                .arg(self.dir.join("runs"))
-                .arg("--config")
-                .arg(&self.run_cfg)
-                .args([
-                    "--replay",
-                    &self.replay_addr,
-                    "--listen",
-                    &listen,
-                    "--publish-every-ms",
-                    "200",
-                ])
-                .args(extra),
-        );
-        let line = p.wait_line("learner listening on ", Duration::from_secs(30));
-        self.learner_addr = line.rsplit(' ').next().unwrap().to_string();
-        p
-    }
-
-    fn actor(&self, id: u32, extra: &[&str]) -> Proc {
-        Proc::spawn(
-            Command::new(bin("actor"))
-                .args([
-                    "--id",
-                    &id.to_string(),
-                    "--learner",
-                    &self.learner_addr,
-                    "--ipc-service",
-                    &self.service,
-                ])
-                .args(extra),
-        )
-    }
-
-    fn stages(&self) -> Vec<PathBuf> {
-        algo::stage::stage_dirs(&self.dir.join("runs/r"))
-    }
-
-    fn stats(&self) -> proto::replay::StatsReply {
-        let rt = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-            .unwrap();
-        rt.block_on(async {
-            let mut c = replay::client::connect(&self.replay_addr, None).await.unwrap();
-            c.stats(StatsRequest {}).await.unwrap().into_inner()
-        })
-    }
-
-    fn wait_frames(&self, n: u64, limit: Duration) -> u64 {
-        let t0 = Instant::now();
-        loop {
-            let s = self.stats().inserted;
-            if s >= n {
-                return s;
-            }
-            assert!(t0.elapsed() < limit, "only {s} of {n} frames within {limit:?}");
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    }
-}
-
-fn stop_replay(p: Proc) -> String {
-    p.signal(libc::SIGTERM);
-    let (st, log) = p.wait(Duration::from_secs(20));
-    assert!(st.success(), "replay exit {st:?}: {log}");
-    log
-}
-
-fn lost_in(log: &str) -> u64 {
-    stopped_count(log, "lost")
-}
-
-/// A count from the replay's final line ("replay stopped: S stored, I inserted, X sampled, L lost, ...").
-fn stopped_count(log: &str, what: &str) -> u64 {
-    let l = log
+/// An actor's summary line (its last JSON object on stdout).
+fn summary(log: &str) -> serde_json::Value {
+    let line = log
         .lines()
-        .find(|l| l.contains("replay stopped"))
-        .expect("replay's final line");
-    let suffix = format!(" {what}");
-    l.split(", ")
-        .map(|p| p.rsplit(": ").next().unwrap_or(p))
-        .find(|p| p.ends_with(&suffix))
-        .and_then(|p| p.split(' ').next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no `{what}` count in {l:?}"))
+        .rev()
+        .find_map(|l| l.find("{\"frames\"").map(|i| &l[i..]))
+        .unwrap_or_else(|| panic!("no actor summary line in:\n{log}"));
+    serde_json::from_str(line).unwrap()
 }
 
 #[test]
@@ -198,13 +38,7 @@ fn a_small_run_trains_end_to_end_and_cleans_up() {
         let (st, log) = a.wait(Duration::from_secs(30));
         assert!(st.success(), "actor: {log}");
         assert!(log.contains("learner reached its budget"), "{log}");
-        let summary = log
-            .lines()
-            .rev()
-            .find_map(|l| l.find("{\"frames\"").map(|i| &l[i..]))
-            .expect("actor summary line");
-        let v: serde_json::Value = serde_json::from_str(summary).unwrap();
-        frames.push(v["frames"].as_u64().unwrap());
+        frames.push(summary(&log)["frames"].as_u64().unwrap());
     }
     // Both actors are served: the replay service holds batches in arrival order while the rate
     // limiter pauses inserts, instead of leaving them in a queue that favours the first publisher.
@@ -264,11 +98,13 @@ fn killed_actor_and_learner_recover() {
     }
     learner.signal(libc::SIGKILL);
     let _ = learner.wait(Duration::from_secs(10));
+    // The condition under test, not a synchronisation: actors outlive two seconds without a learner.
     std::thread::sleep(Duration::from_secs(2));
     let (mut a0, mut a1) = (a0, a1);
     assert!(a0.alive() && a1.alive(), "actors must survive a dead learner");
     let learner = c.learner(&[]);
-    assert!(learner.tail(20).contains("resuming from"), "{}", learner.tail(20));
+    // "resuming from" is logged (stderr) before "listening" (stdout); separate readers take them.
+    learner.wait_log("resuming from", Duration::from_secs(10));
     let (st, log) = learner.wait(Duration::from_secs(300));
     assert!(st.success(), "restarted learner: {log}");
     for a in [a0, a1] {
@@ -286,6 +122,14 @@ fn killed_actor_and_learner_recover() {
         due,
         "{} + {} vs {due}",
         m.updates,
+        m.update_shortfall
+    );
+    // ... and bounded: one restart forgoes at most a stage interval of updates (a restarted
+    // learner that trained nothing would lack them all).
+    let bound = shortfall_bound(&m.run, 1);
+    assert!(
+        m.update_shortfall <= bound,
+        "shortfall {} > {bound}",
         m.update_shortfall
     );
     if m.update_shortfall > 0 {
@@ -331,54 +175,14 @@ fn a_restarted_grpc_actor_is_a_new_stream_not_a_retry() {
 }
 
 #[test]
-fn a_killed_replay_service_restarts_from_its_snapshot() {
-    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let before = iceoryx2_artefacts();
-    let mut c = Cluster::new("replaykill", 4000);
-    let snap = c.dir.join("replay.snap");
-    let snap_s = snap.to_str().unwrap().to_string();
-    let replay = c.replay(&["--snapshot", &snap_s, "--snapshot-every", "500"]);
-    let learner = c.learner(&["--replay-timeout", "60"]);
-    let actors: Vec<Proc> = (0..2).map(|i| c.actor(i, &["--replay-timeout", "60"])).collect();
-    c.wait_frames(1500, Duration::from_secs(120));
-    let t0 = Instant::now();
-    while !snap.is_file() {
-        assert!(t0.elapsed() < Duration::from_secs(30), "no snapshot written");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    replay.signal(libc::SIGKILL);
-    let _ = replay.wait(Duration::from_secs(10));
-    std::thread::sleep(Duration::from_secs(1));
-    // Same address, restored buffer.
-    let replay = c.replay(&["--snapshot", &snap_s, "--snapshot-every", "500", "--restore"]);
-    let restored = c.stats();
-    assert!(restored.size >= 500, "{restored:?}");
-    let (st, log) = learner.wait(Duration::from_secs(300));
-    assert!(st.success(), "learner: {log}");
-    let mut resent = 0;
-    for a in actors {
-        let (st, log) = a.wait(Duration::from_secs(60));
-        assert!(st.success(), "actor: {log}");
-        resent += log.matches("sending").count();
-    }
-    assert!(resent > 0, "no actor resent what the dead service had not snapshotted");
-    assert_eq!(c.stages().last().unwrap().file_name().unwrap(), "00004000");
-    let s = c.stats();
-    let log = stop_replay(replay);
-    // Continued accounting: nothing lost, every resent copy the snapshot already held counted.
-    assert_eq!(lost_in(&log), 0, "{log}");
-    assert!(s.inserted + s.duplicates <= s.received_ipc, "{s:?}");
-    assert_no_leftovers(&before);
-    std::fs::remove_dir_all(&c.dir).unwrap();
-}
-
-#[test]
 fn wrong_tokens_and_garbage_are_refused_and_services_keep_running() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let before = iceoryx2_artefacts();
     let mut c = Cluster::new("auth", 2000);
     let replay = c.replay(&[]);
-    let learner = c.learner(&["--token", "sesame"]);
+    let learner = c.learner(&["--token", "sesame", "--metrics", "127.0.0.1:0"]);
+    let metrics = metrics_addr(&learner, "learner");
+    let learner_log = learner.log.clone();
     // An actor with the wrong token gets no weights and says why.
     let bad = c.actor(9, &["--token", "wrong", "--connect-timeout", "3"]);
     let (st, log) = bad.wait(Duration::from_secs(30));
@@ -398,6 +202,13 @@ fn wrong_tokens_and_garbage_are_refused_and_services_keep_running() {
     let (learner_refused, replay_refused) = refuse_a_few_calls(&c);
     assert!(learner_refused["unauthenticated"] >= 2, "{learner_refused:?}");
     assert_eq!(learner_refused["invalid_argument"], 1, "{learner_refused:?}");
+    // ... where an operator looks: the learner's metrics endpoint and its log.
+    let (code, body) = scrape(&metrics, Some("sesame"));
+    assert_eq!(code, 200, "{body}");
+    let unauth = sample(&body, "ubrl_learner_refused_total{code=\"unauthenticated\"}");
+    assert_eq!(unauth, Some(learner_refused["unauthenticated"] as f64), "{body}");
+    let invalid = sample(&body, "ubrl_learner_refused_total{code=\"invalid_argument\"}");
+    assert_eq!(invalid, Some(1.0), "{body}");
     assert_eq!(replay_refused.refused_by_code["out_of_range"], 1, "{replay_refused:?}");
     assert_eq!(
         replay_refused.refused_by_code["invalid_argument"], 1,
@@ -409,8 +220,24 @@ fn wrong_tokens_and_garbage_are_refused_and_services_keep_running() {
     );
     // The right token trains to the end.
     let good = c.actor(0, &["--token", "sesame"]);
-    let (st, log) = learner.wait(Duration::from_secs(300));
+    let (st, _) = learner.wait(Duration::from_secs(300));
+    let log = learner_log.lock().unwrap().join("\n");
     assert!(st.success(), "learner: {log}");
+    assert!(
+        log.contains("refused a call to /ubrl.learner.v1.Learner/Report: invalid_argument"),
+        "{log}"
+    );
+    let last = log
+        .lines()
+        .rev()
+        .find(|l| l.contains("learner done in"))
+        .unwrap_or_default();
+    assert!(
+        last.contains(&format!("{} unauthenticated", learner_refused["unauthenticated"]))
+            && last.contains("1 invalid_argument"),
+        "{last}"
+    );
+    assert!(!log.contains("sesame"), "the token must not appear in the log");
     let (st, log) = good.wait(Duration::from_secs(30));
     assert!(st.success(), "actor: {log}");
     stop_replay(replay);
@@ -531,7 +358,8 @@ fn actors_in_another_network_namespace_train_over_grpc() {
     let ns = match Netns::create() {
         Ok(n) => n,
         Err(e) => {
-            eprintln!("skipped: cannot create network namespaces here ({e}); needs CAP_SYS_ADMIN and iproute2");
+            let why = format!("cannot create network namespaces here ({e}); needs CAP_SYS_ADMIN and iproute2");
+            cli::skip_test("actors_in_another_network_namespace_train_over_grpc", &why);
             return;
         }
     };
@@ -654,6 +482,10 @@ struct FaultRow {
     updates_due: u64,
     updates: u64,
     shortfall: u64,
+    /// Transitions the final actors sent again to a restarted replay service.
+    resent: u64,
+    /// What `learner_restarts` restarts can cost at most ([`shortfall_bound`]).
+    shortfall_bound: u64,
 }
 
 /// The processes of one fault row.
@@ -663,6 +495,7 @@ struct Live {
     actors: Vec<Proc>,
     /// Extra actor arguments (the gRPC transport, when the row uses it).
     extra: Vec<String>,
+    learner_restarts: u64,
 }
 
 /// Run a 3,000-frame job with two actors (over gRPC with `grpc`) and a replay service that
@@ -670,7 +503,7 @@ struct Live {
 /// report the row.
 fn fault_row(fault: &'static str, grpc: bool, apply: impl FnOnce(&mut Cluster, &mut Live)) -> FaultRow {
     let mut c = Cluster::new(&format!("fault-{}", fault.replace(' ', "-")), 3000);
-    let replay = c.replay(&strs(&snapshot_args(&c, false)));
+    let replay = c.replay(&strs(&c.snapshot_args(false)));
     let learner = c.learner(&[]);
     let extra: Vec<String> = if grpc {
         vec!["--replay-grpc".into(), c.replay_addr.clone()]
@@ -683,14 +516,17 @@ fn fault_row(fault: &'static str, grpc: bool, apply: impl FnOnce(&mut Cluster, &
         learner,
         actors,
         extra,
+        learner_restarts: 0,
     };
     c.wait_frames(600, Duration::from_secs(120));
     apply(&mut c, &mut live);
     let (st, log) = live.learner.wait(Duration::from_secs(300));
     assert!(st.success(), "{fault}: learner: {log}");
+    let mut resent = 0;
     for a in live.actors {
         let (st, log) = a.wait(Duration::from_secs(60));
         assert!(st.success(), "{fault}: actor: {log}");
+        resent += summary(&log)["resent"].as_u64().unwrap();
     }
     let s = c.stats();
     let m = algo::stage::Stage::load_meta(c.stages().last().unwrap()).unwrap();
@@ -704,46 +540,37 @@ fn fault_row(fault: &'static str, grpc: bool, apply: impl FnOnce(&mut Cluster, &
         updates_due: algo::config::updates_due(&m.run, m.frames),
         updates: m.updates,
         shortfall: m.update_shortfall,
+        resent,
+        shortfall_bound: shortfall_bound(&m.run, live.learner_restarts),
     };
     std::fs::remove_dir_all(&c.dir).unwrap();
     row
 }
 
-fn strs(v: &[String]) -> Vec<&str> {
-    v.iter().map(String::as_str).collect()
-}
-
-fn snapshot_args(c: &Cluster, restore: bool) -> Vec<String> {
-    let snap = c.dir.join("replay.snap").to_str().unwrap().to_string();
-    let mut a = vec!["--snapshot".into(), snap, "--snapshot-every".into(), "500".into()];
-    if restore {
-        a.push("--restore".into());
-    }
-    a
-}
-
+// Each kill reaps the process before its successor starts: its ports, sockets and shared memory
+// are gone by then, so no fixed sleep is needed.
 fn kill_and_restart_actor(c: &mut Cluster, l: &mut Live) {
     l.actors[1].signal(libc::SIGKILL);
-    std::thread::sleep(Duration::from_millis(300));
+    l.actors[1].reap(Duration::from_secs(10));
     l.actors[1] = c.actor(1, &strs(&l.extra));
 }
 
 fn kill_and_restart_learner(c: &mut Cluster, l: &mut Live) {
     l.learner.signal(libc::SIGKILL);
-    std::thread::sleep(Duration::from_millis(500));
+    l.learner.reap(Duration::from_secs(10));
     l.learner = c.learner(&[]);
+    l.learner_restarts += 1;
 }
 
-/// SIGKILL the replay service once a snapshot exists and restart it, restored, on the same address.
+/// SIGKILL the replay service once a snapshot exists and restart it, restored, on the same
+/// address: it holds at least the snapshot's 500 records before any actor resends.
 fn kill_and_restore_replay(c: &mut Cluster, l: &mut Live) {
-    let t0 = Instant::now();
-    while !c.dir.join("replay.snap").is_file() {
-        assert!(t0.elapsed() < Duration::from_secs(30), "no snapshot written");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_file(&c.snapshot(), Duration::from_secs(30));
     l.replay.signal(libc::SIGKILL);
-    std::thread::sleep(Duration::from_millis(500));
-    l.replay = c.replay(&strs(&snapshot_args(c, true)));
+    l.replay.reap(Duration::from_secs(10));
+    l.replay = c.replay(&strs(&c.snapshot_args(true)));
+    let restored = c.stats();
+    assert!(restored.size >= 500, "{restored:?}");
 }
 
 fn wait_first_stage(c: &Cluster) {
@@ -771,16 +598,20 @@ fn fault_matrix() {
             kill_and_restart_learner(c, l)
         }),
         fault_row("replay killed, restored", false, kill_and_restore_replay),
+        fault_row("replay killed, grpc actors", true, kill_and_restore_replay),
         fault_row("actor and learner killed", false, |c, l| {
             wait_first_stage(c);
             l.actors[1].signal(libc::SIGKILL);
+            l.actors[1].reap(Duration::from_secs(10));
             kill_and_restart_learner(c, l);
             l.actors[1] = c.actor(1, &strs(&l.extra));
         }),
         fault_row("replay and learner killed", false, |c, l| {
             l.learner.signal(libc::SIGKILL);
+            l.learner.reap(Duration::from_secs(10));
             kill_and_restore_replay(c, l);
             l.learner = c.learner(&[]);
+            l.learner_restarts += 1;
         }),
         fault_row("actor stopped 3 s", false, |_, l| {
             l.actors[1].signal(libc::SIGSTOP);
@@ -789,11 +620,20 @@ fn fault_matrix() {
         }),
     ];
     let mut table =
-        "fault                          received  inserted  lost  dups  updates due / done / shortfall\n".to_string();
+        "fault                          received  inserted  lost  dups  resent  updates due / done / shortfall (bound)\n".to_string();
     for r in &rows {
         table += &format!(
-            "{:<30} {:>8} {:>9} {:>5} {:>5}  {} / {} / {}\n",
-            r.fault, r.received, r.inserted, r.lost, r.duplicates, r.updates_due, r.updates, r.shortfall
+            "{:<30} {:>8} {:>9} {:>5} {:>5} {:>7}  {} / {} / {} ({})\n",
+            r.fault,
+            r.received,
+            r.inserted,
+            r.lost,
+            r.duplicates,
+            r.resent,
+            r.updates_due,
+            r.updates,
+            r.shortfall,
+            r.shortfall_bound
         );
     }
     println!("{table}");
@@ -801,6 +641,7 @@ fn fault_matrix() {
         assert_eq!(r.lost, 0, "{}\n{table}", r.fault);
         assert!(r.inserted + r.duplicates <= r.received, "{}\n{table}", r.fault);
         assert_eq!(r.updates + r.shortfall, r.updates_due, "{}\n{table}", r.fault);
+        assert!(r.shortfall <= r.shortfall_bound, "{}\n{table}", r.fault);
         assert!(r.inserted >= 3000, "{}\n{table}", r.fault);
     }
     for r in &rows[..3] {

@@ -84,7 +84,7 @@ impl Cluster {
 #[test]
 fn sbatch_trains_is_requeued_on_sigterm_resumes_and_reports() {
     if let Some(why) = skip_reason() {
-        println!("SKIPPED: {why}");
+        cli::skip_test("sbatch_trains_is_requeued_on_sigterm_resumes_and_reports", &why);
         return;
     }
     let dir = tmp("slurm");

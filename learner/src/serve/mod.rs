@@ -297,6 +297,12 @@ impl Running {
         self.metrics.as_ref().map(|m| m.url())
     }
 
+    /// Calls refused so far by gRPC code (zeros included), as the metrics endpoint reports them;
+    /// the handle stays valid after [`Running::run`] has consumed the learner.
+    pub fn refusals(&self) -> proto::rpc::Refusals {
+        self.shared.refusals.clone()
+    }
+
     /// Train until the frame budget's last stage is written (or `stop` is raised), then shut down.
     /// Returns the stages written.
     pub fn run(mut self, mut progress: impl FnMut(&ServeProgress)) -> Result<Vec<PathBuf>, ServeError> {

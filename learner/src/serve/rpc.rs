@@ -24,7 +24,7 @@ pub(super) struct Shared {
     actors: Mutex<BTreeMap<u32, ActorReport>>,
     subscribers: Arc<AtomicU64>,
     /// Calls refused, by gRPC code (counted at the server's edge).
-    refusals: proto::rpc::Refusals,
+    pub(super) refusals: proto::rpc::Refusals,
 }
 
 impl Shared {

@@ -124,7 +124,26 @@ impl Replay for ReplayGrpc {
                 }
                 tokio::time::sleep(Duration::from_millis(1)).await;
             }
-            let out = self.shared.lock().unwrap().ingest(&ts, Source::Grpc);
+            let mut st = self.shared.lock().unwrap();
+            if let Some(t) = ts.first() {
+                reply.resend_from = if msg.accept_gap {
+                    None
+                } else {
+                    st.resend_from(t.actor_id, t.incarnation, t.seq)
+                };
+                if let Some(from) = reply.resend_from {
+                    // Restored from a snapshot older than what it had acknowledged: ask for the
+                    // rest again instead of counting it lost (the pusher kept copies).
+                    tracing::info!(actor = t.actor_id, from, got = t.seq, "asking a pusher to resend");
+                    (reply.next_seq, reply.durable_seq) = st.stream_position(t.actor_id, t.incarnation);
+                    break;
+                }
+            }
+            let out = st.ingest(&ts, Source::Grpc);
+            if let Some(t) = ts.last() {
+                (reply.next_seq, reply.durable_seq) = st.stream_position(t.actor_id, t.incarnation);
+            }
+            drop(st);
             reply.accepted += out.accepted;
             for (k, n) in out.rejected.iter().enumerate() {
                 rejected[k] += n;

@@ -269,16 +269,34 @@ impl State {
         Ok(Some(reply))
     }
 
+    /// Below which number a stream's records are in the latest snapshot (a restart restores them).
+    fn durable_seq(&self, actor: u32, incarnation: u32, next_seq: u64) -> u64 {
+        match &self.durable {
+            // Without snapshots nothing survives a restart, so nothing is worth keeping.
+            None => next_seq,
+            Some(d) => d.get(&actor).filter(|e| e.0 == incarnation).map_or(0, |e| e.1),
+        }
+    }
+
+    /// (next expected, durable) of one stream, for a push's reply.
+    pub fn stream_position(&self, actor: u32, incarnation: u32) -> (u64, u64) {
+        let next = match self.sequences.get(actor) {
+            Some((inc, next)) if inc == incarnation => next,
+            _ => 0,
+        };
+        (next, self.durable_seq(actor, incarnation, next))
+    }
+
+    /// See [`replay_core::sequence::Sequences::resend_from`].
+    pub fn resend_from(&self, actor: u32, incarnation: u32, seq: u64) -> Option<u64> {
+        self.sequences.resend_from(actor, incarnation, seq)
+    }
+
     /// Acknowledgements to publish: those that changed, or all of them when `all`.
     pub fn acks(&mut self, all: bool) -> Vec<Ack> {
-        let durable = &self.durable;
         let ack = |actor_id: u32, (incarnation, next_seq): (u32, u64)| Ack {
             next_seq,
-            durable_seq: match durable {
-                // Without snapshots nothing survives a restart, so nothing is worth keeping.
-                None => next_seq,
-                Some(d) => d.get(&actor_id).filter(|e| e.0 == incarnation).map_or(0, |e| e.1),
-            },
+            durable_seq: self.durable_seq(actor_id, incarnation, next_seq),
             actor_id,
             incarnation,
         };
