@@ -123,7 +123,9 @@ mod tests {
             r.sampled(8);
             taken += 8;
         }
-        assert!(taken <= 100 + 8, "took {taken}");
+        // diff - n >= offset - E with diff = 10 * 4 - taken and offset = 4 * 10: the last batch of
+        // 8 allowed starts at taken = 88, so exactly 96 are taken.
+        assert_eq!(taken, 96);
         assert!(r.can_insert(1));
         assert!(RateLimiter::new(
             RateLimitConfig {

@@ -69,8 +69,13 @@ fn tmp(tag: &str) -> PathBuf {
 
 /// Start `replay serve` and return it with its gRPC address (read from its ready line).
 fn serve(service: &str, extra: &[&str]) -> (Proc, String) {
+    serve_at(service, "127.0.0.1:0", extra)
+}
+
+/// [`serve`] on a given gRPC address (a restart on the same one).
+fn serve_at(service: &str, grpc_addr: &str, extra: &[&str]) -> (Proc, String) {
     let mut c = Command::new(BIN)
-        .args(["serve", "--grpc-addr", "127.0.0.1:0", "--ipc-service", service])
+        .args(["serve", "--grpc-addr", grpc_addr, "--ipc-service", service])
         .args(extra)
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
@@ -296,12 +301,17 @@ fn killed_service_does_not_hang_blocked_publishers() {
     let svc = unique("blocked");
     let (server, addr) = serve(&svc, &["--config", cfg.to_str().unwrap()]);
     let p = synth(&svc, 1, 1_000_000, &["--batch", "16", "--block-timeout", "1.0"]);
-    wait_for(&addr, "the limiter to stop inserts", Duration::from_secs(20), |s| {
-        s.inserted >= 10
+    // Nobody samples. The shared-memory path takes a sample only while there is room for the
+    // largest one (64): always below min_size (10), then while `inserted + 64 <= 10 + 65`. The
+    // first 16-record sample goes in (0 < 10); at 16, 16 + 64 > 75 holds the rest.
+    wait_for(&addr, "the limiter's cap", Duration::from_secs(20), |s| {
+        s.inserted >= 16
     });
+    // (Watching that nothing more arrives takes time by nature: half a second of 16-record pushes
+    // retried every millisecond.)
     std::thread::sleep(Duration::from_millis(500));
     let inserted = stats(&addr).inserted;
-    assert!(inserted < 1_000, "the limiter holds inserts back ({inserted})");
+    assert_eq!(inserted, 16, "the limiter holds inserts at its cap");
     server.signal(libc::SIGKILL);
     let _ = server.wait(Duration::from_secs(5));
     let t0 = Instant::now();
@@ -466,12 +476,16 @@ fn snapshot_restore_and_refusal_of_bad_snapshots() {
     let svc = unique("snap");
     let args = ["--capacity", "50000", "--snapshot", &snap_s, "--snapshot-every", "5000"];
     let (server, addr) = serve(&svc, &args);
-    // Slow enough that the periodic check (every 100 ms) sees two 5000-insert marks.
-    let out = synth(&svc, 0, 12_000, &["--pause-us", "3000"]).wait(Duration::from_secs(60));
-    assert!(out.status.success());
-    let s = wait_for(&addr, "periodic snapshots", Duration::from_secs(20), |s| {
-        s.inserted == 12_000 && s.snapshots_written >= 2
-    });
+    // Two 5000-insert marks, each waited for: the periodic check (every 100 ms) sees both whatever
+    // the machine's speed (one fast publisher of 12,000 could pass both marks between two checks).
+    for (actor, count, snapshots) in [(0, 6_000, 1), (1, 6_000, 2)] {
+        let out = synth(&svc, actor, count, &[]).wait(Duration::from_secs(60));
+        assert!(out.status.success());
+        wait_for(&addr, "a periodic snapshot", Duration::from_secs(20), |s| {
+            s.snapshots_written >= snapshots
+        });
+    }
+    let s = wait_for(&addr, "every insert", Duration::from_secs(20), |s| s.inserted == 12_000);
     let total_priority = s.total_priority;
     sigterm_and_wait(server);
     assert!(snap.exists());
@@ -519,6 +533,53 @@ fn snapshot_restore_and_refusal_of_bad_snapshots() {
             "{what}: {err}"
         );
     }
+    assert_no_leftovers(&before);
+    std::fs::remove_dir_all(d).unwrap();
+}
+
+/// The replay-restart fault for a gRPC actor, deterministic: the service acknowledged 75 records
+/// but its snapshot holds 50 when it dies. Restored, it asks the pusher (which kept the 25 it had
+/// not yet made durable) to send them again, instead of taking the next batch and counting 25
+/// lost (what a pusher without copies, or one that reconnected as a new stream, left behind).
+#[test]
+fn a_restored_service_gets_back_from_a_grpc_pusher_what_its_snapshot_lacks() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
+    let d = tmp("grpc-resend");
+    let snap = d.join("buffer.snap").display().to_string();
+    let svc = unique("grpc-resend");
+    let addr = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap().to_string()
+    };
+    let args = ["--capacity", "1000", "--snapshot", &snap, "--snapshot-every", "50"];
+    let (server, _) = serve_at(&svc, &addr, &args);
+    let ts: Vec<_> = (0..100)
+        .map(|i| replay_core::synth::transition(3, i, obs_dim()))
+        .collect();
+    let mut p = client::GrpcPusher::connect(&addr, None, 3).unwrap();
+    p.push_batch(&ts[..50]).unwrap();
+    // The snapshot (and with it the durable mark) is in before the next push's reply.
+    wait_for(&addr, "the first snapshot", Duration::from_secs(10), |s| {
+        s.snapshots_written >= 1
+    });
+    p.push_batch(&ts[50..75]).unwrap();
+    server.signal(libc::SIGKILL);
+    server.wait(Duration::from_secs(10));
+
+    let mut rargs = args.to_vec();
+    rargs.push("--restore");
+    let (server, _) = serve_at(&svc, &addr, &rargs);
+    assert_eq!(stats(&addr).inserted, 50, "the snapshot holds the first 50");
+    if p.push_batch(&ts[75..]).is_err() {
+        // The old connection died with the service: a new one, the same stream.
+        p.reconnect().unwrap();
+        p.push_batch(&ts[75..]).unwrap();
+    }
+    let s = stats(&addr);
+    assert_eq!((s.inserted, s.lost, s.duplicates), (100, 0, 0), "{s:?}");
+    assert_eq!(p.resent, 25);
+    sigterm_and_wait(server);
     assert_no_leftovers(&before);
     std::fs::remove_dir_all(d).unwrap();
 }
