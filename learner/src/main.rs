@@ -137,6 +137,10 @@ enum Cmd {
         /// Give up after the replay service has been unreachable this long (seconds).
         #[arg(long, default_value_t = 60.0)]
         replay_timeout: f64,
+        /// Stop with the error when a stage cannot be written (a full disk), instead of logging
+        /// it and trying the next stage.
+        #[arg(long)]
+        stop_on_write_error: bool,
         /// A TensorBoard point (runs/NAME/tb/learner) every this many updates; 0 = no curves.
         #[arg(long, default_value_t = algo::curves::DEFAULT_EVERY)]
         tb_every: u64,
@@ -206,6 +210,7 @@ fn main() -> Result<()> {
             replay_timeout,
             tb_every,
             metrics,
+            stop_on_write_error,
         } => {
             let opts = learner::serve::ServeOptions {
                 replay,
@@ -218,6 +223,7 @@ fn main() -> Result<()> {
                 replay_timeout: Duration::from_secs_f64(replay_timeout),
                 tb_every,
                 metrics,
+                stop_on_write_error,
                 ..Default::default()
             };
             serve(cfg, opts)

@@ -31,9 +31,17 @@ fn f32s(b: &[u8]) -> PyResult<Vec<f32>> {
             b.len()
         )));
     }
-    Ok(b.chunks_exact(4)
+    let v: Vec<f32> = b
+        .chunks_exact(4)
         .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect())
+        .collect();
+    // A NaN or an infinity would come back as NaN Q-values or a meaningless count: refuse it.
+    if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+        return Err(PyValueError::new_err(format!(
+            "observation value {i} is {x}: observations must be finite"
+        )));
+    }
+    Ok(v)
 }
 
 fn f32_bytes<'py>(py: Python<'py>, v: &[f32]) -> Bound<'py, PyBytes> {

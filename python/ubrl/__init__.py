@@ -15,6 +15,7 @@ The Rust core (``ubrl._ubrl``) is the only implementation: an episode stepped he
 from __future__ import annotations
 
 import json
+import operator
 import os
 from typing import Any, Callable, Dict, Optional, Sequence, Tuple, Union
 
@@ -70,6 +71,17 @@ def _scenario(config: Config) -> _ubrl.Scenario:
     if isinstance(config, dict):
         return _ubrl.Scenario(json_text=json.dumps(config))
     raise TypeError(f"config must be a TOML path, a dict or None, not {type(config).__name__}")
+
+
+def _action(a, what: str = "an action", negative: type = IndexError) -> int:
+    """An index (an int or numpy integer, >= 0), never a float silently truncated."""
+    try:
+        i = operator.index(a)
+    except TypeError:
+        raise TypeError(f"{what} must be an integer, got {type(a).__name__} {a!r}") from None
+    if i < 0:
+        raise negative(f"{what} must be >= 0, got {i}")
+    return i
 
 
 def _f32(raw: bytes, *shape: int) -> np.ndarray:
@@ -146,7 +158,7 @@ class TJunctionEnv(gym.Env):
         return self._obs(raw), self._info(None)
 
     def step(self, action):
-        raw, reward, outcome = self._env.step(int(action))
+        raw, reward, outcome = self._env.step(_action(action))
         terminated = outcome in TERMINAL
         truncated = outcome == "timeout"
         return self._obs(raw), float(reward), terminated, truncated, self._info(outcome)
@@ -192,6 +204,9 @@ class VecTJunction:
         a = np.asarray(actions)
         if a.shape != (self.num_envs,):
             raise ValueError(f"actions must have shape ({self.num_envs},), got {a.shape}")
+        if a.dtype.kind not in "iu":
+            # A float would be truncated (1.7 -> 1, NaN -> 0): a wrong action, not an error.
+            raise TypeError(f"actions must be integers, got dtype {a.dtype}")
         if a.size and (a.min() < 0 or a.max() >= self.n_actions):
             raise IndexError(f"actions must lie in 0..{self.n_actions - 1}")
         obs, rew, codes, fin, steps, hashes, keys = self._v.step(a.astype(np.uint8).tobytes())
@@ -278,7 +293,12 @@ class StageCheckpoint:
         self.updates: int = self._s.updates
 
     def _rows(self, obs) -> np.ndarray:
-        x = np.asarray(obs, dtype=np.float32)
+        raw = np.asarray(obs)
+        if raw.dtype.kind not in "fiu":
+            raise TypeError(f"observations must be real numbers, got dtype {raw.dtype}")
+        x = raw.astype(np.float32)
+        if x.ndim not in (1, 2):
+            raise ValueError(f"observations must be one row or a 2-D batch of rows, got shape {x.shape}")
         if x.shape[-1] != self.obs_dim:
             raise ValueError(f"observations of {x.shape[-1]} numbers; this stage takes {self.obs_dim}")
         return x
@@ -292,7 +312,7 @@ class StageCheckpoint:
 
     def n_t(self, obs, action: int) -> int:
         """The training count N_t(s, a)."""
-        return self._s.n_t(self._rows(obs).astype("<f4").tobytes(), int(action))
+        return self._s.n_t(self._rows(obs).astype("<f4").tobytes(), _action(action))
 
     def ubrl_decision(self, obs, baseline_action: int, p_thres: Optional[float] = None,
                       n_thres: Optional[int] = None):
@@ -300,8 +320,8 @@ class StageCheckpoint:
         Rust rule's defaults (``UbrlParams::default``)."""
         x = self._rows(obs).astype("<f4").tobytes()
         p = None if p_thres is None else float(p_thres)
-        n = None if n_thres is None else int(n_thres)
-        return self._s.ubrl_action(x, int(baseline_action), p, n)
+        n = None if n_thres is None else _action(n_thres, "n_thres", ValueError)
+        return self._s.ubrl_action(x, _action(baseline_action), p, n)
 
     def ubrl_action(self, obs, baseline_action: int, p_thres: Optional[float] = None,
                     n_thres: Optional[int] = None) -> int:

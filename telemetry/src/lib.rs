@@ -220,6 +220,81 @@ mod tests {
         m.shutdown().await;
     }
 
+    /// Raw bytes in, whatever comes back (until the server closes or 5 s pass).
+    fn raw(addr: SocketAddr, req: &[u8]) -> String {
+        let mut s = std::net::TcpStream::connect(addr).unwrap();
+        s.set_read_timeout(Some(std::time::Duration::from_secs(5))).unwrap();
+        // The server may answer (and close) before it has read everything.
+        let _ = s.write_all(req);
+        let mut out = Vec::new();
+        let _ = s.read_to_end(&mut out);
+        String::from_utf8_lossy(&out).into_owned()
+    }
+
+    /// Hostile scrapers: a megabyte of header, garbage, other methods and paths, and two thousand
+    /// connections held open at once. Each gets an HTTP error or a closed connection, and a
+    /// normal scrape is still answered, during the flood and after it.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn hostile_scrapes_get_errors_and_the_endpoint_keeps_serving() {
+        let refresh: Refresh = Arc::new(|| {});
+        let m = MetricsServer::start("127.0.0.1:0".parse().unwrap(), None, None, refresh)
+            .await
+            .unwrap();
+        let addr = m.addr();
+        let answers = tokio::task::spawn_blocking(move || {
+            let huge = format!(
+                "GET /metrics HTTP/1.1\r\nhost: x\r\nx-big: {}\r\n\r\n",
+                "a".repeat(1 << 20)
+            );
+            let many_headers: String = (0..5000).map(|i| format!("x-{i}: y\r\n")).collect();
+            let many = format!("GET /metrics HTTP/1.1\r\nhost: x\r\n{many_headers}\r\n");
+            [
+                raw(addr, huge.as_bytes()),
+                raw(addr, many.as_bytes()),
+                raw(addr, b"\x00\x01\x02 not http at all\r\n\r\n"),
+                raw(
+                    addr,
+                    b"POST /metrics HTTP/1.1\r\nhost: x\r\ncontent-length: 0\r\nconnection: close\r\n\r\n",
+                ),
+                raw(
+                    addr,
+                    b"GET /../../etc/passwd HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n",
+                ),
+            ]
+        })
+        .await
+        .unwrap();
+        for (what, a) in ["1 MiB header", "5,000 headers", "garbage", "POST", "unknown path"]
+            .iter()
+            .zip(&answers)
+        {
+            let first = a.lines().next().unwrap_or("(connection closed, no answer)");
+            println!("{what}: {first}");
+        }
+        for (i, a) in answers.iter().enumerate() {
+            // An error status or a closed connection; never metrics.
+            let code: Option<u16> = a.get(9..12).and_then(|c| c.parse().ok());
+            assert!(code.is_none_or(|c| c >= 400), "request {i}: {a}");
+            assert!(!a.contains("# TYPE"), "request {i} got metrics: {a}");
+        }
+        let (code, _) = tokio::task::spawn_blocking(move || {
+            // Two thousand idle connections, then a real scrape while they are still open.
+            let held: Vec<_> = (0..2000)
+                .filter_map(|_| std::net::TcpStream::connect(addr).ok())
+                .collect();
+            assert!(held.len() >= 1000, "only {} connections opened", held.len());
+            let answer = get(addr, None);
+            drop(held);
+            answer
+        })
+        .await
+        .unwrap();
+        assert_eq!(code, 200);
+        let (code, _) = tokio::task::spawn_blocking(move || get(addr, None)).await.unwrap();
+        assert_eq!(code, 200, "still serving after the flood");
+        m.shutdown().await;
+    }
+
     #[tokio::test]
     async fn a_non_loopback_address_needs_a_token() {
         let refresh: Refresh = Arc::new(|| {});

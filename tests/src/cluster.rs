@@ -31,7 +31,12 @@ impl Cluster {
 
     /// A run with `run_toml` as its run config; the replay's config is derived from it.
     pub fn with_run(tag: &str, run_toml: &str) -> Cluster {
-        let dir = tmp(tag);
+        Cluster::with_run_in(tmp(tag), tag, run_toml)
+    }
+
+    /// [`Cluster::with_run`] with every file of the run under `dir` (a small filesystem, say).
+    pub fn with_run_in(dir: PathBuf, tag: &str, run_toml: &str) -> Cluster {
+        std::fs::create_dir_all(&dir).unwrap();
         let run_cfg = dir.join("run.toml");
         std::fs::write(&run_cfg, run_toml).unwrap();
         let out = Command::new(bin("learner"))

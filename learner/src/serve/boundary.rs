@@ -84,6 +84,11 @@ pub(super) fn stage_due(
 }
 
 impl Boundary {
+    /// Give up on stage `next_stage` (it could not be written) and aim at the one after it.
+    pub fn skip(&mut self, run: &RunConfig) {
+        self.next_stage = (self.next_stage + run.stage_every).min(run.frames);
+    }
+
     /// Write stage `next_stage` (logging any shortfall) and move on. Returns its folder and whether
     /// it was the run's last.
     pub fn write(

@@ -6,6 +6,7 @@
 //! `ubrl_learner_frames_budget`, `ubrl_learner_stages_written_total`, `ubrl_learner_subscribers`
 //! (weight-stream gRPC clients connected), `ubrl_learner_actors` (actors reporting),
 //! `ubrl_learner_max_version_lag`, `ubrl_learner_refused_total{code}`,
+//! `ubrl_learner_stage_write_failures_total`,
 //! `ubrl_learner_update_seconds` (histogram), `ubrl_learner_batch_wait_seconds` (histogram: time
 //! the loop waited for a sampled batch).
 
@@ -22,6 +23,7 @@ pub(super) fn refresh(shared: Arc<Shared>) -> telemetry::Refresh {
         metrics::gauge!("ubrl_learner_frames").set(s.frames as f64);
         metrics::gauge!("ubrl_learner_frames_budget").set(s.frames_budget as f64);
         metrics::counter!("ubrl_learner_stages_written_total").absolute(s.stages_written);
+        metrics::counter!("ubrl_learner_stage_write_failures_total").absolute(s.stage_write_failures);
         metrics::gauge!("ubrl_learner_subscribers").set(shared.subscribers() as f64);
         let reports = shared.reports();
         metrics::gauge!("ubrl_learner_actors").set(reports.len() as f64);

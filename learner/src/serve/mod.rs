@@ -75,6 +75,9 @@ pub struct ServeOptions {
     pub tb_every: u64,
     /// Serve Prometheus metrics at `http://ADDR/metrics` (off when `None`; non-loopback needs `token`).
     pub metrics: Option<SocketAddr>,
+    /// A stage that cannot be written (a full disk) stops the learner with its error, instead of
+    /// being logged and tried again at the next stage.
+    pub stop_on_write_error: bool,
 }
 
 impl Default for ServeOptions {
@@ -91,6 +94,7 @@ impl Default for ServeOptions {
             linger: Duration::from_secs(2),
             tb_every: algo::curves::DEFAULT_EVERY,
             metrics: None,
+            stop_on_write_error: false,
         }
     }
 }
@@ -168,6 +172,8 @@ pub struct Running {
     stop: Arc<AtomicBool>,
     t0: Instant,
     stages: Vec<PathBuf>,
+    /// The last stage could not be written: when to try it again.
+    retry_last_at: Option<Instant>,
 }
 
 /// Resume or start the learner, listen for actors, connect to the replay service (retrying for
@@ -250,8 +256,12 @@ pub fn start(
         stop,
         t0,
         stages: Vec::new(),
+        retry_last_at: None,
     })
 }
+
+/// How often the last stage is tried again after it could not be written.
+const STAGE_RETRY: Duration = Duration::from_secs(2);
 
 /// Update and frame rates over ~2 s windows, and the diagnostics since the last progress report.
 struct Meter {
@@ -346,7 +356,11 @@ impl Running {
                 .as_mut()
                 .is_some_and(|tb| tb.add(&rep, self.learner.net.updates))
             {
-                self.tb_point(f)?;
+                if let Err(e) = self.tb_point(f) {
+                    // The curve is an aid; training goes on without it.
+                    tracing::error!("tensorboard curve stopped: {e}");
+                    self.tb = None;
+                }
             }
             let _ = self.priorities.send((b.keys, rep.priorities));
         }
@@ -377,18 +391,48 @@ impl Running {
             self.gates.sampled_batches.load(Ordering::Relaxed),
             self.batches.is_empty(),
         );
-        if !due {
+        if !due || self.retry_last_at.is_some_and(|t| Instant::now() < t) {
             return Ok(false);
         }
         let reports = self.shared.reports();
         let wall = self.t0.elapsed().as_secs_f64();
-        let (dir, last) = self
+        let written = self
             .boundary
-            .write(&self.learner, (run_dir, run, scenario), &reports, wall)?;
+            .write(&self.learner, (run_dir, run, scenario), &reports, wall);
+        let (dir, last) = match written {
+            Ok(w) => w,
+            Err(e) => return self.stage_not_written(e).map(|()| false),
+        };
+        self.retry_last_at = None;
         self.stages.push(dir);
         self.shared.status.lock().unwrap().stages_written += 1;
         self.publisher.publish(&self.learner, f, last)?;
         Ok(last)
+    }
+
+    /// A stage write failed (a full disk, a read-only folder): the previous stage stays the
+    /// latest complete one (a stage is complete once its `meta.json` is in, which is written
+    /// last, and what this attempt left is removed). Training goes on and the next stage is tried;
+    /// the last one is tried again every few seconds. With `stop_on_write_error`, stop instead.
+    fn stage_not_written(&mut self, e: TrainError) -> Result<(), ServeError> {
+        let (run, run_dir) = (&self.cfg.1, &self.cfg.2);
+        let stage = self.boundary.next_stage;
+        let dir = algo::stage::stage_dir(run_dir, stage);
+        if !dir.join("meta.json").is_file() {
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+        self.shared.status.lock().unwrap().stage_write_failures += 1;
+        if self.cfg.3.stop_on_write_error {
+            return Err(e.into());
+        }
+        if stage >= run.frames {
+            tracing::error!("the last stage ({stage} frames) was not written: {e}; trying again in {STAGE_RETRY:?}");
+            self.retry_last_at = Some(Instant::now() + STAGE_RETRY);
+        } else {
+            tracing::error!("stage {stage} was not written: {e}; training goes on, the next stage will be tried");
+            self.boundary.skip(run);
+        }
+        Ok(())
     }
 
     /// A TensorBoard point at `f` frames. The replay holds min(inserted, capacity) items (it evicts
