@@ -89,6 +89,43 @@ mod tests {
         assert_eq!(m.version, learner.net.updates);
     }
 
+    /// After training (version > 0, weights moved off their initial values, counts filled), the
+    /// message still decodes to the very same heads and counts: every layer and the count table
+    /// travel, not just an initial network that any seed would rebuild.
+    #[test]
+    fn a_trained_network_decodes_to_the_same_heads_and_counts() {
+        let (run, sc, mut learner) = setup();
+        let before = learner.net.q(&vec![0.5f32; sc.obs_dim()]).unwrap();
+        let batch: Vec<_> = (0..run.batch_size as u64)
+            .map(|i| replay_core::synth::transition(1, i, sc.obs_dim()))
+            .collect();
+        let keys: Vec<u64> = (0..batch.len() as u64).collect();
+        for _ in 0..5 {
+            learner.update(&batch, &keys, &vec![1.0; batch.len()]).unwrap();
+        }
+        assert_eq!(learner.net.updates, 5);
+        let w = message(&learner, 9, 640, "{}", false).unwrap();
+        assert_eq!((w.version, w.incarnation, w.frames), (5, 9, 640));
+        let m = decode(&w, &run, &sc).unwrap();
+        assert_eq!(m.version, 5);
+        for t in batch.iter().take(8) {
+            let q = m.net.q(&t.state[..sc.obs_dim()]).unwrap();
+            assert_eq!(q, learner.net.q(&t.state[..sc.obs_dim()]).unwrap());
+            for a in 0..run.net_config(&sc).n_actions {
+                assert_eq!(
+                    m.counts.count(&t.state[..sc.obs_dim()], a),
+                    learner.counts.count(&t.state[..sc.obs_dim()], a)
+                );
+            }
+        }
+        assert_ne!(
+            m.net.q(&vec![0.5f32; sc.obs_dim()]).unwrap(),
+            before,
+            "training moved the weights"
+        );
+        assert!(m.counts.total() > 0);
+    }
+
     #[test]
     fn truncated_weights_or_counts_are_refused() {
         let (run, sc, learner) = setup();

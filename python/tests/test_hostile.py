@@ -86,9 +86,10 @@ def test_vec_step_refuses_wrong_lengths_dtypes_and_ranges():
                      (np.array([0, -1, 2, 3]), IndexError), (["a", "b", "c", "d"], TypeError)]:
         with pytest.raises(err):
             v.step(bad)
-    # Nothing moved: the refused calls took no step, so the next valid one is every slot's first.
-    _, _, _, _, info = v.step(v.baseline_actions())
-    assert list(info["episode_steps"]) == [1, 1, 1, 1], info["episode_steps"]
+    # Nothing moved: after the refused calls, one valid step lands where a fresh copy's first does.
+    fresh = ubrl.VecTJunction(4)
+    fresh.reset(7)
+    assert np.array_equal(v.step(v.baseline_actions())[0], fresh.step(fresh.baseline_actions())[0])
 
 
 def test_env_step_refuses_non_integer_actions():
