@@ -7,7 +7,7 @@
 #
 #   deploy/chaos.sh SEED [SECONDS]
 #
-# SECONDS (default 120) sets the frame budget at CHAOS_FRAMES_PER_S (default 150: what a run
+# SECONDS (default 120) sets the frame budget at CHAOS_FRAMES_PER_S (default 300: what a run
 # under faults collects per second with release binaries on 2 cores); one fault per 1,000
 # frames, at least 10. The faults print as they happen; the table follows; the last line on
 # stdout is one JSON object: seed, faults, received, inserted, lost, duplicates (copies refused
@@ -26,7 +26,7 @@ if [[ ! $SECONDS_WANTED =~ ^[0-9]+$ || $SECONDS_WANTED -lt 20 || $SECONDS_WANTED
   echo "chaos.sh: SECONDS must be a whole number in 20..86400, got $SECONDS_WANTED" >&2
   exit 2
 fi
-RATE=${CHAOS_FRAMES_PER_S:-150}
+RATE=${CHAOS_FRAMES_PER_S:-300}
 if [[ ! $RATE =~ ^[0-9]+$ || $RATE -lt 1 ]]; then
   echo "chaos.sh: CHAOS_FRAMES_PER_S must be a positive whole number, got $RATE" >&2
   exit 2

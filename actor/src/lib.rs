@@ -123,6 +123,9 @@ pub struct ActorSummary {
     pub stopped_by: String,
 }
 
+/// How long an actor stopped by SIGTERM/SIGINT keeps trying to deliver what it holds.
+const SIGNAL_GRACE: Duration = Duration::from_secs(15);
+
 /// Run one actor until the learner reports the budget reached, `max_frames`, or `shutdown`.
 pub fn run(opts: &ActorOptions, shutdown: Arc<AtomicBool>) -> Result<ActorSummary, ActorError> {
     opts.validate()?;
@@ -215,7 +218,12 @@ fn act(
         counters.version.store(model.version, Ordering::Relaxed);
     };
     pending.extend(worker.flush());
-    let undelivered = sink.finish(&mut pending, || latest.stop.load(Ordering::Relaxed))?;
+    // Stopped by a signal, the actor still delivers what it holds, for at most SIGNAL_GRACE (an
+    // orchestrator's grace period is about 30 s); what is left then is reported, not retried.
+    let t_stop = Instant::now();
+    let signalled = stopped_by == "signal";
+    let give_up = || latest.stop.load(Ordering::Relaxed) || (signalled && t_stop.elapsed() > SIGNAL_GRACE);
+    let undelivered = sink.finish(&mut pending, give_up)?;
     if undelivered > 0 {
         tracing::info!("{undelivered} transitions collected after the budget were not taken by the service");
     }

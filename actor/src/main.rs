@@ -52,6 +52,12 @@ struct Cli {
 }
 
 fn main() -> Result<()> {
+    // First of all: a SIGTERM from here on stops the actor cleanly (flushing what it pushed); one
+    // that arrives earlier finds nothing pushed yet.
+    let shutdown = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, shutdown.clone()).context("installing signal handlers")?;
+    }
     cli::init_tracing();
     let cli = Cli::parse();
     let id = cli.id.resolve().map_err(anyhow::Error::msg)?;
@@ -73,10 +79,6 @@ fn main() -> Result<()> {
         tb_dir: cli.tb_dir,
         tb_window: cli.tb_window,
     };
-    let shutdown = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, shutdown.clone()).context("installing signal handlers")?;
-    }
     let s = actor::run(&opts, shutdown).with_context(|| format!("actor {id}"))?;
     tracing::info!(
         "actor {} done ({}): {} frames, {} episodes, {} successes, {} weight swaps, last version {}",

@@ -47,7 +47,7 @@ impl ChaosOptions {
     /// final snapshot holds every stream whole).
     fn run_toml(&self) -> String {
         format!(
-            "seed = {}\nframes = {}\nstage_every = {}\nlearning_starts = 300\ncapacity = {}\nbatch_size = 32\nhidden = 32\n",
+            "seed = {}\nframes = {}\nstage_every = {}\nlearning_starts = 300\ncapacity = {}\nbatch_size = 128\nhidden = 32\n",
             self.seed % 1_000_000,
             self.frames,
             self.stage_every,
@@ -135,6 +135,13 @@ pub fn schedule(seed: u64, frames: u64, faults: usize) -> Vec<Fault> {
 pub struct ChaosReport {
     pub seed: u64,
     pub faults: usize,
+    /// Faults planned but not injected because the run had already ended (a budget too small for
+    /// the schedule; the check fails).
+    pub faults_skipped: u64,
+    /// Most frames a fault landed after its planned point (the driver was busy with the last).
+    pub max_lag: u64,
+    /// SIGTERMs that met a process before its handler was installed (just restarted): a kill.
+    pub terms_before_handler: u64,
     /// "process SIGNAL" → count.
     pub faults_by_kind: BTreeMap<String, u64>,
     /// Process → times restarted.
@@ -173,6 +180,7 @@ impl ChaosReport {
     pub fn check(&self, frames: u64) -> Result<(), String> {
         let checks = [
             (self.faults >= 1, "no fault was injected"),
+            (self.faults_skipped == 0, "the run ended before every planned fault landed (give it more frames)"),
             (self.lost == 0, "the service counted lost transitions"),
             (self.stored_twice == 0, "a transition was stored twice"),
             (self.gaps == 0, "a stream has numbers missing"),
@@ -220,6 +228,8 @@ struct Live {
     accounts: Vec<(u32, u32, u64, u64)>,
     report: ChaosReport,
     verbose: bool,
+    /// The learner finished the run and was not restarted after its last fault.
+    learner_done: bool,
 }
 
 const REAP: Duration = Duration::from_secs(60);
@@ -250,6 +260,7 @@ impl Live {
                 ..Default::default()
             },
             verbose: o.verbose,
+            learner_done: false,
         }
     }
 
@@ -262,13 +273,21 @@ impl Live {
         }
     }
 
-    /// Inject one fault and, for a kill or a stop request, restart the process.
-    fn apply(&mut self, f: Fault) -> Result<(), String> {
+    /// Whether the run's last stage (at the budget) is written.
+    fn run_finished(&self) -> bool {
+        self.c.stages().last().is_some_and(|d| {
+            algo::stage::Stage::load_meta(d).is_ok_and(|m| m.frames >= m.run.frames)
+        })
+    }
+
+    /// Inject one fault (`now`: the frames inserted when it lands) and, for a kill or a stop
+    /// request, restart the process.
+    fn apply(&mut self, f: Fault, now: u64) -> Result<(), String> {
         let key = format!("{} {}", f.target.name(), f.kind.name());
         *self.report.faults_by_kind.entry(key.clone()).or_default() += 1;
         self.report.faults += 1;
         if self.verbose {
-            eprintln!("chaos: at {} frames: {key}", f.at);
+            eprintln!("chaos: at {now} frames (planned {}): {key}", f.at);
         }
         let p = self.proc_mut(f.target);
         match f.kind {
@@ -283,6 +302,7 @@ impl Live {
         }
         let (st, log) = p.reap(REAP);
         let full = p.log.lock().unwrap().join("\n");
+        let early_term = f.kind == Kind::Term && std::os::unix::process::ExitStatusExt::signal(&st) == Some(libc::SIGTERM);
         if self.verbose {
             let last: Vec<&str> = full.lines().rev().take(4).collect();
             eprintln!(
@@ -291,14 +311,19 @@ impl Live {
                 last.join("\n    ")
             );
         }
-        if f.kind == Kind::Term && !st.success() {
-            return Err(format!(
-                "{} did not stop cleanly on SIGTERM ({st:?}):\n{log}",
-                f.target.name()
-            ));
-        }
-        if f.kind == Kind::Term {
+        if early_term {
+            // It had not installed its handler yet (it was just restarted): SIGTERM's default
+            // action, before it did any work. A kill in effect; it has no account to give.
+            self.report.terms_before_handler += 1;
+        } else if f.kind == Kind::Term && !st.success() {
+            return Err(format!("{} did not stop cleanly on SIGTERM ({st:?}):\n{log}", f.target.name()));
+        } else if f.kind == Kind::Term {
             self.note_account(f.target, &full)?;
+        }
+        if f.target == Target::Learner && self.run_finished() {
+            // It wrote the last stage before the signal landed: nothing to restart.
+            self.learner_done = true;
+            return Ok(());
         }
         self.restart(f.target);
         Ok(())
@@ -308,7 +333,10 @@ impl Live {
         *self.report.restarts.entry(t.name().to_string()).or_default() += 1;
         match t {
             Target::Replay => self.replay = self.c.replay(&strs(&self.c.snapshot_args(true))),
-            Target::Learner => self.learner = self.c.learner(&["--replay-timeout", "120"]),
+            Target::Learner => match self.c.learner_unless_finished(&["--replay-timeout", "120"]) {
+                Some(p) => self.learner = p,
+                None => self.learner_done = true,
+            },
             Target::IpcActor | Target::GrpcActor => {
                 let id = (t == Target::GrpcActor) as u32;
                 self.actors[id as usize] = self.c.actor(id, &strs(&actor_args(id, &self.c.replay_addr)));
@@ -338,11 +366,11 @@ impl Live {
     }
 
     /// Wait until the service has inserted `at` frames (it may be restarting: errors are retried).
-    fn wait_frames(&mut self, at: u64, limit: Duration) -> Result<(), String> {
+    fn wait_frames(&mut self, at: u64, limit: Duration) -> Result<u64, String> {
         let t0 = Instant::now();
         loop {
             match self.c.try_stats() {
-                Ok(s) if s.inserted >= at => return Ok(()),
+                Ok(s) if s.inserted >= at => return Ok(s.inserted),
                 _ if t0.elapsed() > limit => {
                     return Err(format!(
                         "the run stalled before {at} frames:\nlearner:\n{}\nreplay:\n{}\nactor 0:\n{}\nactor 1:\n{}",
@@ -373,9 +401,16 @@ pub fn run(o: &ChaosOptions) -> Result<ChaosReport, String> {
     replay::ingest::quiet_iceoryx2_logs();
     let before = crate::iceoryx2_artefacts();
     let mut live = Live::start(o);
-    for f in schedule(o.seed, o.frames, o.faults) {
-        live.wait_frames(f.at, Duration::from_secs(600))?;
-        live.apply(f)?;
+    let plan = schedule(o.seed, o.frames, o.faults);
+    for (i, &f) in plan.iter().enumerate() {
+        let now = live.wait_frames(f.at, Duration::from_secs(600))?;
+        live.report.max_lag = live.report.max_lag.max(now - f.at);
+        if live.run_finished() {
+            // The run outpaced the schedule: what is left cannot land mid-run.
+            live.report.faults_skipped = (plan.len() - i) as u64;
+            break;
+        }
+        live.apply(f, now)?;
     }
     let mut report = finish(live)?;
     report.leftovers = replay::ingest::leftovers(&before, Duration::from_secs(5));
@@ -385,9 +420,11 @@ pub fn run(o: &ChaosOptions) -> Result<ChaosReport, String> {
 
 /// Let the run end, stop the replay service (its final snapshot), and audit.
 fn finish(mut live: Live) -> Result<ChaosReport, String> {
-    let (st, log) = live.learner.reap(Duration::from_secs(900));
-    if !st.success() {
-        return Err(format!("learner: {st:?}\n{log}"));
+    if !live.learner_done {
+        let (st, log) = live.learner.reap(Duration::from_secs(900));
+        if !st.success() {
+            return Err(format!("learner: {st:?}\n{log}"));
+        }
     }
     for (i, t) in [Target::IpcActor, Target::GrpcActor].into_iter().enumerate() {
         let (st, log) = live.actors[i].reap(Duration::from_secs(120));
@@ -471,7 +508,10 @@ pub fn json_line(r: &ChaosReport) -> String {
 
 /// The table for a closing note: one row per fault kind, then the totals.
 pub fn table(r: &ChaosReport) -> String {
-    let mut t = format!("seed {}: {} faults in {:.0} s\n", r.seed, r.faults, r.seconds);
+    let mut t = format!(
+        "seed {}: {} faults ({} skipped, landing at most {} frames late; {} SIGTERMs before a handler) in {:.0} s\n",
+        r.seed, r.faults, r.faults_skipped, r.max_lag, r.terms_before_handler, r.seconds
+    );
     for (k, n) in &r.faults_by_kind {
         t += &format!("  {k:<24} {n}\n");
     }

@@ -93,10 +93,38 @@ impl Cluster {
         p
     }
 
+    /// [`Cluster::learner`], or `None` when it found the run already finished (its last stage
+    /// at the budget) and exited.
+    pub fn learner_unless_finished(&mut self, extra: &[&str]) -> Option<Proc> {
+        let mut p = self.spawn_learner(extra);
+        let t0 = Instant::now();
+        loop {
+            let found = |pat: &str| p.log.lock().unwrap().iter().find(|l| l.contains(pat)).cloned();
+            if let Some(line) = found("learner listening on ") {
+                self.learner_addr = line.rsplit(' ').next().unwrap().to_string();
+                return Some(p);
+            }
+            if found("is finished").is_some() {
+                let (st, log) = p.reap(Duration::from_secs(30));
+                assert!(st.success(), "{log}");
+                return None;
+            }
+            assert!(t0.elapsed() < Duration::from_secs(30), "learner did not start:\n{}", p.tail(30));
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
     /// Start `learner serve` (on its earlier address, if any) and wait until it listens.
     pub fn learner(&mut self, extra: &[&str]) -> Proc {
+        let p = self.spawn_learner(extra);
+        let line = p.wait_line("learner listening on ", Duration::from_secs(30));
+        self.learner_addr = line.rsplit(' ').next().unwrap().to_string();
+        p
+    }
+
+    fn spawn_learner(&self, extra: &[&str]) -> Proc {
         let listen = Self::addr_or_any(&self.learner_addr);
-        let p = Proc::spawn(
+        Proc::spawn(
             Command::new(bin("learner"))
                 .args(["serve", "--run", "r", "--runs-dir"])
                 .arg(self.dir.join("runs"))
@@ -111,10 +139,7 @@ impl Cluster {
                     "200",
                 ])
                 .args(extra),
-        );
-        let line = p.wait_line("learner listening on ", Duration::from_secs(30));
-        self.learner_addr = line.rsplit(' ').next().unwrap().to_string();
-        p
+        )
     }
 
     /// Start actor `id` against the learner (pushing over iceoryx2 unless `extra` says gRPC).

@@ -486,3 +486,19 @@ fn the_slurm_and_local_scripts_match_the_binaries() {
     }
     assert!(check_flags(&l).iter().any(|b| b.contains("--id-shift")));
 }
+
+#[test]
+fn the_chaos_script_uses_only_flags_the_chaos_binary_has() {
+    let script = std::fs::read_to_string(root().join("deploy/chaos.sh")).unwrap();
+    let line = script
+        .lines()
+        .find(|l| l.contains("\"$BIN/chaos\""))
+        .expect("deploy/chaos.sh runs $BIN/chaos");
+    let out = Command::new(env!("CARGO_BIN_EXE_chaos")).arg("--help").output().unwrap();
+    let help = String::from_utf8_lossy(&out.stdout);
+    let flags: Vec<&str> = line.split_whitespace().filter(|w| w.starts_with("--")).collect();
+    assert!(flags.contains(&"--seed") && flags.contains(&"--frames"), "{line}");
+    for f in flags {
+        assert!(help.contains(&format!("{f} ")), "chaos has no {f}:\n{help}");
+    }
+}

@@ -11,6 +11,27 @@ use proto::tonic::{self, Request, Response, Status, Streaming};
 use replay_core::record::Reject;
 use std::time::{Duration, Instant};
 
+/// A push waiting for the rate limiter's room, counted in `State::grpc_waiting` while it waits: the
+/// shared-memory path takes nothing meanwhile. (Its ingest thread polls every millisecond under
+/// the lock, so it took every bit of room the learner freed, and a remote actor's push starved:
+/// the chaos run caught one SIGTERMed gRPC actor unable to deliver its last batch for a minute.)
+struct Waiting<'a>(&'a Shared);
+
+impl<'a> Waiting<'a> {
+    fn new(shared: &'a Shared) -> Waiting<'a> {
+        let mut st = shared.lock().unwrap();
+        st.limiter_waits.0 += 1;
+        st.grpc_waiting += 1;
+        Waiting(shared)
+    }
+}
+
+impl Drop for Waiting<'_> {
+    fn drop(&mut self) {
+        self.0.lock().unwrap().grpc_waiting -= 1;
+    }
+}
+
 #[derive(Clone)]
 pub struct ReplayGrpc {
     pub(super) shared: Shared,
@@ -112,10 +133,10 @@ impl Replay for ReplayGrpc {
             // not forever (a finished learner samples no more): the client retries, and records that
             // did arrive are recognised as duplicates by their sequence numbers.
             let t0 = std::time::Instant::now();
-            let mut held = false;
+            let mut waiting: Option<Waiting> = None;
             while !self.shared.lock().unwrap().limiter.can_insert(ts.len() as u64) {
-                if !std::mem::replace(&mut held, true) {
-                    self.shared.lock().unwrap().limiter_waits.0 += 1;
+                if waiting.is_none() {
+                    waiting = Some(Waiting::new(&self.shared));
                 }
                 if t0.elapsed() > Duration::from_secs(2) {
                     return Err(Status::unavailable(
@@ -144,6 +165,7 @@ impl Replay for ReplayGrpc {
                 (reply.next_seq, reply.durable_seq) = st.stream_position(t.actor_id, t.incarnation);
             }
             drop(st);
+            drop(waiting);
             reply.accepted += out.accepted;
             for (k, n) in out.rejected.iter().enumerate() {
                 rejected[k] += n;

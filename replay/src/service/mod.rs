@@ -63,7 +63,8 @@ impl ipc::Sink for IpcSink<'_> {
 
     fn can_take(&mut self) -> ipc::Flow {
         let mut st = self.shared.lock().unwrap();
-        if st.limiter.can_insert(64) {
+        // A waiting gRPC push goes first (see `grpc::Waiting`).
+        if st.grpc_waiting == 0 && st.limiter.can_insert(64) {
             self.holding = false;
             ipc::Flow::Continue
         } else {

@@ -113,6 +113,8 @@ pub struct State {
     /// Times the samples-per-insert limit held a batch back (shared memory or a push), and Sample
     /// calls that had to wait for it (or for the minimum size).
     pub limiter_waits: (u64, u64),
+    /// gRPC pushes waiting for the limiter's room (shared memory yields to them meanwhile).
+    pub grpc_waiting: u64,
     /// `actors` as the last snapshot written holds it (what a restart restores); `None` when this
     /// service writes no snapshots, so publishers keep nothing for a restart.
     durable: Option<BTreeMap<u32, (u32, u64)>>,
@@ -156,6 +158,7 @@ impl State {
             sequences: Sequences::new(&acc.actors, matches!(restored, Some(None))),
             last_seen: HashMap::new(),
             limiter_waits: (0, 0),
+            grpc_waiting: 0,
             durable: cfg.snapshot.as_ref().map(|_| acc.actors.clone()),
             dirty_acks: Default::default(),
             auth_refused: Default::default(),
