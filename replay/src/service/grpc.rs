@@ -11,10 +11,8 @@ use proto::tonic::{self, Request, Response, Status, Streaming};
 use replay_core::record::Reject;
 use std::time::{Duration, Instant};
 
-/// A push waiting for the rate limiter's room, counted in `State::grpc_waiting` while it waits: the
-/// shared-memory path takes nothing meanwhile. (Its ingest thread polls every millisecond under
-/// the lock, so it took every bit of room the learner freed, and a remote actor's push starved:
-/// the chaos run caught one SIGTERMed gRPC actor unable to deliver its last batch for a minute.)
+/// A push waiting for the rate limiter's room, counted in `State::grpc_waiting` while it waits,
+/// so the shared-memory path gives it turns (`State::ipc_may_take`).
 struct Waiting<'a>(&'a Shared);
 
 impl<'a> Waiting<'a> {
@@ -134,7 +132,7 @@ impl Replay for ReplayGrpc {
             // did arrive are recognised as duplicates by their sequence numbers.
             let t0 = std::time::Instant::now();
             let mut waiting: Option<Waiting> = None;
-            while !self.shared.lock().unwrap().limiter.can_insert(ts.len() as u64) {
+            while !self.shared.lock().unwrap().grpc_may_insert(ts.len() as u64) {
                 if waiting.is_none() {
                     waiting = Some(Waiting::new(&self.shared));
                 }

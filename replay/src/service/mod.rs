@@ -63,8 +63,7 @@ impl ipc::Sink for IpcSink<'_> {
 
     fn can_take(&mut self) -> ipc::Flow {
         let mut st = self.shared.lock().unwrap();
-        // A waiting gRPC push goes first (see `grpc::Waiting`).
-        if st.grpc_waiting == 0 && st.limiter.can_insert(64) {
+        if st.ipc_may_take() {
             self.holding = false;
             ipc::Flow::Continue
         } else {

@@ -113,8 +113,11 @@ pub struct State {
     /// Times the samples-per-insert limit held a batch back (shared memory or a push), and Sample
     /// calls that had to wait for it (or for the minimum size).
     pub limiter_waits: (u64, u64),
-    /// gRPC pushes waiting for the limiter's room (shared memory yields to them meanwhile).
+    /// gRPC pushes waiting for the limiter's room, when shared memory last wanted room, and
+    /// whose turn it is when both want it (see [`State::ipc_may_take`]).
     pub grpc_waiting: u64,
+    ipc_wants: Option<Instant>,
+    grpc_next: bool,
     /// `actors` as the last snapshot written holds it (what a restart restores); `None` when this
     /// service writes no snapshots, so publishers keep nothing for a restart.
     durable: Option<BTreeMap<u32, (u32, u64)>>,
@@ -159,6 +162,8 @@ impl State {
             last_seen: HashMap::new(),
             limiter_waits: (0, 0),
             grpc_waiting: 0,
+            ipc_wants: None,
+            grpc_next: false,
             durable: cfg.snapshot.as_ref().map(|_| acc.actors.clone()),
             dirty_acks: Default::default(),
             auth_refused: Default::default(),
@@ -218,6 +223,32 @@ impl State {
             out.accepted = n;
         }
         out
+    }
+
+    /// Whether the shared-memory path (holding a batch) may insert now. When the limiter's room is
+    /// short, shared memory and waiting gRPC pushes take turns: without them the ingest thread,
+    /// polling every millisecond under the lock, took every bit of room the learner freed and a
+    /// remote actor starved (the chaos run caught a SIGTERMed gRPC actor unable to deliver its
+    /// last batch for a minute); the other way round, iceoryx2 actors starved.
+    pub fn ipc_may_take(&mut self) -> bool {
+        let yields = self.grpc_waiting > 0 && self.grpc_next;
+        if self.limiter.can_insert(IPC_SAMPLE_MAX) && !yields {
+            (self.ipc_wants, self.grpc_next) = (None, true);
+            true
+        } else {
+            self.ipc_wants = Some(Instant::now());
+            false
+        }
+    }
+
+    /// Whether a waiting gRPC push of `n` records may insert now (its turn, and room for it).
+    pub fn grpc_may_insert(&mut self, n: u64) -> bool {
+        let ipc_waiting = self.ipc_wants.is_some_and(|t| t.elapsed() < IPC_WANT_FRESH);
+        let ok = self.limiter.can_insert(n) && !(ipc_waiting && !self.grpc_next);
+        if ok {
+            self.grpc_next = false;
+        }
+        ok
     }
 
     /// Count (and log the first few and every power of two of) one refused record.
@@ -374,6 +405,11 @@ impl State {
 
 pub type Shared = Arc<Mutex<State>>;
 
+/// The most records in one shared-memory sample (the room the ipc path asks for).
+const IPC_SAMPLE_MAX: u64 = 64;
+/// Shared memory that wanted room this recently is still waiting (its loop asks every ~1 ms).
+const IPC_WANT_FRESH: Duration = Duration::from_millis(10);
+
 // ---- snapshots ------------------------------------------------------------------------------------
 
 /// Encode under the lock, write outside it; once the file is durable, acknowledge every actor's
@@ -454,6 +490,23 @@ mod tests {
     fn restart(st: &State, cfg: &ServeConfig) -> State {
         let (buf, acc) = snapshot::decode(&snapshot::encode(&st.buffer, &st.accounting())).unwrap();
         State::new(cfg, buf, Some(acc)).unwrap()
+    }
+
+    #[test]
+    fn shared_memory_and_waiting_grpc_pushes_take_turns() {
+        let mut st = state();
+        // Alone, shared memory never waits.
+        assert!(st.ipc_may_take() && st.ipc_may_take());
+        // A gRPC push waits: it goes next, then shared memory, then the push again.
+        st.grpc_waiting = 1;
+        assert!(!st.ipc_may_take(), "shared memory yields to the waiting push");
+        assert!(st.grpc_may_insert(10));
+        assert!(!st.grpc_may_insert(10), "shared memory just wanted room: its turn");
+        assert!(st.ipc_may_take());
+        assert!(!st.ipc_may_take());
+        assert!(st.grpc_may_insert(10));
+        st.grpc_waiting = 0;
+        assert!(st.ipc_may_take(), "no push waiting: shared memory takes at once");
     }
 
     #[test]
