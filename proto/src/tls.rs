@@ -271,7 +271,13 @@ pub fn incoming(
     let (tx, rx) = tokio::sync::mpsc::channel::<io::Result<Conn>>(64);
     tokio::spawn(async move {
         loop {
-            let (stream, peer) = match listener.accept().await {
+            // The server dropped the stream (it stopped): close the listener now, not at the next
+            // connection, so the address is free for a successor in the same process.
+            let accepted = tokio::select! {
+                a = listener.accept() => a,
+                () = tx.closed() => return,
+            };
+            let (stream, peer) = match accepted {
                 Ok(s) => s,
                 Err(e) if is_transient(&e) => {
                     tracing::warn!("accept failed (retrying): {e}");

@@ -180,7 +180,10 @@ impl ChaosReport {
     pub fn check(&self, frames: u64) -> Result<(), String> {
         let checks = [
             (self.faults >= 1, "no fault was injected"),
-            (self.faults_skipped == 0, "the run ended before every planned fault landed (give it more frames)"),
+            (
+                self.faults_skipped == 0,
+                "the run ended before every planned fault landed (give it more frames)",
+            ),
             (self.lost == 0, "the service counted lost transitions"),
             (self.stored_twice == 0, "a transition was stored twice"),
             (self.gaps == 0, "a stream has numbers missing"),
@@ -275,9 +278,10 @@ impl Live {
 
     /// Whether the run's last stage (at the budget) is written.
     fn run_finished(&self) -> bool {
-        self.c.stages().last().is_some_and(|d| {
-            algo::stage::Stage::load_meta(d).is_ok_and(|m| m.frames >= m.run.frames)
-        })
+        self.c
+            .stages()
+            .last()
+            .is_some_and(|d| algo::stage::Stage::load_meta(d).is_ok_and(|m| m.frames >= m.run.frames))
     }
 
     /// Inject one fault (`now`: the frames inserted when it lands) and, for a kill or a stop
@@ -302,7 +306,8 @@ impl Live {
         }
         let (st, log) = p.reap(REAP);
         let full = p.log.lock().unwrap().join("\n");
-        let early_term = f.kind == Kind::Term && std::os::unix::process::ExitStatusExt::signal(&st) == Some(libc::SIGTERM);
+        let early_term =
+            f.kind == Kind::Term && std::os::unix::process::ExitStatusExt::signal(&st) == Some(libc::SIGTERM);
         if self.verbose {
             let last: Vec<&str> = full.lines().rev().take(4).collect();
             eprintln!(
@@ -316,7 +321,10 @@ impl Live {
             // action, before it did any work. A kill in effect; it has no account to give.
             self.report.terms_before_handler += 1;
         } else if f.kind == Kind::Term && !st.success() {
-            return Err(format!("{} did not stop cleanly on SIGTERM ({st:?}):\n{log}", f.target.name()));
+            return Err(format!(
+                "{} did not stop cleanly on SIGTERM ({st:?}):\n{log}",
+                f.target.name()
+            ));
         } else if f.kind == Kind::Term {
             self.note_account(f.target, &full)?;
         }

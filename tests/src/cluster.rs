@@ -109,7 +109,11 @@ impl Cluster {
                 assert!(st.success(), "{log}");
                 return None;
             }
-            assert!(t0.elapsed() < Duration::from_secs(30), "learner did not start:\n{}", p.tail(30));
+            assert!(
+                t0.elapsed() < Duration::from_secs(30),
+                "learner did not start:\n{}",
+                p.tail(30)
+            );
             std::thread::sleep(Duration::from_millis(10));
         }
     }

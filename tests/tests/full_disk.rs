@@ -136,6 +136,12 @@ fn a_full_disk_fails_writes_clearly_keeps_what_was_written_and_training_goes_on(
         "{stage_err}"
     );
     assert!(snap_err.contains(&c.snapshot().display().to_string()), "{snap_err}");
+    // The curve (a point every 20 updates) met the full disk too; training went on without it.
+    let tb_err = wait_log_line(
+        &learner,
+        &["tensorboard curve stopped", "No space left"],
+        Duration::from_secs(10),
+    );
     // What was written before stays loadable, and nothing half-written is left to look complete.
     algo::stage::Stage::load(&good_stage).unwrap();
     let (buffer, _) = replay_core::snapshot::decode(&std::fs::read(c.snapshot()).unwrap()).unwrap();
@@ -184,10 +190,8 @@ fn a_full_disk_fails_writes_clearly_keeps_what_was_written_and_training_goes_on(
     );
     assert_eq!(temporaries(&disk.0), Vec::<PathBuf>::new());
     std::fs::remove_file(&filler).unwrap();
-    println!(
-        "full disk: learner: {stage_err}\nreplay: {snap_err}\neval: {}",
-        err.lines().last().unwrap_or("")
-    );
+    let eval_err = err.lines().find(|l| l.contains("cannot write")).unwrap_or("");
+    println!("full disk:\nlearner: {stage_err}\ncurve: {tb_err}\nreplay: {snap_err}\neval: {eval_err}");
     assert_no_leftovers(&before);
     drop(disk);
     std::fs::remove_dir_all(&base).unwrap();

@@ -494,7 +494,10 @@ fn the_chaos_script_uses_only_flags_the_chaos_binary_has() {
         .lines()
         .find(|l| l.contains("\"$BIN/chaos\""))
         .expect("deploy/chaos.sh runs $BIN/chaos");
-    let out = Command::new(env!("CARGO_BIN_EXE_chaos")).arg("--help").output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_chaos"))
+        .arg("--help")
+        .output()
+        .unwrap();
     let help = String::from_utf8_lossy(&out.stdout);
     let flags: Vec<&str> = line.split_whitespace().filter(|w| w.starts_with("--")).collect();
     assert!(flags.contains(&"--seed") && flags.contains(&"--frames"), "{line}");

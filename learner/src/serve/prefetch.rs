@@ -177,3 +177,115 @@ async fn prefetch_loop(mut c: Client, run: RunConfig, t0: Instant, g: Gates, btx
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use replay::service::{self, ServeConfig, Source};
+
+    async fn replay_at(addr: &str, svc: &str) -> service::Running {
+        let cfg = ServeConfig {
+            grpc_addr: addr.parse().unwrap(),
+            ipc_service: svc.to_string(),
+            capacity: 10_000,
+            min_size_to_sample: 1,
+            ..Default::default()
+        };
+        service::start(cfg, None).await.unwrap()
+    }
+
+    fn insert(r: &service::Running, actor: u32, n: u64) {
+        let obs = sim::Config::default().obs_dim();
+        let ts: Vec<_> = (0..n).map(|i| replay_core::synth::transition(actor, i, obs)).collect();
+        r.shared.lock().unwrap().ingest(&ts, Source::Grpc);
+    }
+
+    async fn stats(r: &service::Running) -> (u64, u64) {
+        let s = r.shared.lock().unwrap().stats_reply();
+        (s.inserted, s.sampled)
+    }
+
+    async fn until(what: &str, ok: impl Fn() -> bool) {
+        let t0 = Instant::now();
+        while !ok() {
+            assert!(t0.elapsed() < Duration::from_secs(10), "timed out waiting for {what}");
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    }
+
+    /// The gate, against a real replay service in this process: exactly `updates_due(inserted)`
+    /// batches are drawn (no more while nothing new arrives, one more per two new frames at a
+    /// replay ratio of 0.5), and a service that goes away and comes back is ridden out, the gate
+    /// following the new service's own counters.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn draws_exactly_the_batches_due_and_rides_out_a_replay_restart() {
+        let before = replay::ingest::artefacts();
+        let svc = format!("ubrl/test/{}/prefetch", std::process::id());
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let addr = format!("127.0.0.1:{port}");
+        let r = replay_at(&addr, &svc).await;
+        insert(&r, 1, 400);
+        let run = RunConfig {
+            frames: 10_000,
+            learning_starts: 300,
+            batch_size: 32,
+            replay_ratio: 0.5,
+            ..Default::default()
+        };
+        let due = updates_due(&run, 400);
+        assert_eq!(due, 50);
+        let g = Gates::new();
+        let c = replay::client::connect(&addr, None).await.unwrap();
+        let (btx, mut brx) = mpsc::channel::<Sampled>(1);
+        let task = tokio::spawn(prefetch_loop(c, run.clone(), Instant::now(), g.clone(), btx));
+        for _ in 0..due {
+            let b = tokio::time::timeout(Duration::from_secs(10), brx.recv())
+                .await
+                .unwrap()
+                .unwrap();
+            assert_eq!(b.items.len(), 32);
+        }
+        // Nothing new arrived: nothing more is drawn (watched for a while: a negative needs time).
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        assert!(brx.try_recv().is_err());
+        assert_eq!(stats(&r).await, (400, 50 * 32));
+        // Two more frames: one more batch due, and exactly one drawn.
+        insert(&r, 2, 2);
+        tokio::time::timeout(Duration::from_secs(10), brx.recv())
+            .await
+            .unwrap()
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        assert!(brx.try_recv().is_err());
+        assert_eq!(stats(&r).await, (402, 51 * 32));
+        assert_eq!(g.frames.load(Ordering::Relaxed), 402);
+
+        // The service goes away: the loop notices and keeps asking.
+        r.shutdown().await.unwrap();
+        until("the loop to see the replay gone", || {
+            !g.replay_ok.load(Ordering::Relaxed)
+        })
+        .await;
+        // A new service on the same address (empty, then 400 frames): the gate follows its counters.
+        let r = replay_at(&addr, &svc).await;
+        insert(&r, 3, 400);
+        for _ in 0..due {
+            tokio::time::timeout(Duration::from_secs(20), brx.recv())
+                .await
+                .unwrap()
+                .unwrap();
+        }
+        assert!(g.replay_ok.load(Ordering::Relaxed));
+        assert_eq!(stats(&r).await, (400, 50 * 32));
+        g.done.store(true, Ordering::Relaxed);
+        drop(brx);
+        let _ = tokio::time::timeout(Duration::from_secs(5), task).await;
+        r.shutdown().await.unwrap();
+        let left = replay::ingest::leftovers(&before, Duration::from_secs(5));
+        assert!(left.is_empty(), "left behind: {left:?}");
+    }
+}

@@ -239,6 +239,9 @@ impl Running {
                 Err(_) => {
                     tracing::info!("closing idle gRPC connections");
                     s.abort();
+                    // Wait for the task to be gone, so its listener is closed when this returns
+                    // (a service restarted in the same process can bind the address again).
+                    let _ = s.await;
                 }
             }
         }

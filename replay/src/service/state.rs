@@ -244,7 +244,7 @@ impl State {
     /// Whether a waiting gRPC push of `n` records may insert now (its turn, and room for it).
     pub fn grpc_may_insert(&mut self, n: u64) -> bool {
         let ipc_waiting = self.ipc_wants.is_some_and(|t| t.elapsed() < IPC_WANT_FRESH);
-        let ok = self.limiter.can_insert(n) && !(ipc_waiting && !self.grpc_next);
+        let ok = (self.grpc_next || !ipc_waiting) && self.limiter.can_insert(n);
         if ok {
             self.grpc_next = false;
         }
