@@ -312,3 +312,121 @@ fn record_outcome(o: Outcome, summary: &mut ActorSummary, recent: &mut VecDeque<
     }
     *counters.recent.lock().unwrap() = (recent.iter().filter(|&&x| x).count() as u32, recent.len() as u32);
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use algo::counts::TrainCounts;
+    use algo::net::Ensemble;
+    use learner::weights::RunConfigs;
+    use replay::service::{self, ServeConfig};
+    use std::sync::atomic::AtomicU64;
+    use std::sync::Mutex;
+
+    /// What the weight stream would have delivered: one model (version 1) and the configs.
+    fn latest(run: &RunConfig, sc: &sim::Config) -> Latest {
+        let net = Ensemble::new(run.net_config(sc), run.train, 3).unwrap();
+        let counts = TrainCounts::new(run.counts, sc.obs_dim()).unwrap();
+        Latest {
+            model: Mutex::new(Some(Arc::new(Model {
+                net,
+                counts,
+                version: 1,
+            }))),
+            seq: AtomicU64::new(1),
+            frames: AtomicU64::new(0),
+            configs: Mutex::new(Some(RunConfigs {
+                run: run.clone(),
+                scenario: sc.clone(),
+            })),
+            stop: AtomicBool::new(false),
+            last_error: Mutex::new(String::new()),
+        }
+    }
+
+    /// The acting loop alone: weights injected instead of streamed, a replay service in this
+    /// process over gRPC. It acts `max_frames` decisions and pushes each transition once, as one
+    /// stream numbered from 0, and its summary's account matches what the service holds; the same
+    /// seed acts the same episodes. A stop before the first weights ends it at once.
+    #[test]
+    fn acts_its_frames_pushes_each_transition_once_and_accounts_for_them() {
+        let before = replay::ingest::artefacts();
+        let rt = tokio::runtime::Runtime::new().unwrap();
+        let (run, sc) = (RunConfig::default(), sim::Config::default());
+        let mut held = Vec::new();
+        for k in 0..2 {
+            let cfg = ServeConfig {
+                grpc_addr: "127.0.0.1:0".parse().unwrap(),
+                ipc_service: format!("ubrl/test/{}/actor-unit-{k}", std::process::id()),
+                capacity: 10_000,
+                ..Default::default()
+            };
+            let r = rt.block_on(service::start(cfg, None)).unwrap();
+            let opts = ActorOptions {
+                id: 5,
+                learner: "127.0.0.1:1".into(),
+                link: Default::default(),
+                transport: Transport::Grpc {
+                    addr: r.grpc_addr.to_string(),
+                },
+                batch: 16,
+                connect_timeout: Duration::from_secs(5),
+                replay_timeout: Duration::from_secs(5),
+                seed: Some(11),
+                max_frames: Some(300),
+                tb_dir: None,
+                tb_window: 100,
+            };
+            let s = act(&opts, &latest(&run, &sc), &Counters::default(), &AtomicBool::new(false)).unwrap();
+            assert_eq!((s.frames, s.stopped_by.as_str(), s.undelivered), (300, "max_frames", 0));
+            let st = r.shared.lock().unwrap();
+            let stats = st.stats_reply();
+            assert_eq!(
+                (stats.inserted, stats.lost, stats.duplicates),
+                (s.pushed, 0, 0),
+                "{stats:?}"
+            );
+            let mut seqs: Vec<u64> = st
+                .buffer
+                .items()
+                .filter(|t| (t.actor_id, t.incarnation) == (5, s.incarnation))
+                .map(|t| t.seq)
+                .collect();
+            seqs.sort_unstable();
+            assert_eq!(seqs, (0..s.pushed).collect::<Vec<_>>());
+            let rewards: Vec<f32> = st.buffer.items().map(|t| t.reward).collect();
+            drop(st);
+            held.push((s.episodes, s.successes, s.pushed, rewards));
+            rt.block_on(r.shutdown()).unwrap();
+        }
+        assert_eq!(held[0], held[1], "the same seed acts the same episodes");
+
+        let stopped = AtomicBool::new(true);
+        let empty = Latest {
+            seq: AtomicU64::new(0),
+            ..latest(&run, &sc)
+        };
+        let opts = ActorOptions {
+            id: 6,
+            learner: "127.0.0.1:1".into(),
+            link: Default::default(),
+            transport: Transport::Grpc {
+                addr: "127.0.0.1:1".into(),
+            },
+            batch: 16,
+            connect_timeout: Duration::from_secs(5),
+            replay_timeout: Duration::from_secs(5),
+            seed: None,
+            max_frames: None,
+            tb_dir: None,
+            tb_window: 100,
+        };
+        let s = act(&opts, &empty, &Counters::default(), &stopped).unwrap();
+        assert_eq!(
+            (s.frames, s.stopped_by.as_str()),
+            (0, "signal before the first weights")
+        );
+        let left = replay::ingest::leftovers(&before, Duration::from_secs(5));
+        assert!(left.is_empty(), "left behind: {left:?}");
+    }
+}

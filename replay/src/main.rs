@@ -168,6 +168,11 @@ fn serve_config(a: &ServeArgs) -> Result<ServeConfig> {
 }
 
 async fn serve(a: ServeArgs) -> Result<()> {
+    // Before anything else: a SIGTERM that arrives while the service starts (or right after its
+    // ready line) is then a clean shutdown, not the default action's instant death without a
+    // final snapshot (a test that stopped the service as soon as it was ready caught that).
+    use tokio::signal::unix::{signal, SignalKind};
+    let (mut term, mut int) = (signal(SignalKind::terminate())?, signal(SignalKind::interrupt())?);
     let cfg = serve_config(&a)?;
     let restore_from = match cfg.snapshot.clone().filter(|_| a.restore) {
         Some(p) if !p.exists() => {
@@ -191,10 +196,9 @@ async fn serve(a: ServeArgs) -> Result<()> {
         println!("replay metrics on {m}");
     }
     std::io::stdout().flush()?;
-    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
     tokio::select! {
         _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
-        _ = tokio::signal::ctrl_c() => tracing::info!("interrupt: shutting down"),
+        _ = int.recv() => tracing::info!("interrupt: shutting down"),
     }
     let stats = running.shared.lock().unwrap().stats_reply();
     running.shutdown().await?;
