@@ -42,6 +42,8 @@ fn a_small_run_trains_end_to_end_and_cleans_up() {
     }
     // Both actors are served: the replay service holds batches in arrival order while the rate
     // limiter pauses inserts, instead of leaving them in a queue that favours the first publisher.
+    // The mechanism is tested deterministically (`replay/tests/ipc_order.rs`); this ratio is what
+    // it gives under real scheduling, an observation with a wide margin rather than the proof.
     let (lo, hi) = (*frames.iter().min().unwrap(), *frames.iter().max().unwrap());
     assert!(2 * lo >= hi, "actor frames {frames:?}");
     let s = c.stats();
