@@ -2,7 +2,6 @@
 //! bearer token come from `proto::rpc`), and a blocking pusher for actors that cannot reach the
 //! service's shared memory.
 
-use crate::ingest::MAX_RETAINED;
 use crate::wire;
 use proto::replay::replay_client::ReplayClient;
 use proto::replay::{PushReply, PushRequest, StatsRequest};
@@ -73,7 +72,7 @@ pub struct GrpcPusher {
     retained: VecDeque<Transition>,
     /// Transitions sent again because a restored service asked for them.
     pub resent: u64,
-    /// Transitions dropped from the copies because they were full (see [`MAX_RETAINED`]).
+    /// Transitions dropped from the copies because they were full (see [`crate::ingest::MAX_RETAINED`]).
     pub unretained: u64,
 }
 
@@ -199,20 +198,12 @@ impl GrpcPusher {
 
     /// Keep copies of `ts` until the service says they are durable; drop those it now holds.
     fn retain(&mut self, ts: &[Transition], durable: u64) {
-        self.retained.extend(ts.iter().copied());
         while self.retained.front().is_some_and(|t| t.seq < durable) {
             self.retained.pop_front();
         }
-        while self.retained.len() > MAX_RETAINED {
-            self.retained.pop_front();
-            if self.unretained == 0 {
-                tracing::warn!(
-                    actor = self.actor_id,
-                    "{MAX_RETAINED} transitions await a snapshot: older ones are no longer kept for a service restart"
-                );
-            }
-            self.unretained += 1;
-        }
+        // `ts` is numbered consecutively: what it holds below `durable` is durable already.
+        let fresh = &ts[ts.iter().take_while(|t| t.seq < durable).count()..];
+        crate::ingest::keep_copies(&mut self.retained, fresh, &mut self.unretained, self.actor_id);
     }
 }
 

@@ -223,6 +223,22 @@ impl Drop for Publisher {
     }
 }
 
+/// Append copies of `ts` to a writer's resend copies (either transport), dropping the oldest past
+/// [`MAX_RETAINED`] and counting them in `unretained` (warned about once).
+pub(crate) fn keep_copies(retained: &mut VecDeque<Transition>, ts: &[Transition], unretained: &mut u64, actor: u32) {
+    retained.extend(ts.iter().copied());
+    while retained.len() > MAX_RETAINED {
+        retained.pop_front();
+        if *unretained == 0 {
+            tracing::warn!(
+                actor,
+                "{MAX_RETAINED} transitions await a snapshot: older ones are no longer kept for a service restart"
+            );
+        }
+        *unretained += 1;
+    }
+}
+
 /// Remove the resources of iceoryx2 nodes whose process died. Returns how many were cleaned.
 pub fn clean_dead_nodes() -> u64 {
     let mut n = 0;
@@ -409,17 +425,7 @@ impl Publisher {
 
     /// Keep copies until the service says they are durable.
     fn retain(&mut self, ts: &[Transition]) {
-        self.retained.extend(ts.iter().copied());
-        while self.retained.len() > MAX_RETAINED {
-            self.retained.pop_front();
-            if self.unretained == 0 {
-                tracing::warn!(
-                    actor = self.actor_id,
-                    "{MAX_RETAINED} transitions await a snapshot: older ones are no longer kept for a service restart"
-                );
-            }
-            self.unretained += 1;
-        }
+        keep_copies(&mut self.retained, ts, &mut self.unretained, self.actor_id);
     }
 
     /// After a service restart, send every retained copy again (in order, before anything new;
