@@ -4,12 +4,14 @@
 #
 #   deploy/run-local.sh [N] [--preset quick|paper|open] [--frames F] [--run NAME] [--episodes E]
 #                       [--stage-every S] [--config FILE] [--scenario-config FILE]
+#                       [--backend native|candle] [--device cpu|cuda:N]
 #
 # Presets (flags after them override): `quick` (default): the paper's case library at 0.5 s
 # decisions, 20,000 decisions, run "local", every case evaluated at every stage. `paper`: the
 # paper's protocol: the library, 300,000 decisions, a stage every 20,000, run "paper", plus the two
 # held-out evaluations (jittered library, open traffic). `open`: open traffic at 10 Hz, 20,000
-# frames, 300 evaluation episodes, run "open". N = 2 actors.
+# frames, 300 evaluation episodes, run "open". N = 2 actors. `--backend candle --device cuda:0`
+# trains on a GPU (the build then adds `--features learner/cuda`, which needs a CUDA toolkit).
 # Ports: UBRL_REPLAY_PORT (50051), UBRL_LEARNER_PORT (50052); iceoryx2 service: UBRL_IPC_SERVICE;
 # output under UBRL_RUNS_DIR (runs); UBRL_BIN_DIR runs prebuilt binaries instead of building.
 # Watching: TensorBoard curves under RUN/tb (learner, actor-K, eval); Prometheus metrics of the
@@ -32,6 +34,8 @@ case $PRESET in
 esac
 STAGE_EVERY=""
 CONFIG=()
+PLACE=()
+FEATURES=()
 while [[ $# -gt 0 ]]; do
   case $1 in
     --preset) echo "run-local.sh: --preset must come first (after N)" >&2; exit 2 ;;
@@ -41,7 +45,9 @@ while [[ $# -gt 0 ]]; do
     --stage-every) STAGE_EVERY=$2; shift 2 ;;
     --config) CONFIG=(--config "$2"); shift 2 ;;
     --scenario-config) SCENARIO=(--scenario-config "$2"); shift 2 ;;
-    -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
+    --backend) PLACE+=(--backend "$2"); shift 2 ;;
+    --device) PLACE+=(--device "$2"); [[ $2 == cuda:* ]] && FEATURES=(--features learner/cuda); shift 2 ;;
+    -h|--help) sed -n '2,20p' "$0"; exit 0 ;;
     *) echo "run-local.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -73,7 +79,7 @@ if [[ -n ${UBRL_BIN_DIR:-} ]]; then
   BIN=$UBRL_BIN_DIR
 else
   echo "building (release)..."
-  cargo build --release -q -p replay -p learner -p actor -p eval
+  cargo build --release -q -p replay -p learner -p actor -p eval "${FEATURES[@]}"
   BIN=target/release
 fi
 mkdir -p "$LOGS"
@@ -126,7 +132,7 @@ else
 
   "$BIN/learner" serve --run "$RUN" --runs-dir "$RUNS_DIR" --frames "$FRAMES" --stage-every "$STAGE_EVERY" \
     --replay "$HOST:$REPLAY_PORT" --listen "127.0.0.1:$LEARNER_PORT" "${METRICS[@]}" "${LEARNER_TB[@]}" \
-    "${TLS_SERVER[@]}" "${TLS_CLIENT[@]}" "${CONFIG[@]}" "${SCENARIO[@]}" >"$LOGS/learner.log" 2>"$LOGS/learner.err" &
+    "${TLS_SERVER[@]}" "${TLS_CLIENT[@]}" "${CONFIG[@]}" "${SCENARIO[@]}" "${PLACE[@]}" >"$LOGS/learner.log" 2>"$LOGS/learner.err" &
   LEARNER=$!
   PIDS+=($LEARNER)
   wait_for "$LOGS/learner.log" "learner listening" 60 "$LEARNER" "$LOGS/learner.err"

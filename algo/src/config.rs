@@ -3,7 +3,7 @@
 //! updates due after a frame count (the one rule every stage is written by).
 
 use crate::counts::CountConfig;
-use crate::net::{NetConfig, TrainConfig};
+use crate::net::{BackendKind, DeviceSpec, NetConfig, TrainConfig};
 use crate::ubrl::ExploreParams;
 use serde::{Deserialize, Serialize};
 use sim::Config;
@@ -57,6 +57,12 @@ pub struct RunConfig {
     pub beta_frames: u64,
     /// n-step returns: each stored record spans up to this many decisions (1 = one-step TD).
     pub n_step: u32,
+    /// The learner's arithmetic: `native` (hand-written CPU kernels, the default) or `candle`
+    /// (candle-nn layers and autograd). Either reads and writes the same checkpoints, so a run may
+    /// resume on the other.
+    pub backend: BackendKind,
+    /// Where the candle backend runs: `cpu` or `cuda:N` (a `--features learner/cuda` build).
+    pub device: DeviceSpec,
     /// A time limit ends an episode without making it terminal: its records bootstrap from the last
     /// state (the observation holds no clock, so a terminal timeout is a value the state cannot tell).
     pub bootstrap_timeouts: bool,
@@ -97,6 +103,8 @@ impl Default for RunConfig {
             beta_start: 0.1,
             beta_frames: 300_000,
             n_step: 10,
+            backend: BackendKind::Native,
+            device: DeviceSpec::Cpu,
             bootstrap_timeouts: true,
             repeat_cases: 0,
             bootstrap_p: 0.8,
@@ -136,6 +144,12 @@ impl RunConfig {
                 self.n_step
             ));
         }
+        if self.backend == BackendKind::Native && self.device != DeviceSpec::Cpu {
+            return bad(format!(
+                "device = \"{}\" needs backend = \"candle\" (the native backend runs on the CPU)",
+                self.device
+            ));
+        }
         let t = &self.train;
         if !(t.target_tau.is_finite() && (0.0..=1.0).contains(&t.target_tau)) {
             return bad(format!("train.target_tau must lie in [0, 1], got {}", t.target_tau));
@@ -159,6 +173,17 @@ impl RunConfig {
             ));
         }
         Ok(())
+    }
+
+    /// Whether `other` is the same training run: every setting but where the arithmetic runs
+    /// (`backend`, `device`), which changes no checkpoint, so a run written on one resumes on another.
+    pub fn same_run_as(&self, other: &RunConfig) -> bool {
+        let placed = |r: &RunConfig| RunConfig {
+            backend: BackendKind::Native,
+            device: DeviceSpec::Cpu,
+            ..r.clone()
+        };
+        placed(self) == placed(other)
     }
 
     pub fn net_config(&self, sc: &Config) -> NetConfig {
@@ -205,5 +230,31 @@ mod tests {
         assert_eq!((old.explore.gate_n_thres, old.train.target_n_thres), (12, 7));
         let new: RunConfig = toml::from_str("[explore]\ngate_n_thres = 12\n[train]\ntarget_n_thres = 7\n").unwrap();
         assert_eq!(old, new);
+    }
+
+    /// The backend is a setting beside `n_step`, checked at load; it does not make another run.
+    #[test]
+    fn the_backend_and_device_parse_validate_and_leave_the_run_the_same() {
+        let r: RunConfig = toml::from_str("n_step = 3\nbackend = \"candle\"\ndevice = \"cuda:0\"\n").unwrap();
+        assert_eq!((r.backend, r.device), (BackendKind::Candle, DeviceSpec::Cuda(0)));
+        r.validate().unwrap();
+        assert!(r.same_run_as(&RunConfig {
+            n_step: 3,
+            ..RunConfig::default()
+        }));
+        assert!(!r.same_run_as(&RunConfig::default()), "n_step differs");
+        let native_gpu = RunConfig {
+            device: DeviceSpec::Cuda(0),
+            ..RunConfig::default()
+        };
+        let e = native_gpu.validate().unwrap_err().to_string();
+        assert!(e.contains("needs backend = \"candle\""), "{e}");
+        for bad in ["backend = \"torch\"", "device = \"gpu\"", "device = \"cuda:x\""] {
+            let e = toml::from_str::<RunConfig>(bad).unwrap_err().to_string();
+            assert!(e.contains("unknown") || e.contains("variant"), "{bad}: {e}");
+        }
+        // Older run files have neither field: native on the CPU.
+        let old: RunConfig = toml::from_str("n_step = 3\n").unwrap();
+        assert_eq!((old.backend, old.device), (BackendKind::Native, DeviceSpec::Cpu));
     }
 }

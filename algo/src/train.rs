@@ -145,6 +145,13 @@ impl Learner {
         l
     }
 
+    /// This learner with its ensemble moved to the run's backend and device (a copy of its
+    /// tensors: nothing else changes).
+    pub fn placed(mut self, run: &RunConfig) -> Result<Learner, TrainError> {
+        self.net = self.net.on_backend(run.backend, run.device)?;
+        Ok(self)
+    }
+
     /// The metadata of this learner as the stage at `frames`.
     pub fn stage_meta(
         &self,
@@ -354,7 +361,8 @@ impl Single {
                     learner: Learner::new(
                         Ensemble::new(net_cfg, run.train, run.seed)?,
                         TrainCounts::new(run.counts, net_cfg.obs_dim)?,
-                    ),
+                    )
+                    .placed(run)?,
                     seq: buffer.counters().inserted,
                     buffer,
                     workers: (0..run.actors as u32)
@@ -375,7 +383,7 @@ impl Single {
 
     fn resume(sc: &Scenario, run: &RunConfig, last: &Path, mut rng: ChaCha8Rng) -> Result<Single, TrainError> {
         let stage = Stage::load(last).map_err(TrainError::Resume)?;
-        if stage.meta.run != *run || stage.meta.scenario != *sc.cfg {
+        if !stage.meta.run.same_run_as(run) || stage.meta.scenario != *sc.cfg {
             return Err(TrainError::Resume(format!(
                 "{} was trained with a different config; resume with the config it records",
                 last.display()
@@ -394,7 +402,7 @@ impl Single {
         tracing::info!("resuming from {} at {} frames", last.display(), rs.frames);
         Ok(Single {
             wall_before: stage.meta.wall_time_s,
-            learner: Learner::from_stage(stage),
+            learner: Learner::from_stage(stage).placed(run)?,
             seq: buffer.counters().inserted,
             buffer,
             workers,

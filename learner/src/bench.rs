@@ -1,8 +1,9 @@
 //! The learner's update-throughput and inference-latency benchmark (`learner bench`): three update
 //! variants side by side in one run, so their ratios are measured together, the TensorBoard
-//! curve's cost, then all-heads inference at batch 1 and batch 32.
+//! curve's cost, then all-heads inference at batch 1 and batch 32; and the backends (native,
+//! candle, the JAX peer) side by side on the default learner's update.
 
-use algo::net::{Ensemble, NetConfig, NetError, TrainConfig};
+use algo::net::{BackendKind, DeviceSpec, Ensemble, NetConfig, NetError, TrainConfig};
 use algo::td::{TargetMode, TrainBatch};
 use rand::{Rng, SeedableRng};
 use std::time::{Duration, Instant};
@@ -210,4 +211,92 @@ pub fn curve_overhead(hidden: usize, batch: usize, seconds: f64) -> Result<(f64,
     drop(tb);
     let _ = std::fs::remove_dir_all(&dir);
     Ok((off.0 as f64 / off.1, on.0 as f64 / on.1, spent.as_secs_f64() / on.1))
+}
+
+/// One row of the backends' side-by-side table.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct BackendRow {
+    /// `native`, `candle (cpu)`, `candle (cuda:0)`, `jax …`.
+    pub name: String,
+    /// The default learner's update: n-step records, Polyak τ, Double DQN, Adam.
+    pub updates_per_s: f64,
+    pub infer_batch1_us: f64,
+}
+
+/// The default learner's updates/s and batch-1 all-heads inference on each of `backends`, one
+/// after another in this process, from the same initial weights and batches.
+pub fn backends(
+    hidden: usize,
+    batch: usize,
+    seconds: f64,
+    backends: &[(BackendKind, DeviceSpec)],
+    say: &mut dyn FnMut(String),
+) -> Result<Vec<BackendRow>, NetError> {
+    let cfg = bench_net(hidden);
+    let train = TrainConfig {
+        target_mode: TargetMode::Double,
+        ..Default::default()
+    };
+    let batches = random_batches(batch, true);
+    let mut rows = Vec::new();
+    for &(kind, device) in backends {
+        let mut net = Ensemble::new(cfg, train, 0)?.on_backend(kind, device)?;
+        for b in batches.iter().take(3) {
+            net.step(b)?;
+        }
+        let (n, dt) = timed_updates(&mut net, &batches, seconds, None)?;
+        let x = &batches[0].states[..16];
+        let (t0, mut k) = (Instant::now(), 0u64);
+        while t0.elapsed() < Duration::from_secs_f64(seconds.clamp(0.2, 3.0)) {
+            std::hint::black_box(net.q(x)?);
+            k += 1;
+        }
+        let row = BackendRow {
+            name: match kind {
+                BackendKind::Native => "native".into(),
+                BackendKind::Candle => format!("candle ({device})"),
+            },
+            updates_per_s: n as f64 / dt,
+            infer_batch1_us: t0.elapsed().as_secs_f64() * 1e6 / k.max(1) as f64,
+        };
+        say(format!(
+            "backend {:<16} E=10 H={hidden} B={batch} (n-step, Polyak τ, double DQN + Adam): {:.1} updates/s; batch-1 inference {:.1} us",
+            row.name, row.updates_per_s, row.infer_batch1_us
+        ));
+        rows.push(row);
+    }
+    Ok(rows)
+}
+
+/// The JAX peer benchmark (`../shared/peers/jax_ensemble.py`) on the same shapes, run by `python`;
+/// its last output line is a JSON object with `updates_per_s` and `infer_batch1_us`.
+pub fn jax_peer(
+    python: &std::path::Path,
+    script: &std::path::Path,
+    hidden: usize,
+    batch: usize,
+) -> Result<BackendRow, String> {
+    let out = std::process::Command::new(python)
+        .arg(script)
+        .arg(format!("10,16,{hidden},8,{batch}"))
+        .output()
+        .map_err(|e| format!("cannot run {} {}: {e}", python.display(), script.display()))?;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        let tail: Vec<&str> = err.lines().rev().take(3).collect();
+        return Err(format!("the JAX peer failed ({}): {}", out.status, tail.join(" / ")));
+    }
+    let last = stdout.lines().rev().find(|l| l.starts_with('{')).unwrap_or("");
+    let v: serde_json::Value =
+        serde_json::from_str(last).map_err(|e| format!("the JAX peer printed no JSON line ({e}): {last:?}"))?;
+    let num = |k: &str| {
+        v[k].as_f64()
+            .ok_or_else(|| format!("the JAX peer's JSON has no number {k:?}: {last}"))
+    };
+    Ok(BackendRow {
+        name: "jax (cpu)".into(),
+        updates_per_s: num("updates_per_s")?,
+        infer_batch1_us: num("infer_batch1_us")?,
+    })
 }

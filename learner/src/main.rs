@@ -2,6 +2,7 @@
 //! benchmark (`bench`). Flag parsing only; the work is in the library.
 
 use algo::config::RunConfig;
+use algo::net::{BackendKind, DeviceSpec};
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -38,6 +39,14 @@ struct RunArgs {
     /// exactly the training set; 0 = ordinary training (the case world cycles its whole library).
     #[arg(long, value_name = "K")]
     repeat_cases: Option<u64>,
+    /// The learner's arithmetic, native or candle (overrides the run config; a run may resume
+    /// on the other, its checkpoints are the same).
+    #[arg(long)]
+    backend: Option<BackendKind>,
+    /// Where the candle backend runs: cpu, or cuda:N in a --features learner/cuda build
+    /// (overrides the run config).
+    #[arg(long)]
+    device: Option<DeviceSpec>,
     /// Training config (TOML, fields of RunConfig); default: the latest stage's, else built in.
     #[arg(long)]
     config: Option<PathBuf>,
@@ -83,6 +92,12 @@ impl RunArgs {
         }
         if let Some(v) = self.repeat_cases {
             rc.repeat_cases = v;
+        }
+        if let Some(v) = self.backend {
+            rc.backend = v;
+        }
+        if let Some(v) = self.device {
+            rc.device = v;
         }
         let sc = match &self.scenario_config {
             Some(p) => files::load_scenario(p).with_context(|| format!("loading {}", p.display()))?,
@@ -179,6 +194,19 @@ enum Cmd {
         hidden: usize,
         #[arg(long, default_value_t = 64)]
         batch: usize,
+        /// Backends to measure side by side with native on the default learner's update,
+        /// comma-separated (native, candle).
+        #[arg(long, value_delimiter = ',', default_value = "native")]
+        backend: Vec<BackendKind>,
+        /// Where the candle backend runs: cpu, or cuda:N in a --features learner/cuda build.
+        #[arg(long, default_value = "cpu")]
+        device: DeviceSpec,
+        /// The JAX peer benchmark to run in the same table (../shared/peers/jax_ensemble.py).
+        #[arg(long)]
+        jax: Option<PathBuf>,
+        /// The Python that runs --jax (one with jax and optax installed).
+        #[arg(long, default_value = "python3")]
+        python: PathBuf,
     },
 }
 
@@ -257,12 +285,42 @@ fn main() -> Result<()> {
             seconds,
             hidden,
             batch,
+            backend,
+            device,
+            jax,
+            python,
         } => {
             cli::default_sigpipe();
-            let r = learner::bench::run(hidden, batch, seconds, &mut |line| println!("{line}"))?;
+            let say = &mut |line| println!("{line}");
+            let r = learner::bench::run(hidden, batch, seconds, say)?;
+            let mut v = r.json(hidden, batch);
+            let side: Vec<(BackendKind, DeviceSpec)> = backend
+                .iter()
+                .filter(|&&k| k != BackendKind::Native)
+                .map(|&k| (k, device))
+                .collect();
+            if !side.is_empty() || jax.is_some() {
+                let all: Vec<_> = std::iter::once((BackendKind::Native, DeviceSpec::Cpu))
+                    .chain(side)
+                    .collect();
+                let mut rows = learner::bench::backends(hidden, batch, seconds / 3.0, &all, say)?;
+                if let Some(script) = jax {
+                    let row = learner::bench::jax_peer(&python, &script, hidden, batch).map_err(anyhow::Error::msg)?;
+                    println!(
+                        "backend {:<16} (its own script, same shapes): {:.1} updates/s; batch-1 inference {:.1} us",
+                        row.name, row.updates_per_s, row.infer_batch1_us
+                    );
+                    rows.push(row);
+                }
+                let base = rows[0].updates_per_s;
+                for row in &rows[1..] {
+                    println!("native / {}: {:.2}x updates/s", row.name, base / row.updates_per_s);
+                }
+                v["backends"] = serde_json::to_value(&rows)?;
+            }
             if let Some(p) = json {
-                let v = serde_json::to_vec_pretty(&r.json(hidden, batch))?;
-                std::fs::write(&p, v).with_context(|| format!("writing {}", p.display()))?;
+                let bytes = serde_json::to_vec_pretty(&v)?;
+                std::fs::write(&p, bytes).with_context(|| format!("writing {}", p.display()))?;
             }
             Ok(())
         }

@@ -28,14 +28,25 @@ def run(*args, **kw) -> subprocess.CompletedProcess:
     return r
 
 
-@pytest.fixture(scope="session")
-def stage_dir(tmp_path_factory) -> Path:
-    """A stage checkpoint of a 600-frame run (small network), trained by `learner train`."""
+def tiny_stage(tmp_path_factory, *extra) -> Path:
+    """The stage of a 600-frame run (small network) trained by `learner train` with `extra` flags."""
     runs = tmp_path_factory.mktemp("runs")
     cfg = runs / "run.toml"
     cfg.write_text("learning_starts = 200\ncapacity = 5000\nbatch_size = 32\nhidden = 32\n")
     run(binary("learner"), "train", "--run", "tiny", "--runs-dir", runs, "--frames", "600",
-        "--stage-every", "600", "--config", cfg, "--tb-every", "0")
+        "--stage-every", "600", "--config", cfg, "--tb-every", "0", *extra)
     stages = sorted((runs / "tiny" / "stages").iterdir())
     assert stages, "no stage written"
     return stages[-1]
+
+
+@pytest.fixture(scope="session")
+def stage_dir(tmp_path_factory) -> Path:
+    """A stage checkpoint of a 600-frame run on the native backend."""
+    return tiny_stage(tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def candle_stage_dir(tmp_path_factory) -> Path:
+    """The same run trained on the candle backend."""
+    return tiny_stage(tmp_path_factory, "--backend", "candle")

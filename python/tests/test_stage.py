@@ -43,6 +43,25 @@ def test_q_values_equal_the_rust_values(stage_dir, tmp_path):
     assert worst == 0.0, f"max |Q_python - Q_rust| = {worst}"
 
 
+def test_a_candle_trained_stage_reads_as_eval_reads_it(candle_stage_dir, stage_dir, tmp_path):
+    """A stage the candle backend wrote: Python's Q-values are eval's, to the bit; the run records
+    its backend; and it is another network than the native run's (its arithmetic differs)."""
+    meta = json.loads((candle_stage_dir / "meta.json").read_text())
+    assert meta["run"]["backend"] == "candle" and meta["run"]["device"] == "cpu"
+    st = ubrl.load_stage(candle_stage_dir)
+    x = observations(8)
+    for row in x[:3]:
+        out = tmp_path / "q.json"
+        obs = ",".join(repr(float(v)) for v in row)
+        run(binary("eval"), "q", "--run", candle_stage_dir.parent.parent, "--stage", candle_stage_dir.name,
+            "--obs", obs, "--json", out)
+        rust = np.asarray(json.loads(out.read_text())["heads"], dtype=np.float32)
+        assert np.array_equal(rust, st.q(row)), "Python and eval read the candle stage alike"
+    native = ubrl.load_stage(stage_dir)
+    assert native.q(x).shape == st.q(x).shape
+    assert not np.array_equal(native.q(x), st.q(x)), "600 frames of training moved the two apart"
+
+
 def test_p_thres_one_is_always_the_baseline_action(stage_dir):
     st = ubrl.load_stage(stage_dir)
     env = ubrl.TJunctionEnv()

@@ -3,7 +3,8 @@
 //! [`PARTS`], says which prefixes exist and where each head keeps them; writing, the actors' weight
 //! image and loading all read it.
 
-use super::{dims, dims_h, Ensemble, Head, HeadParams, NetConfig, NetError, Parts, TrainConfig, LAYERS};
+use super::native::{Head, Native};
+use super::{dims, dims_h, Engine, Ensemble, HeadParams, NetConfig, NetError, Parts, TrainConfig, LAYERS};
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
 
@@ -71,32 +72,109 @@ fn name(prefix: &str, layer: usize, kind: &str) -> String {
     format!("{prefix}.fc{}.{kind}", layer + 1)
 }
 
+/// One tensor of a checkpoint: its name, shape, and where a native head keeps it.
+pub(super) struct Entry {
+    pub name: String,
+    pub shape: Vec<usize>,
+    part: Part,
+    layer: usize,
+    weight: bool,
+}
+
+impl Entry {
+    /// Whether this tensor is trained (an online weight or bias, which Adam steps).
+    pub fn trained(&self) -> bool {
+        self.part == Part::Online
+    }
+
+    fn of<'h>(&self, p: &'h HeadParams) -> &'h [f32] {
+        if self.weight {
+            &p.w[self.layer]
+        } else {
+            &p.b[self.layer]
+        }
+    }
+}
+
+/// Every tensor an image of `parts` of a `cfg` network holds, in [`PARTS`] order, layers in order,
+/// each layer's weight `[E, in, out]` before its bias `[E, out]`.
+pub(super) fn names(cfg: &NetConfig, parts: Parts) -> Vec<Entry> {
+    let mut out = Vec::new();
+    for (part, prefix) in PARTS.into_iter().filter(|(p, _)| p.in_image(parts, cfg)) {
+        for (l, &(i, o)) in part.dims(cfg).iter().enumerate() {
+            for (weight, shape) in [(true, vec![cfg.heads, i, o]), (false, vec![cfg.heads, o])] {
+                out.push(Entry {
+                    name: name(prefix, l, if weight { "weight" } else { "bias" }),
+                    shape,
+                    part,
+                    layer: l,
+                    weight,
+                });
+            }
+        }
+    }
+    out
+}
+
+impl Native {
+    /// The tensors of `parts`, each the heads' values stacked.
+    pub(super) fn image(&self, parts: Parts) -> Result<HashMap<String, Tensor>, NetError> {
+        let mut map = HashMap::new();
+        for en in names(&self.cfg, parts) {
+            let v: Vec<f32> = self
+                .heads
+                .iter()
+                .flat_map(|h| en.of(en.part.of(h)).iter().copied())
+                .collect();
+            map.insert(en.name.clone(), Tensor::from_vec(v, en.shape.as_slice(), &Device::Cpu)?);
+        }
+        Ok(map)
+    }
+
+    /// The last step's gradient, named as the online tensors.
+    pub(super) fn grad_image(&self) -> Result<HashMap<String, Tensor>, NetError> {
+        let mut map = HashMap::new();
+        for en in names(&self.cfg, Parts::Online).into_iter().filter(Entry::trained) {
+            let v: Vec<f32> = self
+                .heads
+                .iter()
+                .flat_map(|h| en.of(&h.grads).iter().copied())
+                .collect();
+            map.insert(en.name.clone(), Tensor::from_vec(v, en.shape.as_slice(), &Device::Cpu)?);
+        }
+        Ok(map)
+    }
+
+    /// Heads holding `map`'s tensors of `parts`, each checked ([`checked`]). With
+    /// [`Parts::Online`] the targets copy the online weights and the moments are zero.
+    pub(super) fn from_map(cfg: NetConfig, map: &HashMap<String, Tensor>, parts: Parts) -> Result<Native, NetError> {
+        let mut net = Native::zeros(cfg)?;
+        for en in names(&cfg, parts) {
+            let flat = checked(map, &en.name, &en.shape)?;
+            let per = flat.len() / cfg.heads;
+            for (h, chunk) in net.heads.iter_mut().zip(flat.chunks_exact(per)) {
+                let hp = en.part.of_mut(h);
+                let dst = if en.weight {
+                    &mut hp.w[en.layer]
+                } else {
+                    &mut hp.b[en.layer]
+                };
+                dst.copy_from_slice(chunk);
+            }
+        }
+        if parts == Parts::Online {
+            for h in &mut net.heads {
+                h.target = h.online.clone();
+            }
+        }
+        Ok(net)
+    }
+}
+
 impl Ensemble {
     /// All tensors by checkpoint name (every part of [`PARTS`] this network has).
     pub fn tensors(&self) -> Result<HashMap<String, Tensor>, NetError> {
-        self.image(Parts::All)
-    }
-
-    fn image(&self, parts: Parts) -> Result<HashMap<String, Tensor>, NetError> {
-        let e = self.cfg.heads;
-        let mut map = HashMap::new();
-        for (part, prefix) in PARTS.into_iter().filter(|(p, _)| p.in_image(parts, &self.cfg)) {
-            for (l, &(i, o)) in part.dims(&self.cfg).iter().enumerate() {
-                let w: Vec<f32> = self
-                    .heads
-                    .iter()
-                    .flat_map(|h| part.of(h).w[l].iter().copied())
-                    .collect();
-                let b: Vec<f32> = self
-                    .heads
-                    .iter()
-                    .flat_map(|h| part.of(h).b[l].iter().copied())
-                    .collect();
-                map.insert(name(prefix, l, "weight"), Tensor::from_vec(w, (e, i, o), &Device::Cpu)?);
-                map.insert(name(prefix, l, "bias"), Tensor::from_vec(b, (e, o), &Device::Cpu)?);
-            }
-        }
-        Ok(map)
+        self.backend().tensors(Parts::All)
     }
 
     /// Write weights, target and optimizer moments as one safetensors file (atomically).
@@ -109,8 +187,8 @@ impl Ensemble {
         files::write_atomic(path, &bytes).map_err(|e| bad(e.to_string()))
     }
 
-    /// Load a file written by [`save`](Self::save); every tensor's presence, dtype and shape is checked
-    /// against `cfg` before anything is built.
+    /// Load a file written by [`save`](Self::save) (by either backend) onto the native backend;
+    /// every tensor's presence, dtype and shape is checked against `cfg` before anything is built.
     pub fn load(
         cfg: NetConfig,
         train: TrainConfig,
@@ -130,14 +208,15 @@ impl Ensemble {
 
     /// The online networks (and priors) alone as safetensors bytes: what an actor needs to act.
     pub fn online_to_bytes(&self) -> Result<Vec<u8>, NetError> {
-        safetensors::serialize(self.image(Parts::Online)?, None).map_err(|e| NetError::Checkpoint {
+        safetensors::serialize(self.backend().tensors(Parts::Online)?, None).map_err(|e| NetError::Checkpoint {
             path: "<memory>".into(),
             reason: e.to_string(),
         })
     }
 
-    /// Rebuild from safetensors bytes holding `parts`; shapes and dtypes are checked against `cfg`.
-    /// With [`Parts::Online`] the targets copy the online weights and the optimizer starts fresh.
+    /// Rebuild from safetensors bytes holding `parts` (on the native backend); shapes and dtypes
+    /// are checked against `cfg`. With [`Parts::Online`] the targets copy the online weights and
+    /// the optimizer starts fresh.
     pub fn from_bytes(
         cfg: NetConfig,
         train: TrainConfig,
@@ -147,33 +226,12 @@ impl Ensemble {
     ) -> Result<Ensemble, NetError> {
         let map = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)
             .map_err(|e| bad(format!("not a readable safetensors file ({e})")))?;
-        let mut net = Ensemble::build(cfg, train, None)?;
-        net.updates = updates;
-        for (part, prefix) in PARTS.into_iter().filter(|(p, _)| p.in_image(parts, &cfg)) {
-            for (l, &(i, o)) in part.dims(&cfg).iter().enumerate() {
-                for (kind, shape) in [("weight", vec![cfg.heads, i, o]), ("bias", vec![cfg.heads, o])] {
-                    let n = name(prefix, l, kind);
-                    let flat = checked(&map, &n, &shape)?;
-                    let per = flat.len() / cfg.heads;
-                    for (h, chunk) in net.heads.iter_mut().zip(flat.chunks_exact(per)) {
-                        let hp = part.of_mut(h);
-                        let dst = if kind == "weight" { &mut hp.w[l] } else { &mut hp.b[l] };
-                        dst.copy_from_slice(chunk);
-                    }
-                }
-            }
-        }
-        if parts == Parts::Online {
-            for h in &mut net.heads {
-                // Adam moments stay as `build` made them: zero.
-                h.target = h.online.clone();
-            }
-        }
-        Ok(net)
+        let native = Native::from_map(cfg, &map, parts)?;
+        Ok(Ensemble::with_engine(cfg, train, updates, Engine::Native(native)))
     }
 }
 
-fn bad(reason: String) -> NetError {
+pub(super) fn bad(reason: String) -> NetError {
     NetError::Checkpoint {
         path: "<memory>".into(),
         reason,
@@ -181,7 +239,7 @@ fn bad(reason: String) -> NetError {
 }
 
 /// Tensor `name`'s values, once its presence, shape, dtype and finiteness are checked.
-fn checked(map: &HashMap<String, Tensor>, name: &str, shape: &[usize]) -> Result<Vec<f32>, NetError> {
+pub(super) fn checked(map: &HashMap<String, Tensor>, name: &str, shape: &[usize]) -> Result<Vec<f32>, NetError> {
     let t = map.get(name).ok_or_else(|| bad(format!("missing tensor {name}")))?;
     if t.dims() != shape || t.dtype() != DType::F32 {
         return Err(bad(format!(

@@ -1,23 +1,28 @@
-//! The ten-head ensemble Q-network (paper section III.C / IV.B.5): forward and backward passes written
-//! out over `matrixmultiply` GEMMs (strided, so every transpose is free), heads in parallel, and an
-//! Adam optimizer whose moments we own (so they go into checkpoints). candle-core carries the
-//! checkpoints: one safetensors file whose tensors are named by path, `online.fc{l}.weight`
-//! `[E, in, out]` / `online.fc{l}.bias` `[E, out]` (and `target.…`, `adam_m.…`, `adam_v.…`), so the
-//! file reads as the network it is and loads anywhere. (candle's own batched matmul and autograd
-//! measured 27 updates/s here against this module's figure in the README.)
+//! The ten-head ensemble Q-network (paper section III.C / IV.B.5) and its update, on one of two
+//! backends behind one interface (`backend`): `native` (the default), forward and backward passes
+//! written out over `matrixmultiply` GEMMs (strided, so every transpose is free), heads in
+//! parallel; and `candle`, the heads built from candle-nn `Linear` layers over a `VarMap` named as
+//! the checkpoint, its loss from candle ops and autograd, on the CPU or a CUDA device. Both use an
+//! Adam whose moments we own (so they go into checkpoints). The checkpoint is one safetensors
+//! file whose tensors are named by path, `online.fc{l}.weight` `[E, in, out]` /
+//! `online.fc{l}.bias` `[E, out]` (and `target.…`, `adam_m.…`, `adam_v.…`), so the file reads as
+//! the network it is and loads anywhere. (On this CPU's shapes the native backend is several times
+//! faster: README, "Learner backends".)
 //!
 //! Initialisation (uniform, so untrained heads disagree): hidden layers U(±sqrt(6/in)) (He-uniform
 //! for ReLU) with biases U(±1/sqrt(in)); the output layer U(±1/sqrt(H)) with biases U(0, 1). The
 //! measured variance across heads of an untrained ensemble's Q-values is far above σ_thres = 0.05
-//! (`untrained_heads_disagree` checks > 0.1).
+//! (`untrained_heads_disagree` checks > 0.1). Every backend starts from the native draw.
 
+mod backend;
+mod candle;
 mod checkpoint;
 mod kernels;
+mod native;
+
+pub use backend::{BackendKind, DeviceSpec};
 
 use crate::td::{self, TargetMode, TrainBatch};
-use kernels::{add_prior, head_backward, head_forward, infer_rows, sum_sq};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 
 #[derive(Debug, thiserror::Error)]
 pub enum NetError {
@@ -146,37 +151,12 @@ fn dims_h(cfg: &NetConfig, h: usize) -> [(usize, usize); LAYERS] {
     [(cfg.obs_dim, h), (h, h), (h, h), (h, cfg.n_actions)]
 }
 
-/// Everything one head owns: online and target weights, Adam moments, scratch.
-#[derive(Clone, Debug)]
-struct Head {
-    /// The fixed prior network, if `prior_scale > 0`.
-    prior: Option<HeadParams>,
-    online: HeadParams,
-    target: HeadParams,
-    m: HeadParams,
-    v: HeadParams,
-    grads: HeadParams,
-    acts: [Vec<f32>; LAYERS],
-}
-
 /// What every head's forward/backward pass of one step shares.
 struct Pass {
     cfg: NetConfig,
     mode: TargetMode,
     bounds: [f32; 2],
     discounts: Vec<f32>,
-    /// States then next states, row-major (Double and Bounded targets only).
-    both: Vec<f32>,
-}
-
-/// What one head's pass of a step yields.
-struct HeadStep {
-    tds: Vec<f32>,
-    loss: f32,
-    /// Σ gradient² (for the global norm).
-    sq: f64,
-    /// Q(s, a) of the batch's states and actions (the diagnostics' mean Q and head variance).
-    q_taken: Vec<f32>,
 }
 
 /// One Adam step's constants (bias correction folded into the step size).
@@ -204,103 +184,6 @@ impl Adam {
     }
 }
 
-impl Head {
-    /// Forward, TD errors and backward for head `e`.
-    fn learn(&mut self, e: usize, pass: &Pass, batch: &TrainBatch) -> HeadStep {
-        let (cfg, bsz) = (&pass.cfg, batch.len());
-        let (d, a_n, affine) = (dims(cfg), cfg.n_actions, &cfg.input_affine);
-        // The states come first in `both`, so the stored layer inputs the backward pass reads
-        // are their rows.
-        let (mut q, mut qo) = if pass.mode.uses_online_next() {
-            let mut q = head_forward(&self.online, &d, affine, &pass.both, 2 * bsz, &mut self.acts);
-            let qo = q.split_off(bsz * a_n);
-            (q, Some(qo))
-        } else {
-            let q = head_forward(&self.online, &d, affine, &batch.states, bsz, &mut self.acts);
-            (q, None)
-        };
-        let mut scratch: [Vec<f32>; LAYERS] = Default::default();
-        let mut qt = head_forward(&self.target, &d, affine, &batch.next_states, bsz, &mut scratch);
-        // The prior is part of every Q the head reports (online and target alike); the
-        // gradient below flows only into the trained network.
-        if let Some(p) = self.prior.as_ref() {
-            let pd = dims_h(cfg, cfg.prior_hidden);
-            let ps = head_forward(p, &pd, affine, &batch.states, bsz, &mut scratch);
-            let pn = head_forward(p, &pd, affine, &batch.next_states, bsz, &mut scratch);
-            let k = cfg.prior_scale;
-            q.iter_mut().zip(&ps).for_each(|(v, p)| *v += k * p);
-            qt.iter_mut().zip(&pn).for_each(|(v, p)| *v += k * p);
-            if let Some(qo) = qo.as_mut() {
-                qo.iter_mut().zip(&pn).for_each(|(v, p)| *v += k * p);
-            }
-        }
-        let hq = td::HeadQ {
-            q: &q,
-            target_next: &qt,
-            online_next: qo.as_deref(),
-        };
-        let td::HeadLoss { tds, loss, grad: g } =
-            td::head_loss(e, a_n, pass.mode, pass.bounds, &pass.discounts, batch, &hq);
-        let acts = std::mem::take(&mut self.acts);
-        head_backward(&self.online, &d, &acts, g, bsz, &mut self.grads);
-        self.acts = acts;
-        let sq: f64 = self.grads.w.iter().chain(&self.grads.b).map(|g| sum_sq(g)).sum();
-        let q_taken = batch
-            .actions
-            .iter()
-            .enumerate()
-            .map(|(i, &a)| q[i * a_n + a as usize])
-            .collect();
-        HeadStep { tds, loss, sq, q_taken }
-    }
-
-    /// Adam on the online weights with the clipped gradient, then target ← target + τ·(online − target).
-    fn adam(&mut self, a: &Adam) {
-        let Head {
-            online,
-            target,
-            m,
-            v,
-            grads,
-            ..
-        } = self;
-        for (((p, m), v), g) in online
-            .w
-            .iter_mut()
-            .chain(online.b.iter_mut())
-            .zip(m.w.iter_mut().chain(m.b.iter_mut()))
-            .zip(v.w.iter_mut().chain(v.b.iter_mut()))
-            .zip(grads.w.iter().chain(grads.b.iter()))
-        {
-            for (((p, m), v), g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
-                let g = g * a.scale;
-                // Where a gradient is exactly zero (a dead unit) the moments decay
-                // geometrically through the subnormal floats, which x86 computes in microcode:
-                // in real training that made this loop three times slower than on random data.
-                // Below MOMENT_FLOOR a moment moves no weight (lr·m/(√v + ε) < 1e-25), so it
-                // is set to zero instead.
-                let mn = a.b1 * *m + (1.0 - a.b1) * g;
-                let vn = a.b2 * *v + (1.0 - a.b2) * g * g;
-                *m = if mn.abs() < MOMENT_FLOOR { 0.0 } else { mn };
-                *v = if vn < MOMENT_FLOOR { 0.0 } else { vn };
-                *p -= a.lr_t * *m / (v.sqrt() + a.eps);
-            }
-        }
-        if a.tau > 0.0 {
-            for (t, p) in target
-                .w
-                .iter_mut()
-                .chain(target.b.iter_mut())
-                .zip(online.w.iter().chain(&online.b))
-            {
-                for (t, p) in t.iter_mut().zip(p) {
-                    *t += a.tau * (p - *t);
-                }
-            }
-        }
-    }
-}
-
 /// What one update reports.
 #[derive(Clone, Debug, Default)]
 pub struct StepReport {
@@ -320,119 +203,136 @@ pub struct StepReport {
     pub q_var: f32,
 }
 
-/// The ensemble with its target networks and optimizer state. Heads are independent through the
-/// forward, backward and Adam passes, so a step runs them in parallel (rayon), each head's weights
-/// (about 0.5 MB at H = 256) staying in its core's cache; only the gradient-norm clip is global.
+/// The network's shape within what the kernels and the checkpoint support.
+fn check_shape(cfg: &NetConfig) -> Result<(), NetError> {
+    if cfg.heads == 0
+        || cfg.heads > 16
+        || cfg.hidden == 0
+        || cfg.obs_dim == 0
+        || cfg.obs_dim > OBS_MAX
+        || cfg.n_actions < 2
+    {
+        return Err(NetError::Config(format!(
+            "{cfg:?}: need 1..=16 heads, a hidden width, inputs and >= 2 actions"
+        )));
+    }
+    if !(cfg.prior_scale.is_finite() && cfg.prior_scale >= 0.0) || (cfg.prior_scale > 0.0 && cfg.prior_hidden == 0) {
+        return Err(NetError::Config(format!(
+            "prior_scale must be finite and >= 0 (with prior_hidden > 0), got {} and {}",
+            cfg.prior_scale, cfg.prior_hidden
+        )));
+    }
+    Ok(())
+}
+
+/// The shape, and the training settings the shape constrains.
+fn check_config(cfg: &NetConfig, train: &TrainConfig) -> Result<(), NetError> {
+    check_shape(cfg)?;
+    if train.target_mode.uses_allowed() && cfg.n_actions > 16 {
+        return Err(NetError::Config(format!(
+            "the bounded target keeps next-action masks in 16 bits, but the planner gives {} actions \
+             (use target_mode = \"double\" or \"baseline\", or fewer candidates)",
+            cfg.n_actions
+        )));
+    }
+    Ok(())
+}
+
+/// The ensemble with its target networks and optimizer state, on one backend (`backend`). The
+/// native backend runs heads in parallel (rayon), each head's weights (about 0.5 MB at H = 256)
+/// staying in its core's cache; only the gradient-norm clip is global.
 pub struct Ensemble {
     pub cfg: NetConfig,
     pub train: TrainConfig,
-    heads: Vec<Head>,
+    engine: Engine,
     pub updates: u64,
 }
 
-/// Adam moments smaller than this are zero (see the Adam loop in `Ensemble::step`).
+/// The backend an ensemble runs on (the enum keeps the native heads reachable for its tests).
+enum Engine {
+    Native(native::Native),
+    Candle(candle::CandleNet),
+}
+
+/// Adam moments smaller than this are zero (see the Adam loop in `native::Head::adam`).
 const MOMENT_FLOOR: f32 = 1e-30;
 
 impl Ensemble {
+    /// A native ensemble with weights drawn from `seed`; [`on_backend`](Self::on_backend) moves it.
     pub fn new(cfg: NetConfig, train: TrainConfig, seed: u64) -> Result<Ensemble, NetError> {
-        Self::build(cfg, train, Some(seed))
+        check_config(&cfg, &train)?;
+        let native = native::Native::init(cfg, Some(seed));
+        Ok(Ensemble::with_engine(cfg, train, 0, Engine::Native(native)))
     }
 
-    /// An ensemble of `cfg`'s shape, its weights drawn from `seed`, or all zero without one (for
-    /// loading, which overwrites them: an actor loads a weight message every second).
-    fn build(cfg: NetConfig, train: TrainConfig, seed: Option<u64>) -> Result<Ensemble, NetError> {
-        if cfg.heads == 0
-            || cfg.heads > 16
-            || cfg.hidden == 0
-            || cfg.obs_dim == 0
-            || cfg.obs_dim > OBS_MAX
-            || cfg.n_actions < 2
-        {
-            return Err(NetError::Config(format!(
-                "{cfg:?}: need 1..=16 heads, a hidden width, inputs and >= 2 actions"
-            )));
-        }
-        if !(cfg.prior_scale.is_finite() && cfg.prior_scale >= 0.0) || (cfg.prior_scale > 0.0 && cfg.prior_hidden == 0)
-        {
-            return Err(NetError::Config(format!(
-                "prior_scale must be finite and >= 0 (with prior_hidden > 0), got {} and {}",
-                cfg.prior_scale, cfg.prior_hidden
-            )));
-        }
-        if train.target_mode.uses_allowed() && cfg.n_actions > 16 {
-            return Err(NetError::Config(format!(
-                "the bounded target keeps next-action masks in 16 bits, but the planner gives {} actions \
-                 (use target_mode = \"double\" or \"baseline\", or fewer candidates)",
-                cfg.n_actions
-            )));
-        }
-        let d = dims(&cfg);
-        let mut rng = ChaCha8Rng::seed_from_u64(seed.unwrap_or(0));
-        // He-uniform weights. Trained networks start their output biases uniform in [0, 1], one
-        // draw per head and action, so untrained heads disagree across the whole range of true
-        // values; priors use the ordinary ±1/√fan_in there.
-        let init = |d: &[(usize, usize); LAYERS], rng: &mut ChaCha8Rng, out_bias: Option<(f32, f32)>| {
-            let mut p = HeadParams::zeros(d);
-            if seed.is_none() {
-                return p;
-            }
-            for (l, &(i, _)) in d.iter().enumerate() {
-                let last = l == LAYERS - 1;
-                let wl = if last {
-                    1.0 / (i as f32).sqrt()
-                } else {
-                    (6.0 / i as f32).sqrt()
-                };
-                p.w[l].iter_mut().for_each(|v| *v = rng.gen_range(-wl..wl));
-                let bl = 1.0 / (i as f32).sqrt();
-                let (lo, hi) = match out_bias {
-                    Some(r) if last => r,
-                    _ => (-bl, bl),
-                };
-                p.b[l].iter_mut().for_each(|v| *v = rng.gen_range(lo..hi));
-            }
-            p
-        };
-        // Priors come from their own stream, so switching them on leaves the trained networks'
-        // initialisation unchanged.
-        let mut prior_rng = ChaCha8Rng::seed_from_u64(seed.unwrap_or(0) ^ 0x9e37_79b9_7f4a_7c15);
-        let pd = dims_h(&cfg, cfg.prior_hidden);
-        let heads = (0..cfg.heads)
-            .map(|_| {
-                let prior = (cfg.prior_scale > 0.0).then(|| init(&pd, &mut prior_rng, None));
-                let p = init(&d, &mut rng, Some((0.0, 1.0)));
-                Head {
-                    prior,
-                    target: p.clone(),
-                    m: HeadParams::zeros(&d),
-                    v: HeadParams::zeros(&d),
-                    grads: HeadParams::zeros(&d),
-                    acts: Default::default(),
-                    online: p,
-                }
-            })
-            .collect();
-        Ok(Ensemble {
+    fn with_engine(cfg: NetConfig, train: TrainConfig, updates: u64, engine: Engine) -> Ensemble {
+        Ensemble {
             cfg,
             train,
-            heads,
-            updates: 0,
-        })
+            engine,
+            updates,
+        }
+    }
+
+    fn backend(&self) -> &dyn backend::Backend {
+        match &self.engine {
+            Engine::Native(n) => n,
+            Engine::Candle(c) => c,
+        }
+    }
+
+    fn backend_mut(&mut self) -> &mut dyn backend::Backend {
+        match &mut self.engine {
+            Engine::Native(n) => n,
+            Engine::Candle(c) => c,
+        }
+    }
+
+    /// Which backend this ensemble runs on.
+    pub fn backend_kind(&self) -> BackendKind {
+        match self.engine {
+            Engine::Native(_) => BackendKind::Native,
+            Engine::Candle(_) => BackendKind::Candle,
+        }
+    }
+
+    /// The same network (weights, targets, moments, priors, update count) on `kind` at `device`:
+    /// a copy of its tensors by name, so nothing changes but where the arithmetic runs. The
+    /// native backend runs on the CPU only.
+    pub fn on_backend(self, kind: BackendKind, device: DeviceSpec) -> Result<Ensemble, NetError> {
+        if kind == BackendKind::Native && device != DeviceSpec::Cpu {
+            return Err(NetError::Config(format!(
+                "the native backend runs on the CPU; device {device} needs backend = \"candle\""
+            )));
+        }
+        if kind == self.backend_kind() && kind == BackendKind::Native {
+            return Ok(self);
+        }
+        let map = self.tensors()?;
+        let engine = match kind {
+            BackendKind::Native => Engine::Native(native::Native::from_map(self.cfg, &map, Parts::All)?),
+            BackendKind::Candle => Engine::Candle(candle::CandleNet::from_map(self.cfg, &map, device)?),
+        };
+        Ok(Ensemble::with_engine(self.cfg, self.train, self.updates, engine))
+    }
+
+    /// The last update's gradient before the clip, named as the online tensors (the backends'
+    /// parity test reads it).
+    pub fn gradients(&self) -> Result<std::collections::HashMap<String, candle_core::Tensor>, NetError> {
+        self.backend().gradients()
     }
 
     /// Q-values of every head for a batch of observations (row-major `[n, obs_dim]`): `[E][n][A]`.
-    /// Each row's values are the same bits as [`q`](Self::q) gives for that row alone.
+    /// On the native backend each row's values are the same bits as [`q`](Self::q) gives for that
+    /// row alone.
     pub fn q_batch(&self, obs: &[f32]) -> Result<Vec<Vec<Vec<f32>>>, NetError> {
         let n = self.rows(obs)?;
-        let d = dims(&self.cfg);
+        let a_n = self.cfg.n_actions;
         Ok(self
-            .heads
-            .iter()
-            .map(|h| {
-                let mut q = infer_rows(&h.online, &d, &self.cfg.input_affine, obs, n);
-                add_prior(&mut q, h.prior.as_ref(), &self.cfg, obs, n);
-                q.chunks_exact(self.cfg.n_actions).map(|r| r.to_vec()).collect()
-            })
+            .backend()
+            .q_heads(obs, n)?
+            .into_iter()
+            .map(|q| q.chunks_exact(a_n).map(|r| r.to_vec()).collect())
             .collect())
     }
 
@@ -464,7 +364,6 @@ impl Ensemble {
 
     /// One TD update on `batch`; returns the loss, new priorities and the pre-clip gradient norm.
     pub fn step(&mut self, batch: &TrainBatch) -> Result<StepReport, NetError> {
-        use rayon::prelude::*;
         let bsz = batch.len();
         self.check_batch(batch)?;
         let pass = Pass {
@@ -472,46 +371,30 @@ impl Ensemble {
             mode: self.train.target_mode,
             bounds: self.train.q_bounds,
             discounts: td::discounts(self.train.gamma, &batch.horizons, bsz),
-            // A target that picks the next action online runs the online network on states and
-            // next states in one pass.
-            both: if self.train.target_mode.uses_online_next() {
-                [batch.states.as_slice(), &batch.next_states].concat()
-            } else {
-                Vec::new()
-            },
         };
-        // Phase 1 (parallel over heads): forward, TD errors, backward.
-        let per_head: Vec<HeadStep> = self
-            .heads
-            .par_iter_mut()
-            .enumerate()
-            .map(|(e, h)| h.learn(e, &pass, batch))
-            .collect();
-        let norm = per_head.iter().map(|p| p.sq).sum::<f64>().sqrt();
+        // Forward, TD errors and backward, then the global clip, then Adam and the Polyak target.
+        let learned = self.backend_mut().learn(&pass, batch)?;
+        let norm = learned.sq.sqrt();
         let scale = if norm > self.train.grad_clip {
             (self.train.grad_clip / norm) as f32
         } else {
             1.0
         };
-        // Phase 2 (parallel over heads): Adam, then the Polyak target.
         let adam = Adam::at(&self.train, self.updates + 1, scale);
-        self.heads.par_iter_mut().for_each(|h| h.adam(&adam));
+        self.backend_mut().apply(&adam)?;
         self.updates += 1;
         if adam.tau == 0.0 && self.updates.is_multiple_of(self.train.target_every) {
-            for h in &mut self.heads {
-                h.target = h.online.clone();
-            }
+            self.backend_mut().copy_target()?;
         }
-        let head_loss: Vec<f32> = per_head.iter().map(|p| p.loss).collect();
-        let tds: Vec<&[f32]> = per_head.iter().map(|p| p.tds.as_slice()).collect();
+        let tds: Vec<&[f32]> = learned.tds.iter().map(Vec::as_slice).collect();
         let priorities = td::priorities(&tds, &batch.masks);
         let mean_abs_td =
-            per_head.iter().flat_map(|p| &p.tds).map(|t| t.abs()).sum::<f32>() / (per_head.len() * bsz).max(1) as f32;
-        let q: Vec<&[f32]> = per_head.iter().map(|p| p.q_taken.as_slice()).collect();
+            learned.tds.iter().flatten().map(|t| t.abs()).sum::<f32>() / (learned.tds.len() * bsz).max(1) as f32;
+        let q: Vec<&[f32]> = learned.q_taken.iter().map(Vec::as_slice).collect();
         let (mean_q, q_var) = td::mean_and_head_variance(&q);
         Ok(StepReport {
-            loss: head_loss.iter().sum(),
-            head_loss,
+            loss: learned.loss.iter().sum(),
+            head_loss: learned.loss,
             priorities,
             grad_norm: norm as f32,
             mean_weight: batch.weights.iter().sum::<f32>() / bsz.max(1) as f32,
@@ -543,19 +426,39 @@ impl Ensemble {
     /// Gradient of the last step (tests).
     #[cfg(test)]
     fn grad_w(&self, l: usize, e: usize) -> &[f32] {
-        &self.heads[e].grads.w[l]
+        &self.native().heads[e].grads.w[l]
     }
 
     #[cfg(test)]
     fn set_w(&mut self, l: usize, e: usize, k: usize, v: f32) {
-        self.heads[e].online.w[l][k] = v;
+        self.native_mut().heads[e].online.w[l][k] = v;
+    }
+
+    /// The native heads (tests).
+    #[cfg(test)]
+    fn native(&self) -> &native::Native {
+        match &self.engine {
+            Engine::Native(n) => n,
+            Engine::Candle(_) => panic!("a native ensemble was expected"),
+        }
+    }
+
+    #[cfg(test)]
+    fn native_mut(&mut self) -> &mut native::Native {
+        match &mut self.engine {
+            Engine::Native(n) => n,
+            Engine::Candle(_) => panic!("a native ensemble was expected"),
+        }
     }
 }
 
 #[cfg(test)]
 mod tests {
+    use super::kernels::head_forward;
     use super::*;
     use crate::qtable::argmax_allowed;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
 
     /// Checkpoints, weight broadcasts and resumes all load through `from_bytes`: a non-finite value
     /// anywhere is refused, naming the tensor.
@@ -564,9 +467,9 @@ mod tests {
         for (bad, name) in [(f32::NAN, "online.fc4.bias"), (f32::INFINITY, "online.fc2.weight")] {
             let mut net = Ensemble::new(cfg(), TrainConfig::default(), 5).unwrap();
             if name.ends_with("bias") {
-                net.heads[0].online.b[3][1] = bad;
+                net.native_mut().heads[0].online.b[3][1] = bad;
             } else {
-                net.heads[9].online.w[1][7] = bad;
+                net.native_mut().heads[9].online.w[1][7] = bad;
             }
             let bytes = net.online_to_bytes().unwrap();
             let Err(e) = Ensemble::from_bytes(cfg(), TrainConfig::default(), 0, &bytes, Parts::Online) else {
@@ -580,7 +483,7 @@ mod tests {
         Ensemble::from_bytes(cfg(), TrainConfig::default(), 0, &bytes, Parts::Online).unwrap();
     }
 
-    fn cfg() -> NetConfig {
+    pub(super) fn cfg() -> NetConfig {
         NetConfig {
             heads: 10,
             hidden: 64,
@@ -592,7 +495,7 @@ mod tests {
         }
     }
 
-    fn batch(n: usize, seed: u64) -> TrainBatch {
+    pub(super) fn batch(n: usize, seed: u64) -> TrainBatch {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         TrainBatch {
             states: (0..n * 16).map(|_| rng.gen()).collect(),
@@ -631,7 +534,7 @@ mod tests {
                 b.next_allowed = (0..32).map(|i| allowed(&b, i)).collect();
                 net.step(&b).unwrap();
             }
-            net.heads.iter().map(|h| h.online.clone()).collect::<Vec<_>>()
+            net.native().heads.iter().map(|h| h.online.clone()).collect::<Vec<_>>()
         };
         let only_rb = |b: &TrainBatch, i: usize| 1u16 << b.next_baseline_actions[i];
         let all = |_: &TrainBatch, _: usize| 0xff;
@@ -709,7 +612,7 @@ mod tests {
             let alone = net.q(x).unwrap();
             let bits = |q: &Vec<Vec<f32>>| q.iter().flatten().map(|v| v.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(row), bits(&alone), "row {i}");
-            for (e, h) in net.heads.iter().enumerate() {
+            for (e, h) in net.native().heads.iter().enumerate() {
                 let mut t = head_forward(&h.online, &d, &c.input_affine, x, 1, &mut scratch);
                 let p = head_forward(h.prior.as_ref().unwrap(), &pd, &c.input_affine, x, 1, &mut scratch);
                 t.iter_mut().zip(&p).for_each(|(v, p)| *v += c.prior_scale * p);
@@ -768,7 +671,7 @@ mod tests {
         let base = Ensemble::new(c, train, 4).unwrap();
         let loss_with = |l: usize, e: usize, k: usize, delta: f32| -> f64 {
             let mut n = Ensemble::new(c, train, 4).unwrap();
-            let w0 = base.heads[e].online.w[l][k];
+            let w0 = base.native().heads[e].online.w[l][k];
             n.set_w(l, e, k, w0 + delta);
             n.step(&b).unwrap().loss as f64
         };
@@ -841,9 +744,9 @@ mod tests {
         };
         let mut net = Ensemble::new(c, train, 4).unwrap();
         for k in 0..3 {
-            let before: Vec<HeadParams> = net.heads.iter().map(|h| h.target.clone()).collect();
+            let before: Vec<HeadParams> = net.native().heads.iter().map(|h| h.target.clone()).collect();
             net.step(&batch(8, k)).unwrap();
-            for (h, t0) in net.heads.iter().zip(&before) {
+            for (h, t0) in net.native().heads.iter().zip(&before) {
                 for (l, (tw, ow)) in h.target.w.iter().zip(&h.online.w).enumerate() {
                     for (i, (&t, &o)) in tw.iter().zip(ow).enumerate() {
                         let want = t0.w[l][i] + tau as f32 * (o - t0.w[l][i]);

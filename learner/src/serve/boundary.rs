@@ -30,7 +30,8 @@ pub(super) fn resume_or_start(
         let learner = Learner::new(
             Ensemble::new(run.net_config(scenario), run.train, run.seed).map_err(TrainError::from)?,
             TrainCounts::new(run.counts, scenario.obs_dim()).map_err(TrainError::from)?,
-        );
+        )
+        .placed(run)?;
         let b = Boundary {
             next_stage: run.stage_every.min(run.frames),
             wall_before: 0.0,
@@ -43,7 +44,7 @@ pub(super) fn resume_or_start(
         reason,
     };
     let stage = Stage::load(&last).map_err(refuse)?;
-    if stage.meta.run != *run || stage.meta.scenario != *scenario {
+    if !stage.meta.run.same_run_as(run) || stage.meta.scenario != *scenario {
         return Err(refuse("the stage was trained with a different config".into()));
     }
     if stage.meta.frames >= run.frames {
@@ -65,7 +66,7 @@ pub(super) fn resume_or_start(
         wall_before: m.wall_time_s,
         episodes_before: m.episodes,
     };
-    Ok((Learner::from_stage(stage), b))
+    Ok((Learner::from_stage(stage).placed(run)?, b))
 }
 
 /// Stage `next` is written once `frames ≥ next` and the learner has made `updates_due(next)`
