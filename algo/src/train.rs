@@ -149,6 +149,9 @@ impl Learner {
     /// tensors: nothing else changes).
     pub fn placed(mut self, run: &RunConfig) -> Result<Learner, TrainError> {
         self.net = self.net.on_backend(run.backend, run.device)?;
+        if run.backend != crate::net::BackendKind::Native {
+            tracing::info!("learner backend: {:?} on {}", run.backend, run.device);
+        }
         Ok(self)
     }
 
