@@ -251,7 +251,7 @@ impl Backend for CandleNet {
             let g = grads
                 .get(var.as_tensor())
                 .ok_or_else(|| NetError::Config(format!("no gradient reached {name}")))?
-                .clone();
+                .detach();
             sq = (sq + g.to_dtype(DType::F64)?.sqr()?.sum_all()?)?;
             self.grads.insert(name.clone(), g);
         }
@@ -272,13 +272,16 @@ impl Backend for CandleNet {
             let mn = ((m * a.b1 as f64)? + (&g * (1.0 - a.b1) as f64)?)?;
             let vn = ((v * a.b2 as f64)? + (g.sqr()? * (1.0 - a.b2) as f64)?)?;
             let zero = mn.zeros_like()?;
-            let mn = mn.abs()?.ge(MOMENT_FLOOR as f64)?.where_cond(&mn, &zero)?;
-            let vn = vn.ge(MOMENT_FLOOR as f64)?.where_cond(&vn, &zero)?;
+            // Everything kept is detached: a tensor computed from the variable carries its op
+            // graph, and a moment or target kept with it would chain every step's graph to the
+            // next (the first K = 1 run grew until the kernel killed it).
+            let mn = mn.abs()?.ge(MOMENT_FLOOR as f64)?.where_cond(&mn, &zero)?.detach();
+            let vn = vn.ge(MOMENT_FLOOR as f64)?.where_cond(&vn, &zero)?.detach();
             let p = (var.as_tensor() - ((&mn * a.lr_t as f64)? / (vn.sqrt()? + a.eps as f64)?)?)?;
             var.set(&p)?;
             if a.tau > 0.0 {
                 let t = &self.state[&en("target")];
-                let tn = (t + ((&p - t)? * a.tau as f64)?)?;
+                let tn = (t + ((&p - t)? * a.tau as f64)?)?.detach();
                 self.state.insert(en("target"), tn);
             }
             self.state.insert(en("adam_m"), mn);
@@ -492,6 +495,36 @@ mod tests {
         let again = back.on_backend(BackendKind::Native, DeviceSpec::Cpu).unwrap();
         assert_eq!(again.backend_kind(), BackendKind::Native);
         std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    /// What the candle backend keeps between steps carries no op graph: a kept tensor computed
+    /// from the variables would chain every step's graph to the next, and memory would grow
+    /// without bound (it did, until the kernel killed the first K = 1 run).
+    #[test]
+    fn nothing_kept_between_steps_holds_a_graph() {
+        let train = TrainConfig {
+            target_tau: 0.005,
+            ..Default::default()
+        };
+        let mut net = Ensemble::new(cfg(), train, 2)
+            .unwrap()
+            .on_backend(BackendKind::Candle, DeviceSpec::Cpu)
+            .unwrap();
+        for k in 0..3 {
+            net.step(&batch(32, k)).unwrap();
+        }
+        let super::super::Engine::Candle(c) = &net.engine else {
+            panic!("a candle ensemble was expected")
+        };
+        for (name, t) in c.state.iter().chain(&c.grads) {
+            assert!(!t.track_op(), "{name} keeps an op graph");
+        }
+        assert_eq!(
+            c.state.len(),
+            3 * 8,
+            "targets and both moments of 4 layers' weights and biases"
+        );
+        assert_eq!(c.grads.len(), 8);
     }
 
     #[test]
