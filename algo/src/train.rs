@@ -150,7 +150,7 @@ impl Learner {
     pub fn placed(mut self, run: &RunConfig) -> Result<Learner, TrainError> {
         self.net = self.net.on_backend(run.backend, run.device)?;
         if run.backend != crate::net::BackendKind::Native {
-            tracing::info!("learner backend: {:?} on {}", run.backend, run.device);
+            tracing::info!("learner backend: {} on {}", run.backend, run.device);
         }
         Ok(self)
     }

@@ -1,6 +1,7 @@
 //! `deploy/run-local.sh --preset paper` end to end on a tiny budget, with the binaries this test run
-//! built: replay service, learner and an actor over iceoryx2 and loopback gRPC, then every `eval`
-//! step the preset runs (held-out worlds included) and REPORT.md.
+//! built: replay service, learner (on the candle backend, so that backend is exercised across real
+//! processes: served weights, stages, resumable checkpoints) and an actor over iceoryx2 and
+//! loopback gRPC, then every `eval` step the preset runs (held-out worlds included) and REPORT.md.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -21,7 +22,7 @@ fn the_paper_preset_runs_end_to_end_on_a_tiny_budget() {
     let out = Command::new("bash")
         .arg(root.join("deploy/run-local.sh"))
         .args(["1", "--preset", "paper", "--frames", "2000", "--stage-every", "1000"])
-        .args(["--episodes", "40", "--run", "tiny", "--config"])
+        .args(["--episodes", "40", "--run", "tiny", "--backend", "candle", "--config"])
         .arg(&run_cfg)
         .env("UBRL_BIN_DIR", &bins)
         .env("UBRL_RUNS_DIR", dir.join("runs"))
@@ -61,6 +62,10 @@ fn the_paper_preset_runs_end_to_end_on_a_tiny_budget() {
     let report = std::fs::read_to_string(run.join("REPORT.md")).unwrap();
     assert!(report.contains("## The paper's claims"), "{report}");
     assert!(log.contains(" 0 lost"), "{log}");
+    let learner_log = std::fs::read_to_string(run.join("logs/learner.err")).unwrap();
+    assert!(learner_log.contains("learner backend: candle on cpu"), "{learner_log}");
+    let meta = json("stages/00002000/meta.json");
+    assert_eq!(meta["run"]["backend"], "candle", "{meta}");
     assert!(log.contains("replay metrics on http://127.0.0.1:"), "{log}");
     assert!(log.contains("learner metrics on http://127.0.0.1:"), "{log}");
     check_curves(&run);

@@ -65,6 +65,15 @@ impl std::str::FromStr for BackendKind {
     }
 }
 
+impl std::fmt::Display for BackendKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            BackendKind::Native => "native",
+            BackendKind::Candle => "candle",
+        })
+    }
+}
+
 /// Where the candle backend runs: `cpu` or `cuda:N`.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(try_from = "String", into = "String")]
@@ -138,6 +147,7 @@ mod tests {
             assert!(e.contains("unknown device"), "{bad}: {e}");
         }
         assert_eq!("candle".parse::<BackendKind>(), Ok(BackendKind::Candle));
+        assert_eq!(BackendKind::Candle.to_string(), "candle");
         assert!("torch".parse::<BackendKind>().unwrap_err().contains("native or candle"));
         if !cfg!(feature = "cuda") {
             let e = DeviceSpec::Cuda(0).open().unwrap_err().to_string();
