@@ -1,7 +1,8 @@
 //! The learner's update-throughput and inference-latency benchmark (`learner bench`): three update
 //! variants side by side in one run, so their ratios are measured together, the TensorBoard
-//! curve's cost, then all-heads inference at batch 1 and batch 32; and the backends (native,
-//! candle, the JAX peer) side by side on the default learner's update.
+//! curve's cost, then all-heads inference at batch 1 and batch 32; the update's FLOPs counted from
+//! the shapes against this machine's measured f32 FMA peak; and the backends (native, candle, the
+//! JAX peer) side by side on the default learner's update.
 
 use algo::net::{BackendKind, DeviceSpec, Ensemble, NetConfig, NetError, TrainConfig};
 use algo::td::{TargetMode, TrainBatch};
@@ -18,9 +19,19 @@ pub struct BenchResult {
     pub curve: (f64, f64, f64),
     pub infer_batch1_us: f64,
     pub infer_batch32_us_per_row: f64,
+    /// FLOPs of one update, counted from the shapes.
+    pub flops: UpdateFlops,
+    /// This machine's measured f32 FMA peak, GFLOP/s: one thread, every thread.
+    pub peak_gflops: [f64; 2],
 }
 
 impl BenchResult {
+    /// GFLOP/s of the default learner's update, and its share of the all-threads peak.
+    pub fn achieved(&self) -> (f64, f64) {
+        let g = self.rates[2] * self.flops.total() / 1e9;
+        (g, g / self.peak_gflops[1])
+    }
+
     /// The JSON `learner bench --json` writes (`updates_per_s` is the default learner's).
     pub fn json(&self, hidden: usize, batch: usize) -> serde_json::Value {
         serde_json::json!({"updates_per_s": self.rates[2], "updates_per_s_one_step": self.rates[0],
@@ -28,6 +39,9 @@ impl BenchResult {
             "infer_batch32_us_per_row": self.infer_batch32_us_per_row,
             "updates_per_s_curve_off": self.curve.0, "updates_per_s_curve_on": self.curve.1,
             "curve_time_share": self.curve.2,
+            "flops_per_update": self.flops.total(), "flops": self.flops,
+            "gflops": self.achieved().0, "share_of_peak": self.achieved().1,
+            "peak_gflops_1_thread": self.peak_gflops[0], "peak_gflops_all_threads": self.peak_gflops[1],
             "heads": 10, "hidden": hidden, "batch": batch,
             "threads": std::thread::available_parallelism().map_or(1, |n| n.get())})
     }
@@ -62,6 +76,21 @@ pub fn run(hidden: usize, batch: usize, seconds: f64, say: &mut dyn FnMut(String
         "n-step / one-step: {:.3}; n-step + Polyak / one-step: {:.3}",
         rates[1] / rates[0],
         rates[2] / rates[0]
+    ));
+    let flops = bench_flops(hidden, batch);
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let peak_gflops = [fma_peak(1, seconds / 4.0), fma_peak(threads, seconds / 4.0)];
+    let g = rates[2] * flops.total() / 1e9;
+    say(format!(
+        "FLOPs per update: {:.1} M (3 forward passes {:.1} M, backward {:.1} M, Adam + Polyak {:.1} M); \
+         the default learner {g:.1} GFLOP/s = {:.1}% of this machine's f32 FMA peak ({:.1} GFLOP/s on {threads} threads, {:.1} on 1)",
+        flops.total() / 1e6,
+        flops.forward / 1e6,
+        flops.backward / 1e6,
+        flops.adam / 1e6,
+        100.0 * g / peak_gflops[1],
+        peak_gflops[1],
+        peak_gflops[0]
     ));
     let curve = curve_overhead(hidden, batch, seconds / 3.0)?;
     say(format!(
@@ -102,7 +131,15 @@ pub fn run(hidden: usize, batch: usize, seconds: f64, say: &mut dyn FnMut(String
         curve,
         infer_batch1_us,
         infer_batch32_us_per_row,
+        flops,
+        peak_gflops,
     })
+}
+
+/// The FLOPs of one update of the benchmarked ensemble.
+pub fn bench_flops(hidden: usize, batch: usize) -> UpdateFlops {
+    let c = bench_net(hidden);
+    UpdateFlops::of(c.heads, &[(c.obs_dim, hidden), (hidden, hidden), (hidden, hidden), (hidden, c.n_actions)], batch)
 }
 
 /// The benchmarked ensemble: ten heads of width `hidden`, 16 inputs, 8 actions, no prior.
@@ -221,6 +258,8 @@ pub struct BackendRow {
     /// The default learner's update: n-step records, Polyak τ, Double DQN, Adam.
     pub updates_per_s: f64,
     pub infer_batch1_us: f64,
+    /// `updates_per_s` × the update's FLOPs ([`UpdateFlops`]), in GFLOP/s.
+    pub gflops: f64,
 }
 
 /// The default learner's updates/s and batch-1 all-heads inference on each of `backends`, one
@@ -258,10 +297,11 @@ pub fn backends(
             },
             updates_per_s: n as f64 / dt,
             infer_batch1_us: t0.elapsed().as_secs_f64() * 1e6 / k.max(1) as f64,
+            gflops: n as f64 / dt * bench_flops(hidden, batch).total() / 1e9,
         };
         say(format!(
-            "backend {:<16} E=10 H={hidden} B={batch} (n-step, Polyak τ, double DQN + Adam): {:.1} updates/s; batch-1 inference {:.1} us",
-            row.name, row.updates_per_s, row.infer_batch1_us
+            "backend {:<16} E=10 H={hidden} B={batch} (n-step, Polyak τ, double DQN + Adam): {:.1} updates/s ({:.1} GFLOP/s); batch-1 inference {:.1} us",
+            row.name, row.updates_per_s, row.gflops, row.infer_batch1_us
         ));
         rows.push(row);
     }
@@ -294,9 +334,126 @@ pub fn jax_peer(
         v[k].as_f64()
             .ok_or_else(|| format!("the JAX peer's JSON has no number {k:?}: {last}"))
     };
+    let updates_per_s = num("updates_per_s")?;
     Ok(BackendRow {
         name: "jax (cpu)".into(),
-        updates_per_s: num("updates_per_s")?,
+        updates_per_s,
         infer_batch1_us: num("infer_batch1_us")?,
+        gflops: updates_per_s * bench_flops(hidden, batch).total() / 1e9,
     })
+}
+
+/// Arithmetic per weight of one Adam step with the Polyak target, as `native::Head::adam` writes
+/// it: the clip's scale (1), m (3), v (4), √v + ε (2), the step (3), then the target (3).
+pub const ADAM_FLOPS_PER_WEIGHT: f64 = 16.0;
+
+/// What one update costs, counted from the shapes (a multiply-add is 2 FLOPs).
+#[derive(Clone, Copy, Debug, serde::Serialize)]
+pub struct UpdateFlops {
+    /// Three forward passes per head: online at s, online and target at s′.
+    pub forward: f64,
+    /// One backward pass per head: every layer's weight gradient, and the input gradient of every
+    /// layer but the first.
+    pub backward: f64,
+    /// Adam and the Polyak target over every trained weight and bias.
+    pub adam: f64,
+}
+
+impl UpdateFlops {
+    /// The count for `heads` heads of layers `dims` (in, out) on a batch of `batch`. Bias adds,
+    /// ReLUs, the loss and the priorities are left out: together under 1% at these shapes.
+    pub fn of(heads: usize, dims: &[(usize, usize)], batch: usize) -> UpdateFlops {
+        let (e, b) = (heads as f64, batch as f64);
+        let pass: f64 = dims.iter().map(|&(i, o)| 2.0 * b * (i * o) as f64).sum();
+        let first_input = dims.first().map_or(0.0, |&(i, o)| 2.0 * b * (i * o) as f64);
+        let weights: f64 = dims.iter().map(|&(i, o)| (i * o + o) as f64).sum();
+        UpdateFlops {
+            forward: e * 3.0 * pass,
+            backward: e * (2.0 * pass - first_input),
+            adam: e * weights * ADAM_FLOPS_PER_WEIGHT,
+        }
+    }
+
+    pub fn total(&self) -> f64 {
+        self.forward + self.backward + self.adam
+    }
+}
+
+/// Independent FMA chains per thread: 12 AVX2 vectors of 8 lanes, which with the two operands
+/// fit the 16 vector registers and keep two FMA pipes busy through a latency of up to 6 cycles.
+const CHAINS: usize = 96;
+
+/// `iters` rounds of `a ← a·x + y` over every chain; returns their sum (so nothing is elided).
+#[inline(never)]
+fn fma_chains(iters: u64, x: f32, y: f32) -> f32 {
+    let mut acc = [0f32; CHAINS];
+    for (k, a) in acc.iter_mut().enumerate() {
+        *a = k as f32 * 1e-3;
+    }
+    for _ in 0..iters {
+        for a in acc.iter_mut() {
+            *a = if cfg!(target_feature = "fma") { a.mul_add(x, y) } else { *a * x + y };
+        }
+    }
+    acc.iter().sum()
+}
+
+/// This machine's f32 FMA peak in GFLOP/s on `threads` threads at once, over about `seconds`:
+/// the best of ten windows (a window the scheduler interrupted measures the scheduler).
+pub fn fma_peak(threads: usize, seconds: f64) -> f64 {
+    const ITERS: u64 = 200_000;
+    let window = seconds / 10.0;
+    let mut best = 0f64;
+    for _ in 0..10 {
+        let t0 = Instant::now();
+        let rounds: u64 = std::thread::scope(|s| {
+            let hs: Vec<_> = (0..threads)
+                .map(|_| {
+                    s.spawn(|| {
+                        let mut n = 0u64;
+                        while t0.elapsed().as_secs_f64() < window {
+                            std::hint::black_box(fma_chains(ITERS, std::hint::black_box(0.999_999), std::hint::black_box(1e-7)));
+                            n += 1;
+                        }
+                        n
+                    })
+                })
+                .collect();
+            hs.into_iter().map(|h| h.join().expect("a peak thread panicked")).sum()
+        });
+        let flops = rounds as f64 * ITERS as f64 * CHAINS as f64 * 2.0;
+        best = best.max(flops / t0.elapsed().as_secs_f64() / 1e9);
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The count by hand for a small shape: E = 2, layers (3, 4), (4, 2), B = 5.
+    #[test]
+    fn update_flops_follow_the_shapes() {
+        let f = UpdateFlops::of(2, &[(3, 4), (4, 2)], 5);
+        // One pass: 2·5·(12 + 8) = 200 FLOPs per head.
+        assert_eq!(f.forward, 2.0 * 3.0 * 200.0);
+        // Backward: weight gradients 200, input gradients of layer 2 only: 2·5·8 = 80.
+        assert_eq!(f.backward, 2.0 * 280.0);
+        // Weights and biases 12 + 4 + 8 + 2 = 26 per head.
+        assert_eq!(f.adam, 2.0 * 26.0 * ADAM_FLOPS_PER_WEIGHT);
+        // The benchmarked ensemble: about 0.9 GFLOP per update, most of it the GEMMs.
+        let b = bench_flops(256, 64);
+        assert!((b.total() / 1e9 - 0.89).abs() < 0.01, "{}", b.total());
+        assert!(b.adam < 0.03 * b.total());
+    }
+
+    /// The peak loop does the arithmetic it counts: a machine's measured peak is positive and
+    /// more threads never measure less than half of one (scheduling noise aside).
+    #[test]
+    fn the_fma_peak_measures_something() {
+        let one = fma_peak(1, 0.2);
+        assert!(one > 0.1, "{one} GFLOP/s");
+        assert!(fma_chains(3, 1.0, 1.0).is_finite());
+        assert_eq!(fma_chains(0, 1.0, 1.0), (0..CHAINS).map(|k| k as f32 * 1e-3).sum::<f32>());
+    }
 }

@@ -316,6 +316,16 @@ fn main() -> Result<()> {
                 for row in &rows[1..] {
                     println!("native / {}: {:.2}x updates/s", row.name, base / row.updates_per_s);
                 }
+                for row in &rows {
+                    println!(
+                        "{:<16} {:>7.1} updates/s  {:>6.1} GFLOP/s  {:>5.1}% of the {:.1} GFLOP/s peak",
+                        row.name,
+                        row.updates_per_s,
+                        row.gflops,
+                        100.0 * row.gflops / r.peak_gflops[1],
+                        r.peak_gflops[1]
+                    );
+                }
                 v["backends"] = serde_json::to_value(&rows)?;
             }
             if let Some(p) = json {
