@@ -139,7 +139,16 @@ pub fn run(hidden: usize, batch: usize, seconds: f64, say: &mut dyn FnMut(String
 /// The FLOPs of one update of the benchmarked ensemble.
 pub fn bench_flops(hidden: usize, batch: usize) -> UpdateFlops {
     let c = bench_net(hidden);
-    UpdateFlops::of(c.heads, &[(c.obs_dim, hidden), (hidden, hidden), (hidden, hidden), (hidden, c.n_actions)], batch)
+    UpdateFlops::of(
+        c.heads,
+        &[
+            (c.obs_dim, hidden),
+            (hidden, hidden),
+            (hidden, hidden),
+            (hidden, c.n_actions),
+        ],
+        batch,
+    )
 }
 
 /// The benchmarked ensemble: ten heads of width `hidden`, 16 inputs, 8 actions, no prior.
@@ -392,7 +401,11 @@ fn fma_chains(iters: u64, x: f32, y: f32) -> f32 {
     }
     for _ in 0..iters {
         for a in acc.iter_mut() {
-            *a = if cfg!(target_feature = "fma") { a.mul_add(x, y) } else { *a * x + y };
+            *a = if cfg!(target_feature = "fma") {
+                a.mul_add(x, y)
+            } else {
+                *a * x + y
+            };
         }
     }
     acc.iter().sum()
@@ -412,7 +425,11 @@ pub fn fma_peak(threads: usize, seconds: f64) -> f64 {
                     s.spawn(|| {
                         let mut n = 0u64;
                         while t0.elapsed().as_secs_f64() < window {
-                            std::hint::black_box(fma_chains(ITERS, std::hint::black_box(0.999_999), std::hint::black_box(1e-7)));
+                            std::hint::black_box(fma_chains(
+                                ITERS,
+                                std::hint::black_box(0.999_999),
+                                std::hint::black_box(1e-7),
+                            ));
                             n += 1;
                         }
                         n
@@ -454,6 +471,9 @@ mod tests {
         let one = fma_peak(1, 0.2);
         assert!(one > 0.1, "{one} GFLOP/s");
         assert!(fma_chains(3, 1.0, 1.0).is_finite());
-        assert_eq!(fma_chains(0, 1.0, 1.0), (0..CHAINS).map(|k| k as f32 * 1e-3).sum::<f32>());
+        assert_eq!(
+            fma_chains(0, 1.0, 1.0),
+            (0..CHAINS).map(|k| k as f32 * 1e-3).sum::<f32>()
+        );
     }
 }

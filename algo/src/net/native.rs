@@ -161,7 +161,8 @@ impl Head {
         let td::HeadLoss { tds, loss, grad: g } =
             td::head_loss(e, a_n, pass.mode, pass.bounds, &pass.discounts, batch, &hq);
         let acts = std::mem::take(&mut self.acts);
-        head_backward(&self.online, &d, &acts, g, bsz, &mut self.grads);
+        let keep: Vec<usize> = (0..bsz).filter(|&i| batch.masks[i] >> e & 1 == 1).collect();
+        backward_kept(&self.online, &d, &acts, &g, &keep, bsz, &mut self.grads);
         self.acts = acts;
         let sq: f64 = self.grads.w.iter().chain(&self.grads.b).map(|g| sum_sq(g)).sum();
         let q_taken = batch
@@ -220,6 +221,36 @@ impl Head {
     }
 }
 
+/// The backward pass over the transitions head `e`'s bootstrap mask keeps (`keep`, of `bsz`). A
+/// transition outside the mask has an all-zero gradient row, so leaving it out of the backward
+/// GEMMs drops exact zeros and changes no bit of the result (`dropping_masked_rows_changes_no_bit`)
+/// while saving a fifth of the backward work at p = 0.8.
+fn backward_kept(
+    p: &HeadParams,
+    d: &[(usize, usize); LAYERS],
+    acts: &[Vec<f32>; LAYERS],
+    g: &[f32],
+    keep: &[usize],
+    bsz: usize,
+    grads: &mut HeadParams,
+) {
+    if keep.len() == bsz {
+        return head_backward(p, d, acts, g.to_vec(), bsz, grads);
+    }
+    if keep.is_empty() {
+        grads.w.iter_mut().chain(grads.b.iter_mut()).for_each(|v| v.fill(0.0));
+        return;
+    }
+    let a_n = d[LAYERS - 1].1;
+    let pick = |v: &[f32], w: usize| -> Vec<f32> {
+        keep.iter()
+            .flat_map(|&i| v[i * w..(i + 1) * w].iter().copied())
+            .collect()
+    };
+    let kept: [Vec<f32>; LAYERS] = std::array::from_fn(|l| pick(&acts[l], d[l].0));
+    head_backward(p, d, &kept, pick(g, a_n), keep.len(), grads);
+}
+
 impl Native {
     /// Heads of `cfg`'s shape with weights drawn from `seed`, or all zero without one (for loading,
     /// which overwrites them: an actor loads a weight message every second).
@@ -268,5 +299,35 @@ impl Native {
     pub(super) fn zeros(cfg: NetConfig) -> Result<Native, NetError> {
         super::check_shape(&cfg)?;
         Ok(Native::init(cfg, None))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Leaving the masked-out transitions out of the backward pass gives the full pass's
+    /// gradients to the bit (they only add exact zeros), for several masks and batch sizes.
+    #[test]
+    fn dropping_masked_rows_changes_no_bit() {
+        let cfg = super::super::tests::cfg();
+        let d = dims(&cfg);
+        let net = Native::init(cfg, Some(3));
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for (bsz, p_keep) in [(64, 0.8), (37, 0.5), (8, 0.1), (64, 1.0)] {
+            let x: Vec<f32> = (0..bsz * cfg.obs_dim).map(|_| rng.gen()).collect();
+            let mut acts: [Vec<f32>; LAYERS] = Default::default();
+            head_forward(&net.heads[0].online, &d, &cfg.input_affine, &x, bsz, &mut acts);
+            let keep: Vec<usize> = (0..bsz).filter(|_| rng.gen_bool(p_keep)).collect();
+            let mut g = vec![0f32; bsz * cfg.n_actions];
+            for &i in &keep {
+                g[i * cfg.n_actions + rng.gen_range(0..cfg.n_actions)] = rng.gen_range(-1.0..1.0);
+            }
+            let (mut full, mut kept) = (net.heads[0].grads.clone(), net.heads[0].grads.clone());
+            head_backward(&net.heads[0].online, &d, &acts, g.clone(), bsz, &mut full);
+            backward_kept(&net.heads[0].online, &d, &acts, &g, &keep, bsz, &mut kept);
+            let bits = |h: &HeadParams| -> Vec<u32> { h.w.iter().chain(&h.b).flatten().map(|v| v.to_bits()).collect() };
+            assert_eq!(bits(&full), bits(&kept), "batch {bsz}, {} rows kept", keep.len());
+        }
     }
 }
