@@ -23,6 +23,16 @@ def observations(n=64):
     return np.stack(out)
 
 
+def eval_q(stage_dir, row, tmp_path):
+    """`eval q`'s answer at one observation: the heads' Q-values and N_t(s, ·)."""
+    out = tmp_path / "q.json"
+    obs = ",".join(repr(float(v)) for v in row)
+    run(binary("eval"), "q", "--run", stage_dir.parent.parent, "--stage", stage_dir.name,
+        "--obs", obs, "--json", out)
+    got = json.loads(out.read_text())
+    return np.asarray(got["heads"], dtype=np.float32), got["n_t"]
+
+
 def test_q_values_equal_the_rust_values(stage_dir, tmp_path):
     st = ubrl.load_stage(stage_dir)
     assert (st.heads, st.n_actions, st.obs_dim) == (10, 8, 19)
@@ -32,13 +42,8 @@ def test_q_values_equal_the_rust_values(stage_dir, tmp_path):
     assert np.array_equal(q[3], st.q(x[3])), "batched rows equal single rows"
     worst = 0.0
     for row in x[:4]:
-        out = tmp_path / "q.json"
-        obs = ",".join(repr(float(v)) for v in row)
-        run(binary("eval"), "q", "--run", stage_dir.parent.parent, "--stage", stage_dir.name,
-            "--obs", obs, "--json", out)
-        rust = np.asarray(json.loads(out.read_text())["heads"], dtype=np.float32)
+        rust, n_t = eval_q(stage_dir, row, tmp_path)
         worst = max(worst, float(np.abs(rust - st.q(row)).max()))
-        n_t = json.loads(out.read_text())["n_t"]
         assert [st.n_t(row, a) for a in range(8)] == n_t
     assert worst == 0.0, f"max |Q_python - Q_rust| = {worst}"
 
@@ -51,11 +56,7 @@ def test_a_candle_trained_stage_reads_as_eval_reads_it(candle_stage_dir, stage_d
     st = ubrl.load_stage(candle_stage_dir)
     x = observations(8)
     for row in x[:3]:
-        out = tmp_path / "q.json"
-        obs = ",".join(repr(float(v)) for v in row)
-        run(binary("eval"), "q", "--run", candle_stage_dir.parent.parent, "--stage", candle_stage_dir.name,
-            "--obs", obs, "--json", out)
-        rust = np.asarray(json.loads(out.read_text())["heads"], dtype=np.float32)
+        rust, _ = eval_q(candle_stage_dir, row, tmp_path)
         assert np.array_equal(rust, st.q(row)), "Python and eval read the candle stage alike"
     native = ubrl.load_stage(stage_dir)
     assert native.q(x).shape == st.q(x).shape

@@ -101,13 +101,13 @@ impl CandleNet {
         Ok(head_layers(&ws, e)?)
     }
 
-    /// `q + prior_scale · prior_e(x)`, or `q` without a prior.
-    fn with_prior(&self, q: Tensor, e: usize, x: &Tensor) -> Result<Tensor, NetError> {
+    /// `prior_scale · prior_e(x)`, or `None` without a prior.
+    fn prior(&self, e: usize, x: &Tensor) -> Result<Option<Tensor>, NetError> {
         if self.cfg.prior_scale <= 0.0 {
-            return Ok(q);
+            return Ok(None);
         }
         let p = run(&self.layers_of("prior", e)?, x)?;
-        Ok((q + (p * self.cfg.prior_scale as f64)?)?)
+        Ok(Some((p * self.cfg.prior_scale as f64)?))
     }
 
     /// Q at the states `[E, B, A]` (tracked), and the target and online Q at the next states
@@ -123,11 +123,13 @@ impl CandleNet {
         let (mut q, mut qt, mut qo) = (Vec::new(), Vec::new(), Vec::new());
         for (e, layers) in self.heads.iter().enumerate() {
             let out = run(layers, &both)?;
-            q.push(self.with_prior(out.narrow(0, 0, b)?, e, s)?);
+            // The prior at s′ enters the online and the target Q alike: computed once.
+            let p1 = self.prior(e, s1)?;
+            q.push(plus(out.narrow(0, 0, b)?, &self.prior(e, s)?)?);
             if online_next {
-                qo.push(self.with_prior(out.narrow(0, b, b)?.detach(), e, s1)?);
+                qo.push(plus(out.narrow(0, b, b)?.detach(), &p1)?);
             }
-            qt.push(self.with_prior(run(&self.layers_of("target", e)?, s1)?, e, s1)?);
+            qt.push(plus(run(&self.layers_of("target", e)?, s1)?, &p1)?);
         }
         let qo = if online_next {
             Some(Tensor::stack(&qo, 0)?)
@@ -196,6 +198,14 @@ fn run(layers: &[Linear], x: &Tensor) -> candle_core::Result<Tensor> {
     Ok(h)
 }
 
+/// `q + p`, or `q` without a prior.
+fn plus(q: Tensor, p: &Option<Tensor>) -> candle_core::Result<Tensor> {
+    match p {
+        Some(p) => q + p,
+        None => Ok(q),
+    }
+}
+
 /// Values of a `[E, B]` tensor, head by head.
 fn rows(t: &Tensor) -> Result<Vec<Vec<f32>>, NetError> {
     Ok(t.to_device(&Device::Cpu)?.to_vec2::<f32>()?)
@@ -206,7 +216,7 @@ impl Backend for CandleNet {
         let x = self.input(obs, n)?;
         let mut out = Vec::with_capacity(self.cfg.heads);
         for (e, layers) in self.heads.iter().enumerate() {
-            let q = self.with_prior(run(layers, &x)?.detach(), e, &x)?;
+            let q = plus(run(layers, &x)?.detach(), &self.prior(e, &x)?)?;
             out.push(q.to_device(&Device::Cpu)?.flatten_all()?.to_vec1::<f32>()?);
         }
         Ok(out)
@@ -348,6 +358,11 @@ mod tests {
         worst / scale
     }
 
+    /// The same network on the candle backend, on the CPU.
+    fn on_candle(net: Ensemble) -> Ensemble {
+        net.on_backend(BackendKind::Candle, DeviceSpec::Cpu).unwrap()
+    }
+
     fn flat(map: &HashMap<String, candle_core::Tensor>, name: &str) -> Vec<f32> {
         map[name].flatten_all().unwrap().to_vec1::<f32>().unwrap()
     }
@@ -391,10 +406,7 @@ mod tests {
                     ..Default::default()
                 };
                 let mut native = Ensemble::new(c, train, 7).unwrap();
-                let mut candle = Ensemble::new(c, train, 7)
-                    .unwrap()
-                    .on_backend(BackendKind::Candle, DeviceSpec::Cpu)
-                    .unwrap();
+                let mut candle = on_candle(Ensemble::new(c, train, 7).unwrap());
                 assert_eq!(candle.backend_kind(), BackendKind::Candle);
                 for k in 0..3 {
                     let mut b = batch(64, 20 + k);
@@ -459,10 +471,7 @@ mod tests {
             v
         };
         // candle writes, native reads.
-        let mut candle = Ensemble::new(cfg(), train, 3)
-            .unwrap()
-            .on_backend(BackendKind::Candle, DeviceSpec::Cpu)
-            .unwrap();
+        let mut candle = on_candle(Ensemble::new(cfg(), train, 3).unwrap());
         for k in 0..4 {
             candle.step(&batch(64, k)).unwrap();
         }
@@ -478,10 +487,7 @@ mod tests {
         let mut native = native;
         native.step(&batch(64, 7)).unwrap();
         native.save(&p).unwrap();
-        let mut back = Ensemble::load(cfg(), train, native.updates, &p)
-            .unwrap()
-            .on_backend(BackendKind::Candle, DeviceSpec::Cpu)
-            .unwrap();
+        let mut back = on_candle(Ensemble::load(cfg(), train, native.updates, &p).unwrap());
         assert_eq!(bits(&back.tensors().unwrap()), bits(&native.tensors().unwrap()));
         let b = batch(64, 8);
         let (rn, rc) = (native.step(&b).unwrap(), back.step(&b).unwrap());
@@ -506,10 +512,7 @@ mod tests {
             target_tau: 0.005,
             ..Default::default()
         };
-        let mut net = Ensemble::new(cfg(), train, 2)
-            .unwrap()
-            .on_backend(BackendKind::Candle, DeviceSpec::Cpu)
-            .unwrap();
+        let mut net = on_candle(Ensemble::new(cfg(), train, 2).unwrap());
         for k in 0..3 {
             net.step(&batch(32, k)).unwrap();
         }
