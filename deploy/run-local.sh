@@ -17,7 +17,9 @@
 # Watching: TensorBoard curves under RUN/tb (learner, actor-K, eval); Prometheus metrics of the
 # replay service and the learner on free loopback ports (printed), UBRL_METRICS=off for none;
 # UBRL_TB=off writes no curves. UBRL_TLS_DIR=DIR (from deploy/tls/make-certs.sh): every gRPC link
-# over TLS with DIR's token, as across machines.
+# over TLS with DIR's token, as across machines. Evaluation follows training: each stage is
+# evaluated as it is written, on the CPU time training leaves idle; UBRL_EVAL_FOLLOW=off evaluates
+# only once training is done.
 set -euo pipefail
 
 cd "$(dirname "$0")/.."
@@ -57,6 +59,7 @@ fi
 # Empty: eval's default (every case once in the case world, 1000 episodes in open traffic).
 EP=()
 [[ -n $EPISODES ]] && EP=(--episodes "$EPISODES")
+PROTO=(); [[ $HELD_OUT == 1 ]] && PROTO=(--held-out)
 REPLAY_PORT=${UBRL_REPLAY_PORT:-50051}
 LEARNER_PORT=${UBRL_LEARNER_PORT:-50052}
 IPC=${UBRL_IPC_SERVICE:-ubrl/replay/transitions/v1}
@@ -137,12 +140,24 @@ else
   PIDS+=($LEARNER)
   wait_for "$LOGS/learner.log" "learner listening" 60 "$LEARNER" "$LOGS/learner.err"
 
+  ACTORS=()
   for i in $(seq 0 $(( N - 1 ))); do
     TB=(); [[ $ACTOR_TB == 1 ]] && TB=(--tb-dir "$RUN_DIR/tb/actor-$i")
     "$BIN/actor" --id "$i" --learner "$HOST:$LEARNER_PORT" --ipc-service "$IPC" "${TB[@]}" "${TLS_CLIENT[@]}" \
       >"$LOGS/actor-$i.log" 2>&1 &
-    PIDS+=($!)
+    ACTORS+=($!)
   done
+  PIDS+=("${ACTORS[@]}")
+  # The evaluation starts now: `--follow` evaluates each stage as the learner writes it, on worker
+  # threads at the lowest CPU priority (SCHED_IDLE), so it runs only on what training leaves idle;
+  # once the last stage is in it runs the protocol, whose stage steps find those episodes done.
+  # UBRL_EVAL_FOLLOW=off evaluates only after training, as before.
+  EVAL=""
+  if [[ ${UBRL_EVAL_FOLLOW:-on} != off ]]; then
+    "$BIN/eval" protocol --follow --run "$RUN_DIR" "${EP[@]}" "${PROTO[@]}" >"$LOGS/eval.log" 2>&1 &
+    EVAL=$!
+    PIDS+=($EVAL)
+  fi
   echo "training $RUN (preset $PRESET): $N actors, $FRAMES frames, a stage every $STAGE_EVERY (logs in $LOGS)"
   echo "curves: tensorboard --logdir $RUN_DIR/tb"
   grep -h "metrics on" "$LOGS/replay.log" "$LOGS/learner.log" || true
@@ -162,10 +177,10 @@ else
     echo "run-local.sh: the learner failed:" >&2; tail -n 20 "$LOGS/learner.err" >&2; exit 1
   fi
   # Actors stop on the learner's budget message; then the replay service (its stats go to its log).
-  for p in "${PIDS[@]:2}"; do wait "$p" || echo "run-local.sh: an actor exited with an error (see $LOGS)" >&2; done
+  for p in "${ACTORS[@]}"; do wait "$p" || echo "run-local.sh: an actor exited with an error (see $LOGS)" >&2; done
   kill -TERM "${PIDS[0]}" 2>/dev/null || true
   wait "${PIDS[0]}" || true
-  PIDS=()
+  PIDS=(); [[ -n $EVAL ]] && PIDS=($EVAL)
   T1=$(date +%s)
   grep -h "replay stopped" "$LOGS/replay.log" || true
   echo "training took $(( T1 - T0 )) s"
@@ -175,8 +190,15 @@ fi
 # the last stage, Q calibration and the value of one deviation, the uncertainty of example cases,
 # one rendered episode, and REPORT.md with the claims checked); the paper preset adds the held-out
 # worlds (every vehicle moved, and open traffic).
-PROTO=(); [[ $HELD_OUT == 1 ]] && PROTO=(--held-out)
-"$BIN/eval" protocol --run "$RUN_DIR" "${EP[@]}" "${PROTO[@]}"
+if [[ -n ${EVAL:-} ]]; then
+  # What the follower printed while training ran, then the rest as it comes.
+  tail -n +1 -f --pid="$EVAL" "$LOGS/eval.log"
+  if ! wait "$EVAL"; then
+    echo "run-local.sh: the evaluation failed (see $LOGS/eval.log)" >&2; exit 1
+  fi
+else
+  "$BIN/eval" protocol --run "$RUN_DIR" "${EP[@]}" "${PROTO[@]}"
+fi
 T2=$(date +%s)
 echo "evaluation took $(( T2 - T1 )) s; total $(( T2 - T0 )) s"
 echo "report: $RUN_DIR/REPORT.md (tables and plots beside it in $RUN_DIR)"

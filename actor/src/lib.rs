@@ -126,6 +126,16 @@ pub struct ActorSummary {
 /// How long an actor stopped by SIGTERM/SIGINT keeps trying to deliver what it holds.
 const SIGNAL_GRACE: Duration = Duration::from_secs(15);
 
+/// The wait for the service's acknowledgement naps from `ACK_NAP_FIRST`, doubling up to
+/// `ACK_NAP_MAX`. An unheld batch is acknowledged within about a millisecond, so the first naps
+/// keep that latency; a batch the samples-per-insert limit holds waits for the learner (about
+/// 100 ms per episode's batch), and a fixed 200 µs nap woke each actor about 2,600 times a second,
+/// each wake-up preempting a learner thread (about 2,000 preemptions a second of each, measured
+/// in a `--preset paper` run). Held batches are already in the service's queue, so a later look
+/// at the acknowledgement delays no training.
+const ACK_NAP_FIRST: Duration = Duration::from_micros(100);
+const ACK_NAP_MAX: Duration = Duration::from_millis(4);
+
 /// Run one actor until the learner reports the budget reached, `max_frames`, or `shutdown`.
 pub fn run(opts: &ActorOptions, shutdown: Arc<AtomicBool>) -> Result<ActorSummary, ActorError> {
     opts.validate()?;
@@ -183,8 +193,10 @@ fn act(
         // so an actor that kept its queue full would starve the others whenever the service's
         // samples-per-insert limit holds inserts back; waiting for the acknowledgement first gives
         // every actor its turn.
+        let mut nap = ACK_NAP_FIRST;
         while sink.unacked() > 0 && stop_reason(summary.frames).is_none() && sink.present() {
-            std::thread::sleep(Duration::from_micros(200));
+            std::thread::sleep(nap);
+            nap = (nap * 2).min(ACK_NAP_MAX);
         }
         summary.swaps += swap_newer(latest, &mut seen, &mut model) as u64;
         let out = worker.step(

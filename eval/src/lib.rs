@@ -7,6 +7,7 @@ pub mod curves;
 pub mod deviations;
 pub mod flips;
 pub mod heldout;
+pub mod memo;
 pub mod outputs;
 pub mod plot;
 pub mod q;
@@ -194,6 +195,49 @@ impl World {
     }
 }
 
+/// Whether worker threads started from now on lower themselves to SCHED_IDLE ([`idle_workers`]).
+static IDLE_WORKERS: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Make the evaluation worker threads this process starts from now on run at the lowest CPU
+/// priority (Linux SCHED_IDLE: the scheduler gives them a core only when nothing else wants it),
+/// or, with `false`, at the normal one again. The policy is per thread, and workers live for one
+/// evaluation, so switching back needs no privilege. Checked on a scratch thread first: `Err` (and
+/// nothing changed) where the platform or a sandbox refuses it.
+pub fn idle_workers(on: bool) -> Result<(), String> {
+    if on {
+        std::thread::spawn(lower_to_idle)
+            .join()
+            .map_err(|_| "the priority probe panicked".to_string())??;
+    }
+    IDLE_WORKERS.store(on, Ordering::Relaxed);
+    Ok(())
+}
+
+/// Put the calling thread under SCHED_IDLE.
+fn lower_to_idle() -> Result<(), String> {
+    #[cfg(target_os = "linux")]
+    {
+        let p = libc::sched_param { sched_priority: 0 };
+        // SAFETY: a plain system call on the calling thread (0) with a valid parameter.
+        if unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &p) } == 0 {
+            return Ok(());
+        }
+        Err(format!("SCHED_IDLE refused: {}", std::io::Error::last_os_error()))
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        Err("SCHED_IDLE is Linux's".into())
+    }
+}
+
+/// The first thing every evaluation worker does (see [`idle_workers`]).
+fn worker_priority() {
+    if IDLE_WORKERS.load(Ordering::Relaxed) {
+        // Checked by `idle_workers`; a refusal now only leaves this worker at normal priority.
+        let _ = lower_to_idle();
+    }
+}
+
 /// Run `episodes` seeded episodes on `threads` worker threads. `make_policy` builds one policy per
 /// worker; `on_done` is called after every finished episode (progress reporting). Results come back in
 /// episode order, so two policies evaluated with the same base seed are paired episode by episode.
@@ -229,6 +273,7 @@ pub fn par_indexed<S, T: Send>(
     std::thread::scope(|scope| {
         for _ in 0..threads.max(1) {
             scope.spawn(|| {
+                worker_priority();
                 let mut state = make_state();
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
@@ -268,6 +313,7 @@ pub fn run_lockstep<P: BatchPolicy>(
     std::thread::scope(|scope| {
         for _ in 0..threads.max(1) {
             scope.spawn(|| {
+                worker_priority();
                 let mut policy = make_policy();
                 let (mut ids, mut eps): (Vec<usize>, Vec<Episode>) = (0..slots.max(1))
                     .map_while(|_| start(next.fetch_add(1, Ordering::Relaxed)))
@@ -630,6 +676,20 @@ mod tests {
     use algo::counts::{CountConfig, TrainCounts};
     use algo::net::{Ensemble, NetConfig, TrainConfig};
     use algo::policy::{Drl, Ubrl};
+
+    /// `idle_workers(true)` puts the workers of the evaluations that follow under SCHED_IDLE, and
+    /// `false` brings later ones back to the normal policy.
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn idle_workers_run_at_idle_priority_until_switched_back() {
+        let policies = || par_indexed(4, 2, || (), |_, _| unsafe { libc::sched_getscheduler(0) }, || {});
+        idle_workers(true).expect("SCHED_IDLE is open to every thread on Linux");
+        let lowered = policies();
+        idle_workers(false).unwrap();
+        let normal = policies();
+        assert!(lowered.iter().all(|&p| p == libc::SCHED_IDLE), "{lowered:?}");
+        assert!(normal.iter().all(|&p| p == libc::SCHED_OTHER), "{normal:?}");
+    }
 
     /// p_thres = 1 is the baseline, episode for episode, in every world `eval heldout` knows, with
     /// every remedy on; and a library file with a bad entry is refused by that entry.

@@ -301,6 +301,12 @@ enum Cmd {
         /// records: an orchestrator can start this beside the training.
         #[arg(long)]
         wait: bool,
+        /// Start beside the training and evaluate every stage as it is written, in each world the
+        /// protocol's `stages` steps evaluate, on worker threads at the lowest CPU priority (Linux
+        /// SCHED_IDLE: they run only where training leaves a core idle); once the last stage holds
+        /// the budget, run the protocol, whose steps reuse those episodes. Implies --wait.
+        #[arg(long)]
+        follow: bool,
     },
     /// Single-thread baseline decisions per second, planning and physics included.
     Bench {
@@ -441,9 +447,15 @@ fn dispatch(cli: Cli) -> Result<()> {
         episodes,
         held_out,
         wait,
+        follow,
     } = &cli.cmd
     {
-        return protocol(cli.config.as_deref(), run, episodes.0, *held_out, *wait);
+        let start = match (*follow, *wait) {
+            (true, _) => Start::Follow,
+            (false, true) => Start::Wait,
+            _ => Start::Now,
+        };
+        return protocol(cli.config.as_deref(), run, episodes.0, *held_out, start);
     }
     let uses_config = matches!(
         cli.cmd,
@@ -518,27 +530,115 @@ fn dispatch(cli: Cli) -> Result<()> {
 }
 
 /// `eval protocol`: the paper's whole evaluation, one step after another.
-fn protocol(config: Option<&Path>, run: &Path, episodes: Option<usize>, held_out: bool, wait: bool) -> Result<()> {
+/// When `eval protocol` starts its steps.
+#[derive(Clone, Copy, PartialEq)]
+enum Start {
+    Now,
+    /// Once the last stage holds the budget.
+    Wait,
+    /// Then too, having evaluated every stage as it was written.
+    Follow,
+}
+
+fn protocol(config: Option<&Path>, run: &Path, episodes: Option<usize>, held_out: bool, start: Start) -> Result<()> {
     if let Some(p) = config {
         bail!(
             "--config {} has no effect on `protocol`: it evaluates the scenario the run recorded",
             p.display()
         );
     }
-    if wait {
-        wait_for_budget(run);
-    }
     let t0 = Instant::now();
-    for args in protocol_steps(run, episodes, held_out) {
+    let steps = protocol_steps(run, episodes, held_out);
+    match start {
+        Start::Now => {}
+        Start::Wait => wait_for_budget(run),
+        Start::Follow => follow(run, &steps)?,
+    }
+    let t_steps = Instant::now();
+    for args in steps {
         eprintln!("== {}", args.join(" "));
         let step = Cli::try_parse_from(&args).with_context(|| format!("protocol step {args:?}"))?;
         dispatch(step).with_context(|| format!("`{}`", args.join(" ")))?;
     }
+    let after = if start == Start::Now {
+        String::new()
+    } else {
+        format!(" ({:.0} s of it after the last stage)", t_steps.elapsed().as_secs_f64())
+    };
     println!(
-        "evaluation took {:.0} s; report: {}",
+        "evaluation took {:.0} s{after}; report: {}",
         t0.elapsed().as_secs_f64(),
         run.join("REPORT.md").display()
     );
+    Ok(())
+}
+
+/// `protocol --follow`: until the run's last stage holds its budget, evaluate every stage written
+/// so far that is not yet evaluated, in the worlds and with the arguments of the protocol's
+/// `stages` steps (so those steps find the episodes in `eval::memo`), on idle-priority workers.
+fn follow(run: &Path, steps: &[Vec<String>]) -> Result<()> {
+    let mut evals = Vec::new();
+    for args in steps {
+        if let Cmd::Stages {
+            paired, ubrl, world, ..
+        } = Cli::try_parse_from(args)?.cmd
+        {
+            evals.push((
+                paired,
+                ubrl.params()?,
+                eval::World::parse_list(&world).map_err(anyhow::Error::msg)?,
+            ));
+        }
+    }
+    let lowered = eval::idle_workers(true);
+    if let Err(e) = &lowered {
+        eprintln!("follow: worker threads keep their priority ({e})");
+    }
+    let (t0, mut done) = (Instant::now(), std::collections::BTreeSet::new());
+    loop {
+        // Read before evaluating, so the stage that holds the budget is evaluated before leaving.
+        let dirs = algo::stage::stage_dirs(run);
+        let finished = dirs
+            .last()
+            .and_then(|d| algo::stage::Stage::load_meta(d).ok())
+            .is_some_and(|m| m.frames >= m.run.frames);
+        let new: Vec<_> = dirs.iter().filter(|d| !done.contains(*d)).cloned().collect();
+        for dir in &new {
+            let name = dir
+                .file_name()
+                .map_or_else(String::new, |n| n.to_string_lossy().to_string());
+            let t = Instant::now();
+            for (paired, params, worlds) in &evals {
+                for world in worlds {
+                    let sc = run_scenario(run, world)?;
+                    let (episodes, seed, threads) = paired.checked(&sc)?;
+                    let quiet = |_: &str| ProgressBar::hidden();
+                    eval::stages::evaluate_stage(dir, world, (episodes, seed, threads), *params, &quiet, None)
+                        .with_context(|| format!("following stage {name} in world {}", world.label()))?;
+                }
+            }
+            eprintln!(
+                "follow: stage {name} evaluated in {:.0} s, {} ({:.0} s since the start; {} evaluations remembered)",
+                t.elapsed().as_secs_f64(),
+                if finished {
+                    "after training"
+                } else {
+                    "while training ran"
+                },
+                t0.elapsed().as_secs_f64(),
+                eval::memo::len()
+            );
+            done.insert(dir.clone());
+        }
+        if finished {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_secs(5));
+    }
+    if lowered.is_ok() {
+        eval::idle_workers(false).ok();
+    }
+    eprintln!("follow: the last stage holds the budget; the protocol's steps follow");
     Ok(())
 }
 

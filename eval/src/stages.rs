@@ -1,7 +1,7 @@
 //! `eval stages`: baseline, DRL and UBRL on the same seeds at every stage checkpoint of a run.
 
 use crate::stats::{paired, PairedDiff};
-use crate::{run_lockstep, run_parallel, Report, LOCKSTEP_SLOTS};
+use crate::{memo, run_lockstep, run_parallel, Report, LOCKSTEP_SLOTS};
 use algo::policy::{Drl, Ubrl, UbrlStats};
 use algo::stage::Stage;
 use algo::ubrl::UbrlParams;
@@ -36,6 +36,8 @@ pub struct StageRow {
     pub error: Option<String>,
 }
 
+/// Every stage of `run` in `world`: the baseline once, DRL and UBRL per stage, all on the same
+/// seeds. Episodes this process has already run (`memo`) are not run again.
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     run: &Path,
@@ -47,91 +49,157 @@ pub fn evaluate(
     bar: impl Fn(&str) -> ProgressBar,
 ) -> Result<Vec<StageRow>> {
     let dirs = algo::stage::require_stage_dirs(run)?;
-    // The scenario comes from the first stage that loads; the baseline is evaluated once.
+    // A stage that cannot be loaded still gets a row, with the baseline of the ones that could.
     let mut baseline: Option<Report> = None;
     let mut rows = Vec::new();
     for dir in dirs {
-        let name = dir.file_name().unwrap().to_string_lossy().to_string();
-        let stage = match Stage::load(&dir) {
-            Ok(s) => s,
-            Err(e) => {
-                rows.push(StageRow {
-                    stage: name,
-                    frames: 0,
-                    updates: 0,
-                    baseline: baseline
-                        .clone()
-                        .unwrap_or_else(|| Report::new("baseline", seed, &[], 0.0)),
-                    drl: None,
-                    ubrl: None,
-                    ubrl_rl_share: None,
-                    rb_counted_share: None,
-                    count_cells: None,
-                    count_memory_bytes: None,
-                    count_queries_per_s: None,
-                    ubrl_vs_baseline: None,
-                    drl_vs_baseline: None,
-                    eval_seconds: None,
-                    error: Some(e),
-                });
-                continue;
-            }
-        };
-        let sc = match world.apply(&stage.meta.scenario) {
-            Ok(c) => sim::Scenario::new(c),
-            Err(e) => bail!("stage {name}: {e}"),
-        };
-        let base = match &baseline {
-            Some(b) => b.clone(),
-            None => {
-                let pb = bar("baseline");
-                let t = std::time::Instant::now();
-                let r = run_parallel(&sc, seed, episodes, threads, || sim::Baseline, || pb.inc(1));
-                pb.finish_and_clear();
-                let rep = Report::new("baseline", seed, &r, t.elapsed().as_secs_f64()).grouped(&sc, &r);
-                baseline = Some(rep.clone());
-                rep
-            }
-        };
-        let t_stage = std::time::Instant::now();
-        let pb = bar(&format!("{name} drl"));
-        let t = std::time::Instant::now();
-        let r = run_lockstep(
-            &sc,
-            seed,
-            episodes,
-            threads,
-            LOCKSTEP_SLOTS,
-            || Drl::new(&stage.net),
-            || pb.inc(1),
-        );
-        pb.finish_and_clear();
-        let drl = Report::new("drl", seed, &r, t.elapsed().as_secs_f64()).grouped(&sc, &r);
-        let pb = bar(&format!("{name} ubrl"));
-        let t = std::time::Instant::now();
-        let (r, stats) = run_ubrl(&sc, &stage, params, seed, episodes, threads, &pb);
-        let ubrl = Report::new("ubrl", seed, &r, t.elapsed().as_secs_f64()).grouped(&sc, &r);
-        let eval_seconds = t_stage.elapsed().as_secs_f64();
-        let base_succ = base.successes();
-        rows.push(StageRow {
-            ubrl_vs_baseline: Some(paired(&ubrl.successes(), &base_succ)),
-            drl_vs_baseline: Some(paired(&drl.successes(), &base_succ)),
-            eval_seconds: Some(eval_seconds),
-            stage: name,
-            frames: stage.meta.frames,
-            updates: stage.meta.updates,
-            baseline: base,
-            drl: Some(drl),
-            ubrl: Some(ubrl),
-            ubrl_rl_share: Some(stats.rl_share()),
-            rb_counted_share: Some(stats.rb_counted_share()),
-            count_cells: Some(stage.counts.cells()),
-            count_memory_bytes: Some(stage.counts.memory_bytes()),
-            count_queries_per_s: Some(count_queries_per_s(&sc, &stage.counts)),
-            error: None,
-        });
+        let row = evaluate_stage(&dir, world, (episodes, seed, threads), params, &bar, baseline.as_ref())?;
+        baseline = Some(row.baseline.clone());
+        rows.push(row);
     }
     Ok(rows)
+}
+
+/// One stage's row (see [`evaluate`]); `(episodes, seed, threads)` as there. A stage that cannot be
+/// loaded gives a row with its error and `last_baseline`.
+pub fn evaluate_stage(
+    dir: &Path,
+    world: &crate::World,
+    (episodes, seed, threads): (usize, u64, usize),
+    params: UbrlParams,
+    bar: &impl Fn(&str) -> ProgressBar,
+    last_baseline: Option<&Report>,
+) -> Result<StageRow> {
+    let name = dir.file_name().unwrap().to_string_lossy().to_string();
+    let loaded = Stage::load(dir).and_then(|s| memo::StageId::of(dir).map(|id| (s, id)).map_err(|e| e.to_string()));
+    let (stage, id) = match loaded {
+        Ok(s) => s,
+        Err(e) => {
+            return Ok(StageRow {
+                stage: name,
+                frames: 0,
+                updates: 0,
+                baseline: last_baseline
+                    .cloned()
+                    .unwrap_or_else(|| Report::new("baseline", seed, &[], 0.0)),
+                drl: None,
+                ubrl: None,
+                ubrl_rl_share: None,
+                rb_counted_share: None,
+                count_cells: None,
+                count_memory_bytes: None,
+                count_queries_per_s: None,
+                ubrl_vs_baseline: None,
+                drl_vs_baseline: None,
+                eval_seconds: None,
+                error: Some(e),
+            })
+        }
+    };
+    let sc = match world.apply(&stage.meta.scenario) {
+        Ok(c) => sim::Scenario::new(c),
+        Err(e) => bail!("stage {name}: {e}"),
+    };
+    let report =
+        |policy: &str, r: &memo::Ran| Report::new(policy, seed, &r.episodes, r.wall_s).grouped(&sc, &r.episodes);
+    let base = report("baseline", &baseline(&sc, seed, episodes, threads, bar));
+    let drl = memo::run(
+        memo::Key::new(&sc.cfg, memo::Policy::Drl(id.clone()), episodes, seed),
+        || {
+            let pb = bar(&format!("{name} drl"));
+            let t = std::time::Instant::now();
+            let r = run_lockstep(
+                &sc,
+                seed,
+                episodes,
+                threads,
+                LOCKSTEP_SLOTS,
+                || Drl::new(&stage.net),
+                || pb.inc(1),
+            );
+            pb.finish_and_clear();
+            memo::Ran {
+                episodes: r,
+                wall_s: t.elapsed().as_secs_f64(),
+                ubrl_shares: None,
+            }
+        },
+    )
+    .0;
+    let ubrl = ubrl_episodes(
+        &sc,
+        (&stage, &id),
+        params,
+        (episodes, seed, threads),
+        &bar(&format!("{name} ubrl")),
+    );
+    let (rl_share, rb_counted) = ubrl.ubrl_shares.expect("UBRL runs count their decisions");
+    let (drl, ubrl_r) = (report("drl", &drl), report("ubrl", &ubrl));
+    let base_succ = base.successes();
+    Ok(StageRow {
+        ubrl_vs_baseline: Some(paired(&ubrl_r.successes(), &base_succ)),
+        drl_vs_baseline: Some(paired(&drl.successes(), &base_succ)),
+        eval_seconds: Some(drl.wall_time_s + ubrl_r.wall_time_s),
+        stage: name,
+        frames: stage.meta.frames,
+        updates: stage.meta.updates,
+        baseline: base,
+        drl: Some(drl),
+        ubrl: Some(ubrl_r),
+        ubrl_rl_share: Some(rl_share),
+        rb_counted_share: Some(rb_counted),
+        count_cells: Some(stage.counts.cells()),
+        count_memory_bytes: Some(stage.counts.memory_bytes()),
+        count_queries_per_s: Some(count_queries_per_s(&sc, &stage.counts)),
+        error: None,
+    })
+}
+
+/// The baseline's episodes in `sc` (remembered per scenario, episode count and seed).
+pub fn baseline(
+    sc: &sim::Scenario,
+    seed: u64,
+    episodes: usize,
+    threads: usize,
+    bar: &impl Fn(&str) -> ProgressBar,
+) -> std::sync::Arc<memo::Ran> {
+    memo::run(memo::Key::new(&sc.cfg, memo::Policy::Baseline, episodes, seed), || {
+        let pb = bar("baseline");
+        let t = std::time::Instant::now();
+        let r = run_parallel(sc, seed, episodes, threads, || sim::Baseline, || pb.inc(1));
+        pb.finish_and_clear();
+        memo::Ran {
+            episodes: r,
+            wall_s: t.elapsed().as_secs_f64(),
+            ubrl_shares: None,
+        }
+    })
+    .0
+}
+
+/// UBRL's episodes at one stage (remembered per scenario, stage, parameters, count and seed), with
+/// its decision shares; `pb` shows progress when they are run.
+pub fn ubrl_episodes(
+    sc: &sim::Scenario,
+    (stage, id): (&Stage, &memo::StageId),
+    params: UbrlParams,
+    (episodes, seed, threads): (usize, u64, usize),
+    pb: &ProgressBar,
+) -> std::sync::Arc<memo::Ran> {
+    let key = memo::Key::new(&sc.cfg, memo::Policy::ubrl(id.clone(), &params), episodes, seed);
+    let (r, remembered) = memo::run(key, || {
+        let t = std::time::Instant::now();
+        let (r, stats) = run_ubrl(sc, stage, params, seed, episodes, threads, pb);
+        memo::Ran {
+            episodes: r,
+            wall_s: t.elapsed().as_secs_f64(),
+            ubrl_shares: Some((stats.rl_share(), stats.rb_counted_share())),
+        }
+    });
+    if remembered {
+        pb.finish_and_clear();
+    }
+    r
 }
 
 /// UBRL with `params` on `episodes` seeded episodes, with its decision counters.

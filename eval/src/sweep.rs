@@ -4,7 +4,7 @@
 
 use crate::plot::{Chart, Series};
 use crate::stats::{paired, PairedDiff};
-use crate::{run_parallel, Report};
+use crate::Report;
 use algo::ubrl::UbrlParams;
 use anyhow::{bail, Context, Result};
 use indicatif::ProgressBar;
@@ -142,43 +142,55 @@ pub fn sweep(
     }
     let params: Vec<UbrlParams> = values.iter().map(|&v| param.apply(fixed, v)).collect::<Result<_>>()?;
     let dirs = resolve_stages(run, stages)?;
-    let mut baseline: Option<(Report, Vec<u64>)> = None;
+    let mut baseline: Option<(Report, std::sync::Arc<crate::memo::Ran>)> = None;
     let mut rows = Vec::new();
     for dir in dirs {
         let (name, mut stage) = crate::load_stage(&dir)?;
+        let id = crate::memo::StageId::of(&dir).with_context(|| format!("reading stage {name}"))?;
         let trained_counts = stage.counts.clone();
         let sc = sim::Scenario::new(stage.meta.scenario.clone());
-        if baseline.is_none() {
-            let pb = bar("baseline");
-            let t = std::time::Instant::now();
-            let r = run_parallel(&sc, seed, episodes, threads, || sim::Baseline, || pb.inc(1));
-            pb.finish_and_clear();
-            let hashes = r.iter().map(|e| e.hash).collect();
-            baseline = Some((
-                Report::new("baseline", seed, &r, t.elapsed().as_secs_f64()).grouped(&sc, &r),
-                hashes,
-            ));
-        }
-        let (base, base_hashes) = baseline.as_ref().unwrap();
+        let (base, base_run) = baseline.get_or_insert_with(|| {
+            let r = crate::stages::baseline(&sc, seed, episodes, threads, &bar);
+            (
+                Report::new("baseline", seed, &r.episodes, r.wall_s).grouped(&sc, &r.episodes),
+                r,
+            )
+        });
         let base_succ = base.successes();
         for (&v, &p) in values.iter().zip(&params) {
-            if param == Param::VehicleStep {
+            let pb = bar(&format!("{name} {}={v}", param.name()));
+            let (r, rl_share) = if p.never_rl() {
+                // The rule cannot take an RL action: these are the baseline's episodes.
+                pb.finish_and_clear();
+                let mut r = (**base_run).clone();
+                r.wall_s = 0.0;
+                (r, 0.0)
+            } else if param == Param::VehicleStep {
                 stage.counts = trained_counts
                     .coarsened(v as u32)
                     .with_context(|| format!("re-binning the count table of stage {name}"))?;
-            }
-            let pb = bar(&format!("{name} {}={v}", param.name()));
-            let t = std::time::Instant::now();
-            let (r, stats) = crate::stages::run_ubrl(&sc, &stage, p, seed, episodes, threads, &pb);
-            let identical = r.iter().zip(base_hashes).all(|(e, &h)| e.hash == h);
-            let ubrl = Report::new("ubrl", seed, &r, t.elapsed().as_secs_f64()).grouped(&sc, &r);
+                let t = std::time::Instant::now();
+                let (r, stats) = crate::stages::run_ubrl(&sc, &stage, p, seed, episodes, threads, &pb);
+                let ran = crate::memo::Ran {
+                    episodes: r,
+                    wall_s: t.elapsed().as_secs_f64(),
+                    ubrl_shares: None,
+                };
+                (ran, stats.rl_share())
+            } else {
+                let r = crate::stages::ubrl_episodes(&sc, (&stage, &id), p, (episodes, seed, threads), &pb);
+                let share = r.ubrl_shares.expect("UBRL runs count their decisions").0;
+                ((*r).clone(), share)
+            };
+            let identical = r.episodes.iter().zip(&base_run.episodes).all(|(e, b)| e.hash == b.hash);
+            let ubrl = Report::new("ubrl", seed, &r.episodes, r.wall_s).grouped(&sc, &r.episodes);
             rows.push(SweepRow {
                 stage: name.clone(),
                 frames: stage.meta.frames,
                 value: v,
                 vs_baseline: paired(&ubrl.successes(), &base_succ),
                 ubrl,
-                rl_share: stats.rl_share(),
+                rl_share,
                 identical_to_baseline: identical,
             });
         }

@@ -83,14 +83,15 @@ pub fn run(hidden: usize, batch: usize, seconds: f64, say: &mut dyn FnMut(String
     let g = rates[2] * flops.total() / 1e9;
     say(format!(
         "FLOPs per update: {:.1} M (3 forward passes {:.1} M, backward {:.1} M, Adam + Polyak {:.1} M); \
-         the default learner {g:.1} GFLOP/s = {:.1}% of this machine's f32 FMA peak ({:.1} GFLOP/s on {threads} threads, {:.1} on 1)",
+         the default learner {g:.1} GFLOP/s = {:.1}% of this machine's f32 FMA peak ({:.1} GFLOP/s on {threads} threads, {:.1} on 1, {} vectors)",
         flops.total() / 1e6,
         flops.forward / 1e6,
         flops.backward / 1e6,
         flops.adam / 1e6,
         100.0 * g / peak_gflops[1],
         peak_gflops[1],
-        peak_gflops[0]
+        peak_gflops[0],
+        if peak_on_avx512() { "AVX-512" } else { "AVX2" }
     ));
     let curve = curve_overhead(hidden, batch, seconds / 3.0)?;
     say(format!(
@@ -164,9 +165,10 @@ fn bench_net(hidden: usize) -> NetConfig {
     }
 }
 
-/// Random batches for an ensemble of `cfg.obs_dim` inputs and 8 actions (`nstep`: horizons 1..=5).
+/// Random batches for an ensemble of 16 inputs and 8 actions (`nstep`: horizons 1..=5).
 fn random_batches(batch: usize, nstep: bool) -> Vec<TrainBatch> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let p = algo::config::RunConfig::default().bootstrap_p;
     (0..16)
         .map(|_| TrainBatch {
             states: (0..batch * 16).map(|_| rng.gen()).collect(),
@@ -180,7 +182,11 @@ fn random_batches(batch: usize, nstep: bool) -> Vec<TrainBatch> {
             } else {
                 Vec::new()
             },
-            masks: (0..batch).map(|_| rng.gen::<u16>() & 0x3ff).collect(),
+            // Each head keeps a transition with the run's bootstrap p (0.8), as the JAX peer's
+            // masks do: the native backward pass skips the rest, so p sets its work.
+            masks: (0..batch)
+                .map(|_| (0..10).fold(0u16, |m, e| m | u16::from(rng.gen_bool(p)) << e))
+                .collect(),
             weights: vec![1.0; batch],
             next_allowed: Vec::new(),
         })
@@ -388,14 +394,17 @@ impl UpdateFlops {
     }
 }
 
-/// Independent FMA chains per thread: 12 AVX2 vectors of 8 lanes, which with the two operands
+/// Independent FMA chains per thread on AVX2: 12 vectors of 8 lanes, which with the two operands
 /// fit the 16 vector registers and keep two FMA pipes busy through a latency of up to 6 cycles.
 const CHAINS: usize = 96;
 
-/// `iters` rounds of `a ← a·x + y` over every chain; returns their sum (so nothing is elided).
-#[inline(never)]
-fn fma_chains(iters: u64, x: f32, y: f32) -> f32 {
-    let mut acc = [0f32; CHAINS];
+/// The same 12 vectors at AVX-512's 16 lanes (of its 32 registers).
+const CHAINS_512: usize = 192;
+
+/// `iters` rounds of `a ← a·x + y` over `N` chains; returns their sum (so nothing is elided).
+#[inline(always)]
+fn chains<const N: usize>(iters: u64, x: f32, y: f32) -> f32 {
+    let mut acc = [0f32; N];
     for (k, a) in acc.iter_mut().enumerate() {
         *a = k as f32 * 1e-3;
     }
@@ -411,7 +420,47 @@ fn fma_chains(iters: u64, x: f32, y: f32) -> f32 {
     acc.iter().sum()
 }
 
-/// This machine's f32 FMA peak in GFLOP/s on `threads` threads at once, over about `seconds`:
+/// [`chains`] on the build's vectors (AVX2 with FMA).
+#[inline(never)]
+fn fma_chains(iters: u64, x: f32, y: f32) -> f32 {
+    chains::<CHAINS>(iters, x, y)
+}
+
+/// [`chains`] on AVX-512 vectors.
+///
+/// # Safety
+/// The CPU must have AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[inline(never)]
+unsafe fn fma_chains_512(iters: u64, x: f32, y: f32) -> f32 {
+    chains::<CHAINS_512>(iters, x, y)
+}
+
+/// Whether the peak is measured on AVX-512 vectors (where the CPU has them).
+pub fn peak_on_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        cfg!(target_feature = "fma") && std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// One round of the widest chains this CPU runs: (FLOPs per iteration, the chains' sum).
+fn widest_chains(iters: u64, x: f32, y: f32) -> (f64, f32) {
+    #[cfg(target_arch = "x86_64")]
+    if peak_on_avx512() {
+        // SAFETY: AVX-512F is present (checked just above).
+        return (2.0 * CHAINS_512 as f64, unsafe { fma_chains_512(iters, x, y) });
+    }
+    (2.0 * CHAINS as f64, fma_chains(iters, x, y))
+}
+
+/// This machine's f32 FMA peak in GFLOP/s on `threads` threads at once, on its widest vectors, over
+/// about `seconds`:
 /// the best of ten windows (a window the scheduler interrupted measures the scheduler).
 pub fn fma_peak(threads: usize, seconds: f64) -> f64 {
     const ITERS: u64 = 200_000;
@@ -419,13 +468,14 @@ pub fn fma_peak(threads: usize, seconds: f64) -> f64 {
     let mut best = 0f64;
     for _ in 0..10 {
         let t0 = Instant::now();
+        let per_iter = widest_chains(0, 1.0, 1.0).0;
         let rounds: u64 = std::thread::scope(|s| {
             let hs: Vec<_> = (0..threads)
                 .map(|_| {
                     s.spawn(|| {
                         let mut n = 0u64;
                         while t0.elapsed().as_secs_f64() < window {
-                            std::hint::black_box(fma_chains(
+                            std::hint::black_box(widest_chains(
                                 ITERS,
                                 std::hint::black_box(0.999_999),
                                 std::hint::black_box(1e-7),
@@ -438,7 +488,7 @@ pub fn fma_peak(threads: usize, seconds: f64) -> f64 {
                 .collect();
             hs.into_iter().map(|h| h.join().expect("a peak thread panicked")).sum()
         });
-        let flops = rounds as f64 * ITERS as f64 * CHAINS as f64 * 2.0;
+        let flops = rounds as f64 * ITERS as f64 * per_iter;
         best = best.max(flops / t0.elapsed().as_secs_f64() / 1e9);
     }
     best
@@ -475,5 +525,8 @@ mod tests {
             fma_chains(0, 1.0, 1.0),
             (0..CHAINS).map(|k| k as f32 * 1e-3).sum::<f32>()
         );
+        let (per_iter, sum) = widest_chains(0, 1.0, 1.0);
+        let n = per_iter as usize / 2;
+        assert_eq!(sum, (0..n).map(|k| k as f32 * 1e-3).sum::<f32>(), "{n} chains");
     }
 }

@@ -53,6 +53,27 @@ fn the_paper_preset_runs_end_to_end_on_a_tiny_budget() {
         assert_eq!(row["baseline"]["episodes"].as_u64(), Some(40));
         assert_eq!(row["ubrl"]["groups"].as_array().unwrap().len(), 4, "{row}");
     }
+    // The follower evaluated the stages as they came (the first one while training ran, unless
+    // training outran its 5 s poll), and what it remembered is what a fresh evaluation gives,
+    // episode for episode.
+    assert!(log.contains("follow: stage 00001000 evaluated in"), "{log}");
+    let fresh = Command::new(bin("eval"))
+        .args(["stages", "--episodes", "40", "--run"])
+        .arg(&run)
+        .arg("--json")
+        .arg(dir.join("fresh.json"))
+        .output()
+        .unwrap();
+    assert!(fresh.status.success(), "{}", String::from_utf8_lossy(&fresh.stderr));
+    let fresh: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("fresh.json")).unwrap()).unwrap();
+    for (followed, fresh) in rows.iter().zip(fresh.as_array().unwrap()) {
+        for policy in ["baseline", "drl", "ubrl"] {
+            for field in ["outcomes", "hash_digest"] {
+                assert_eq!(followed[policy][field], fresh[policy][field], "{policy} {field}");
+            }
+        }
+        assert_eq!(followed["ubrl_rl_share"], fresh["ubrl_rl_share"]);
+    }
     assert_eq!(json("stages_jitter1.json").as_array().unwrap().len(), 2);
     let open = json("stages_open.json");
     assert!(
