@@ -46,13 +46,6 @@ impl Default for UbrlParams {
 pub struct UbrlParamsError(pub String);
 
 impl UbrlParams {
-    /// Whether the rule can never take the RL action, whatever the ensemble and the counts say:
-    /// the vote test needs P_o > p_thres, and P_o is a share of heads, at most 1. Such a UBRL
-    /// drives exactly as the baseline does, so an evaluation may reuse the baseline's episodes.
-    pub fn never_rl(&self) -> bool {
-        self.p_thres >= 1.0
-    }
-
     /// The one range check of the thresholds (every front end calls it).
     pub fn validate(&self) -> Result<(), UbrlParamsError> {
         if !(self.p_thres.is_finite() && (0.0..=1.0).contains(&self.p_thres)) {
@@ -361,16 +354,6 @@ mod tests {
         assert_eq!(d.action, 0);
         assert_eq!(d.fallback, Some(Fallback::Vote));
         assert_eq!(d.p_o, 1.0);
-        assert!(UbrlParams {
-            p_thres: 1.0,
-            ..Default::default()
-        }
-        .never_rl());
-        assert!(!UbrlParams {
-            p_thres: 0.99,
-            ..Default::default()
-        }
-        .never_rl());
     }
 
     #[test]

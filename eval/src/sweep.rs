@@ -159,13 +159,7 @@ pub fn sweep(
         let base_succ = base.successes();
         for (&v, &p) in values.iter().zip(&params) {
             let pb = bar(&format!("{name} {}={v}", param.name()));
-            let (r, rl_share) = if p.never_rl() {
-                // The rule cannot take an RL action: these are the baseline's episodes.
-                pb.finish_and_clear();
-                let mut r = (**base_run).clone();
-                r.wall_s = 0.0;
-                (r, 0.0)
-            } else if param == Param::VehicleStep {
+            let (r, rl_share) = if param == Param::VehicleStep {
                 stage.counts = trained_counts
                     .coarsened(v as u32)
                     .with_context(|| format!("re-binning the count table of stage {name}"))?;
