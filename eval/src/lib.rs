@@ -682,6 +682,7 @@ mod tests {
     #[cfg(target_os = "linux")]
     #[test]
     fn idle_workers_run_at_idle_priority_until_switched_back() {
+        // SAFETY: a plain system call about the calling thread.
         let policies = || par_indexed(4, 2, || (), |_, _| unsafe { libc::sched_getscheduler(0) }, || {});
         idle_workers(true).expect("SCHED_IDLE is open to every thread on Linux");
         let lowered = policies();

@@ -529,7 +529,6 @@ fn dispatch(cli: Cli) -> Result<()> {
     }
 }
 
-/// `eval protocol`: the paper's whole evaluation, one step after another.
 /// When `eval protocol` starts its steps.
 #[derive(Clone, Copy, PartialEq)]
 enum Start {
@@ -540,6 +539,7 @@ enum Start {
     Follow,
 }
 
+/// `eval protocol`: the paper's whole evaluation, one step after another.
 fn protocol(config: Option<&Path>, run: &Path, episodes: Option<usize>, held_out: bool, start: Start) -> Result<()> {
     if let Some(p) = config {
         bail!(
@@ -573,11 +573,28 @@ fn protocol(config: Option<&Path>, run: &Path, episodes: Option<usize>, held_out
     Ok(())
 }
 
+/// What `protocol --follow` evaluates: the `stages` steps' seeds and episodes, thresholds and worlds.
+type StageEvals = Vec<(PairedArgs, UbrlParams, Vec<eval::World>)>;
+
+/// One stage in every world of `evals` (the rows are dropped; `eval::memo` keeps the episodes).
+fn follow_stage(run: &Path, dir: &Path, evals: &StageEvals) -> Result<()> {
+    for (paired, params, worlds) in evals {
+        for world in worlds {
+            let sc = run_scenario(run, world)?;
+            let (episodes, seed, threads) = paired.checked(&sc)?;
+            let quiet = |_: &str| ProgressBar::hidden();
+            eval::stages::evaluate_stage(dir, world, (episodes, seed, threads), *params, &quiet, None)
+                .with_context(|| format!("following stage {} in world {}", dir.display(), world.label()))?;
+        }
+    }
+    Ok(())
+}
+
 /// `protocol --follow`: until the run's last stage holds its budget, evaluate every stage written
 /// so far that is not yet evaluated, in the worlds and with the arguments of the protocol's
 /// `stages` steps (so those steps find the episodes in `eval::memo`), on idle-priority workers.
 fn follow(run: &Path, steps: &[Vec<String>]) -> Result<()> {
-    let mut evals = Vec::new();
+    let mut evals: StageEvals = Vec::new();
     for args in steps {
         if let Cmd::Stages {
             paired, ubrl, world, ..
@@ -604,21 +621,12 @@ fn follow(run: &Path, steps: &[Vec<String>]) -> Result<()> {
             .is_some_and(|m| m.frames >= m.run.frames);
         let new: Vec<_> = dirs.iter().filter(|d| !done.contains(*d)).cloned().collect();
         for dir in &new {
-            let name = dir
-                .file_name()
-                .map_or_else(String::new, |n| n.to_string_lossy().to_string());
             let t = Instant::now();
-            for (paired, params, worlds) in &evals {
-                for world in worlds {
-                    let sc = run_scenario(run, world)?;
-                    let (episodes, seed, threads) = paired.checked(&sc)?;
-                    let quiet = |_: &str| ProgressBar::hidden();
-                    eval::stages::evaluate_stage(dir, world, (episodes, seed, threads), *params, &quiet, None)
-                        .with_context(|| format!("following stage {name} in world {}", world.label()))?;
-                }
-            }
+            follow_stage(run, dir, &evals)?;
             eprintln!(
-                "follow: stage {name} evaluated in {:.0} s, {} ({:.0} s since the start; {} evaluations remembered)",
+                "follow: stage {} evaluated in {:.0} s, {} ({:.0} s since the start; {} evaluations remembered)",
+                dir.file_name()
+                    .map_or_else(String::new, |n| n.to_string_lossy().to_string()),
                 t.elapsed().as_secs_f64(),
                 if finished {
                     "after training"

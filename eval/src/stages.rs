@@ -74,27 +74,7 @@ pub fn evaluate_stage(
     let loaded = Stage::load(dir).and_then(|s| memo::StageId::of(dir).map(|id| (s, id)).map_err(|e| e.to_string()));
     let (stage, id) = match loaded {
         Ok(s) => s,
-        Err(e) => {
-            return Ok(StageRow {
-                stage: name,
-                frames: 0,
-                updates: 0,
-                baseline: last_baseline
-                    .cloned()
-                    .unwrap_or_else(|| Report::new("baseline", seed, &[], 0.0)),
-                drl: None,
-                ubrl: None,
-                ubrl_rl_share: None,
-                rb_counted_share: None,
-                count_cells: None,
-                count_memory_bytes: None,
-                count_queries_per_s: None,
-                ubrl_vs_baseline: None,
-                drl_vs_baseline: None,
-                eval_seconds: None,
-                error: Some(e),
-            })
-        }
+        Err(e) => return Ok(unloadable(name, seed, last_baseline, e)),
     };
     let sc = match world.apply(&stage.meta.scenario) {
         Ok(c) => sim::Scenario::new(c),
@@ -103,29 +83,9 @@ pub fn evaluate_stage(
     let report =
         |policy: &str, r: &memo::Ran| Report::new(policy, seed, &r.episodes, r.wall_s).grouped(&sc, &r.episodes);
     let base = report("baseline", &baseline(&sc, seed, episodes, threads, bar));
-    let drl = memo::run(
-        memo::Key::new(&sc.cfg, memo::Policy::Drl(id.clone()), episodes, seed),
-        || {
-            let pb = bar(&format!("{name} drl"));
-            let t = std::time::Instant::now();
-            let r = run_lockstep(
-                &sc,
-                seed,
-                episodes,
-                threads,
-                LOCKSTEP_SLOTS,
-                || Drl::new(&stage.net),
-                || pb.inc(1),
-            );
-            pb.finish_and_clear();
-            memo::Ran {
-                episodes: r,
-                wall_s: t.elapsed().as_secs_f64(),
-                ubrl_shares: None,
-            }
-        },
-    )
-    .0;
+    let drl = drl_episodes(&sc, (&stage, &id), (episodes, seed, threads), || {
+        bar(&format!("{name} drl"))
+    });
     let ubrl = ubrl_episodes(
         &sc,
         (&stage, &id),
@@ -155,6 +115,29 @@ pub fn evaluate_stage(
     })
 }
 
+/// The row of a stage that could not be loaded: its error, and the baseline of the last one that could.
+fn unloadable(stage: String, seed: u64, last_baseline: Option<&Report>, error: String) -> StageRow {
+    StageRow {
+        stage,
+        frames: 0,
+        updates: 0,
+        baseline: last_baseline
+            .cloned()
+            .unwrap_or_else(|| Report::new("baseline", seed, &[], 0.0)),
+        drl: None,
+        ubrl: None,
+        ubrl_rl_share: None,
+        rb_counted_share: None,
+        count_cells: None,
+        count_memory_bytes: None,
+        count_queries_per_s: None,
+        ubrl_vs_baseline: None,
+        drl_vs_baseline: None,
+        eval_seconds: None,
+        error: Some(error),
+    }
+}
+
 /// The baseline's episodes in `sc` (remembered per scenario, episode count and seed).
 pub fn baseline(
     sc: &sim::Scenario,
@@ -167,6 +150,37 @@ pub fn baseline(
         let pb = bar("baseline");
         let t = std::time::Instant::now();
         let r = run_parallel(sc, seed, episodes, threads, || sim::Baseline, || pb.inc(1));
+        pb.finish_and_clear();
+        memo::Ran {
+            episodes: r,
+            wall_s: t.elapsed().as_secs_f64(),
+            ubrl_shares: None,
+        }
+    })
+    .0
+}
+
+/// DRL's episodes at one stage (remembered per scenario, stage, count and seed); `bar` makes the
+/// progress bar when they are run.
+fn drl_episodes(
+    sc: &sim::Scenario,
+    (stage, id): (&Stage, &memo::StageId),
+    (episodes, seed, threads): (usize, u64, usize),
+    bar: impl FnOnce() -> ProgressBar,
+) -> std::sync::Arc<memo::Ran> {
+    let key = memo::Key::new(&sc.cfg, memo::Policy::Drl(id.clone()), episodes, seed);
+    memo::run(key, || {
+        let pb = bar();
+        let t = std::time::Instant::now();
+        let r = run_lockstep(
+            sc,
+            seed,
+            episodes,
+            threads,
+            LOCKSTEP_SLOTS,
+            || Drl::new(&stage.net),
+            || pb.inc(1),
+        );
         pb.finish_and_clear();
         memo::Ran {
             episodes: r,
