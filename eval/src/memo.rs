@@ -55,23 +55,33 @@ impl Policy {
     }
 }
 
+/// A scenario config (the world applied), as the memo tells them apart: a 64-bit hash and the
+/// length of its JSON (the case library is in it). Made once per scenario, not per lookup.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct ScenarioId(u64, usize);
+
+impl ScenarioId {
+    pub fn of(cfg: &sim::Config) -> ScenarioId {
+        let json = serde_json::to_string(cfg).expect("scenario configs serialise");
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        json.hash(&mut h);
+        ScenarioId(h.finish(), json.len())
+    }
+}
+
 /// Everything that decides an evaluation's episodes.
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
 pub struct Key {
-    /// A 64-bit hash and the length of the scenario config's JSON (the case library is in it).
-    scenario: (u64, usize),
+    scenario: ScenarioId,
     policy: Policy,
     episodes: usize,
     seed: u64,
 }
 
 impl Key {
-    pub fn new(scenario: &sim::Config, policy: Policy, episodes: usize, seed: u64) -> Key {
-        let json = serde_json::to_string(scenario).expect("scenario configs serialise");
-        let mut h = std::collections::hash_map::DefaultHasher::new();
-        json.hash(&mut h);
+    pub fn new(scenario: ScenarioId, policy: Policy, episodes: usize, seed: u64) -> Key {
         Key {
-            scenario: (h.finish(), json.len()),
+            scenario,
             policy,
             episodes,
             seed,
@@ -87,6 +97,19 @@ pub struct Ran {
     pub wall_s: f64,
     /// UBRL's share of RL decisions and of decisions whose baseline pair reached n_thres.
     pub ubrl_shares: Option<(f64, f64)>,
+}
+
+impl Ran {
+    /// Time `run`, which returns the episodes and UBRL's shares (`None` for other policies).
+    pub fn timed(run: impl FnOnce() -> (Vec<EpisodeSummary>, Option<(f64, f64)>)) -> Ran {
+        let t = std::time::Instant::now();
+        let (episodes, ubrl_shares) = run();
+        Ran {
+            episodes,
+            wall_s: t.elapsed().as_secs_f64(),
+            ubrl_shares,
+        }
+    }
 }
 
 fn table() -> &'static Mutex<HashMap<Key, Arc<Ran>>> {
@@ -138,7 +161,7 @@ mod tests {
         let cfg = sim::Config::default();
         let mut other = cfg.clone();
         other.sim.time_limit += 1.0;
-        let k = |c: &sim::Config, p: Policy, e, s| Key::new(c, p, e, s);
+        let k = |c: &sim::Config, p: Policy, e, s| Key::new(ScenarioId::of(c), p, e, s);
         let (a, hit) = run(k(&cfg, Policy::Baseline, 3, 7), || ran(3));
         assert!(!hit);
         let (b, hit) = run(k(&cfg, Policy::Baseline, 3, 7), || panic!("remembered, not run again"));

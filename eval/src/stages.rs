@@ -82,12 +82,13 @@ pub fn evaluate_stage(
     };
     let report =
         |policy: &str, r: &memo::Ran| Report::new(policy, seed, &r.episodes, r.wall_s).grouped(&sc, &r.episodes);
-    let base = report("baseline", &baseline(&sc, seed, episodes, threads, bar));
-    let drl = drl_episodes(&sc, (&stage, &id), (episodes, seed, threads), || {
+    let sid = memo::ScenarioId::of(&sc.cfg);
+    let base = report("baseline", &baseline((&sc, sid), seed, episodes, threads, bar));
+    let drl = drl_episodes((&sc, sid), (&stage, &id), (episodes, seed, threads), || {
         bar(&format!("{name} drl"))
     });
     let ubrl = ubrl_episodes(
-        &sc,
+        (&sc, sid),
         (&stage, &id),
         params,
         (episodes, seed, threads),
@@ -138,24 +139,21 @@ fn unloadable(stage: String, seed: u64, last_baseline: Option<&Report>, error: S
     }
 }
 
-/// The baseline's episodes in `sc` (remembered per scenario, episode count and seed).
+/// The baseline's episodes in `sc` (`sid` its id; remembered per scenario, episode count and seed).
 pub fn baseline(
-    sc: &sim::Scenario,
+    (sc, sid): (&sim::Scenario, memo::ScenarioId),
     seed: u64,
     episodes: usize,
     threads: usize,
     bar: &impl Fn(&str) -> ProgressBar,
 ) -> std::sync::Arc<memo::Ran> {
-    memo::run(memo::Key::new(&sc.cfg, memo::Policy::Baseline, episodes, seed), || {
-        let pb = bar("baseline");
-        let t = std::time::Instant::now();
-        let r = run_parallel(sc, seed, episodes, threads, || sim::Baseline, || pb.inc(1));
-        pb.finish_and_clear();
-        memo::Ran {
-            episodes: r,
-            wall_s: t.elapsed().as_secs_f64(),
-            ubrl_shares: None,
-        }
+    memo::run(memo::Key::new(sid, memo::Policy::Baseline, episodes, seed), || {
+        memo::Ran::timed(|| {
+            let pb = bar("baseline");
+            let r = run_parallel(sc, seed, episodes, threads, || sim::Baseline, || pb.inc(1));
+            pb.finish_and_clear();
+            (r, None)
+        })
     })
     .0
 }
@@ -163,30 +161,20 @@ pub fn baseline(
 /// DRL's episodes at one stage (remembered per scenario, stage, count and seed); `bar` makes the
 /// progress bar when they are run.
 fn drl_episodes(
-    sc: &sim::Scenario,
+    (sc, sid): (&sim::Scenario, memo::ScenarioId),
     (stage, id): (&Stage, &memo::StageId),
     (episodes, seed, threads): (usize, u64, usize),
     bar: impl FnOnce() -> ProgressBar,
 ) -> std::sync::Arc<memo::Ran> {
-    let key = memo::Key::new(&sc.cfg, memo::Policy::Drl(id.clone()), episodes, seed);
+    let key = memo::Key::new(sid, memo::Policy::Drl(id.clone()), episodes, seed);
     memo::run(key, || {
-        let pb = bar();
-        let t = std::time::Instant::now();
-        let r = run_lockstep(
-            sc,
-            seed,
-            episodes,
-            threads,
-            LOCKSTEP_SLOTS,
-            || Drl::new(&stage.net),
-            || pb.inc(1),
-        );
-        pb.finish_and_clear();
-        memo::Ran {
-            episodes: r,
-            wall_s: t.elapsed().as_secs_f64(),
-            ubrl_shares: None,
-        }
+        memo::Ran::timed(|| {
+            let pb = bar();
+            let drl = || Drl::new(&stage.net);
+            let r = run_lockstep(sc, seed, episodes, threads, LOCKSTEP_SLOTS, drl, || pb.inc(1));
+            pb.finish_and_clear();
+            (r, None)
+        })
     })
     .0
 }
@@ -194,21 +182,18 @@ fn drl_episodes(
 /// UBRL's episodes at one stage (remembered per scenario, stage, parameters, count and seed), with
 /// its decision shares; `pb` shows progress when they are run.
 pub fn ubrl_episodes(
-    sc: &sim::Scenario,
+    (sc, sid): (&sim::Scenario, memo::ScenarioId),
     (stage, id): (&Stage, &memo::StageId),
     params: UbrlParams,
     (episodes, seed, threads): (usize, u64, usize),
     pb: &ProgressBar,
 ) -> std::sync::Arc<memo::Ran> {
-    let key = memo::Key::new(&sc.cfg, memo::Policy::ubrl(id.clone(), &params), episodes, seed);
+    let key = memo::Key::new(sid, memo::Policy::ubrl(id.clone(), &params), episodes, seed);
     let (r, remembered) = memo::run(key, || {
-        let t = std::time::Instant::now();
-        let (r, stats) = run_ubrl(sc, stage, params, seed, episodes, threads, pb);
-        memo::Ran {
-            episodes: r,
-            wall_s: t.elapsed().as_secs_f64(),
-            ubrl_shares: Some((stats.rl_share(), stats.rb_counted_share())),
-        }
+        memo::Ran::timed(|| {
+            let (r, stats) = run_ubrl(sc, stage, params, seed, episodes, threads, pb);
+            (r, Some((stats.rl_share(), stats.rb_counted_share())))
+        })
     });
     if remembered {
         pb.finish_and_clear();

@@ -149,8 +149,9 @@ pub fn sweep(
         let id = crate::memo::StageId::of(&dir).with_context(|| format!("reading stage {name}"))?;
         let trained_counts = stage.counts.clone();
         let sc = sim::Scenario::new(stage.meta.scenario.clone());
+        let sid = crate::memo::ScenarioId::of(&sc.cfg);
         let (base, base_run) = baseline.get_or_insert_with(|| {
-            let r = crate::stages::baseline(&sc, seed, episodes, threads, &bar);
+            let r = crate::stages::baseline((&sc, sid), seed, episodes, threads, &bar);
             (
                 Report::new("baseline", seed, &r.episodes, r.wall_s).grouped(&sc, &r.episodes),
                 r,
@@ -159,23 +160,19 @@ pub fn sweep(
         let base_succ = base.successes();
         for (&v, &p) in values.iter().zip(&params) {
             let pb = bar(&format!("{name} {}={v}", param.name()));
-            let (r, rl_share) = if param == Param::VehicleStep {
+            let r = if param == Param::VehicleStep {
                 stage.counts = trained_counts
                     .coarsened(v as u32)
                     .with_context(|| format!("re-binning the count table of stage {name}"))?;
-                let t = std::time::Instant::now();
-                let (r, stats) = crate::stages::run_ubrl(&sc, &stage, p, seed, episodes, threads, &pb);
-                let ran = crate::memo::Ran {
-                    episodes: r,
-                    wall_s: t.elapsed().as_secs_f64(),
-                    ubrl_shares: None,
-                };
-                (ran, stats.rl_share())
+                // Re-binned counts are not the stage's: run, not remembered.
+                std::sync::Arc::new(crate::memo::Ran::timed(|| {
+                    let (r, stats) = crate::stages::run_ubrl(&sc, &stage, p, seed, episodes, threads, &pb);
+                    (r, Some((stats.rl_share(), stats.rb_counted_share())))
+                }))
             } else {
-                let r = crate::stages::ubrl_episodes(&sc, (&stage, &id), p, (episodes, seed, threads), &pb);
-                let share = r.ubrl_shares.expect("UBRL runs count their decisions").0;
-                ((*r).clone(), share)
+                crate::stages::ubrl_episodes((&sc, sid), (&stage, &id), p, (episodes, seed, threads), &pb)
             };
+            let rl_share = r.ubrl_shares.expect("UBRL runs count their decisions").0;
             let identical = r.episodes.iter().zip(&base_run.episodes).all(|(e, b)| e.hash == b.hash);
             let ubrl = Report::new("ubrl", seed, &r.episodes, r.wall_s).grouped(&sc, &r.episodes);
             rows.push(SweepRow {
