@@ -49,6 +49,9 @@ struct Sums {
     q_var: f64,
     grad_norm: f64,
     is_weight: f64,
+    /// Shares of the batch the target / online networks ran on at s′ (`td::next_rows`).
+    next_target: f64,
+    next_online: f64,
 }
 
 /// Writes the learner's curve.
@@ -89,6 +92,9 @@ impl LearnerTb {
         s.q_var += r.q_var as f64;
         s.grad_norm += r.grad_norm as f64;
         s.is_weight += r.mean_weight as f64;
+        let bsz = r.priorities.len().max(1) as f64;
+        s.next_target += r.next_target_rows as f64 / bsz;
+        s.next_online += r.next_online_rows as f64 / bsz;
         updates.is_multiple_of(self.every)
     }
 
@@ -109,6 +115,8 @@ impl LearnerTb {
             ("learner/q_head_variance", s.q_var / n),
             ("learner/grad_norm", s.grad_norm / n),
             ("learner/is_weight", s.is_weight / n),
+            ("learner/next_rows/target", s.next_target / n),
+            ("learner/next_rows/online", s.next_online / n),
             ("learner/beta", p.beta as f64),
             ("learner/updates_per_s", ups),
             ("learner/version", p.updates as f64),

@@ -155,6 +155,33 @@ impl TrainBatch {
     }
 }
 
+/// The next states whose Q-values [`head_loss`] reads, by network: the target network's at every
+/// transition that is not terminal, and the online network's (which picks the next action) only
+/// where the pick can differ: not terminal and, for the bounded target, more than one action
+/// allowed (with one, it is π_rb(s′) whatever the values). A backend may leave every other row of
+/// [`HeadQ::target_next`] and [`HeadQ::online_next`] uncomputed: no result depends on it. In a
+/// run, terminal records and next states where only π_rb(s′) has been trained often are a large
+/// share of a batch (the learner's `next_rows` curves).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct NextRows {
+    /// Rows the target network runs on.
+    pub target: Vec<usize>,
+    /// Rows the online network runs on at s′ (a subset of `target`).
+    pub online: Vec<usize>,
+}
+
+/// The [`NextRows`] of `batch` under `mode`.
+pub fn next_rows(mode: TargetMode, batch: &TrainBatch) -> NextRows {
+    let target: Vec<usize> = (0..batch.len()).filter(|&i| !batch.dones[i]).collect();
+    let choice = |i: &usize| !mode.uses_allowed() || batch.next_allowed.get(*i).map_or(0, |m| m.count_ones()) > 1;
+    let online = if mode.uses_online_next() {
+        target.iter().copied().filter(choice).collect()
+    } else {
+        Vec::new()
+    };
+    NextRows { target, online }
+}
+
 /// Huber loss with δ = 1.
 pub fn huber(td: f32) -> f32 {
     let a = td.abs();
@@ -217,15 +244,20 @@ pub fn head_loss(
     let mut tds = Vec::with_capacity(bsz);
     let mut loss = 0f32;
     for i in 0..bsz {
-        let row = i * a_n..(i + 1) * a_n;
-        let allowed = batch.next_allowed.get(i).copied().unwrap_or(0);
-        let a_next = mode.next_action(
-            hq.online_next.map(|qo| &qo[row]),
-            allowed,
-            batch.next_baseline_actions[i] as usize,
-        );
-        let not_done = if batch.dones[i] { 0.0 } else { 1.0 };
-        let y = (batch.rewards[i] + discounts[i] * not_done * hq.target_next[i * a_n + a_next]).clamp(q_lo, q_hi);
+        // A terminal transition bootstraps nothing, and reads no next-state row (`next_rows`).
+        let boot = if batch.dones[i] {
+            0.0
+        } else {
+            let row = i * a_n..(i + 1) * a_n;
+            let allowed = batch.next_allowed.get(i).copied().unwrap_or(0);
+            let a_next = mode.next_action(
+                hq.online_next.map(|qo| &qo[row]),
+                allowed,
+                batch.next_baseline_actions[i] as usize,
+            );
+            discounts[i] * hq.target_next[i * a_n + a_next]
+        };
+        let y = (batch.rewards[i] + boot).clamp(q_lo, q_hi);
         let a = batch.actions[i] as usize;
         let td = hq.q[i * a_n + a] - y;
         tds.push(td);
@@ -320,6 +352,91 @@ mod tests {
         assert_eq!(loss(TargetMode::Double, [1, 1], 0.9).tds, base.tds);
         let bounded = loss(TargetMode::Bounded, [1, 1], 0.9);
         assert!(close(bounded.tds[0], 0.4 - 0.81), "{bounded:?}");
+    }
+
+    #[test]
+    fn next_rows_leave_out_terminals_and_fixed_choices() {
+        // Row 0: live, two actions allowed; row 1: terminal; row 2: live, π_rb(s′) alone allowed.
+        let b = TrainBatch {
+            states: vec![0.0; 3],
+            next_states: vec![0.0; 3],
+            actions: vec![0, 1, 0],
+            rewards: vec![0.0, 1.0, 0.0],
+            dones: vec![false, true, false],
+            next_baseline_actions: vec![0, 1, 1],
+            horizons: Vec::new(),
+            masks: vec![1; 3],
+            next_allowed: vec![0b11, 0b11, 0b10],
+            weights: vec![1.0; 3],
+        };
+        let rows = |mode| next_rows(mode, &b);
+        assert_eq!(
+            rows(TargetMode::Bounded),
+            NextRows {
+                target: vec![0, 2],
+                online: vec![0]
+            }
+        );
+        assert_eq!(
+            rows(TargetMode::Double),
+            NextRows {
+                target: vec![0, 2],
+                online: vec![0, 2]
+            }
+        );
+        assert_eq!(
+            rows(TargetMode::Baseline),
+            NextRows {
+                target: vec![0, 2],
+                online: vec![]
+            }
+        );
+    }
+
+    proptest::proptest! {
+        /// Whatever the rows `next_rows` leaves out hold (NaN here), every head's TD errors, loss
+        /// and gradient are the same bits: a backend may skip computing them.
+        #[test]
+        fn head_loss_reads_only_the_next_rows(
+            rows in proptest::collection::vec((0u8..4, proptest::bool::ANY, 1u16..16, 0.0f32..1.0), 1..24),
+            values in proptest::collection::vec(-1.0f32..2.0, 3 * 24 * 4),
+            mode in proptest::sample::select(vec![TargetMode::Baseline, TargetMode::Double, TargetMode::Bounded]),
+        ) {
+            let (n, a_n) = (rows.len(), 4);
+            let b = TrainBatch {
+                states: vec![0.0; n],
+                next_states: vec![0.0; n],
+                actions: rows.iter().map(|r| r.0).collect(),
+                rewards: rows.iter().map(|r| r.3).collect(),
+                dones: rows.iter().map(|r| r.1).collect(),
+                next_baseline_actions: rows.iter().map(|r| r.2.trailing_zeros() as u8).collect(),
+                horizons: (0..n as u32).map(|i| 1 + i % 5).collect(),
+                masks: (0..n as u16).map(|i| i % 3).collect(),
+                next_allowed: rows.iter().map(|r| r.2).collect(),
+                weights: vec![1.0; n],
+            };
+            let (q, rest) = values.split_at(n * a_n);
+            let (tn, on) = (&rest[..n * a_n], &rest[24 * a_n..24 * a_n + n * a_n]);
+            let keep = next_rows(mode, &b);
+            let blank = |v: &[f32], live: &[usize]| -> Vec<f32> {
+                let mut out = vec![f32::NAN; v.len()];
+                for &i in live {
+                    out[i * a_n..(i + 1) * a_n].copy_from_slice(&v[i * a_n..(i + 1) * a_n]);
+                }
+                out
+            };
+            let (tn_b, on_b) = (blank(tn, &keep.target), blank(on, &keep.online));
+            let discounts = discounts(0.9, &b.horizons, n);
+            for e in 0..2 {
+                let run = |t: &[f32], o: &[f32]| {
+                    let hq = HeadQ { q, target_next: t, online_next: mode.uses_online_next().then_some(o) };
+                    let l = head_loss(e, a_n, mode, [0.0, 1.0], &discounts, &b, &hq);
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    (bits(&l.tds), l.loss.to_bits(), bits(&l.grad))
+                };
+                proptest::prop_assert_eq!(run(tn, on), run(&tn_b, &on_b));
+            }
+        }
     }
 
     #[test]

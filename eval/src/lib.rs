@@ -6,6 +6,7 @@ pub mod cases;
 pub mod curves;
 pub mod deviations;
 pub mod flips;
+pub mod fork;
 pub mod heldout;
 pub mod memo;
 pub mod outputs;
@@ -231,7 +232,7 @@ fn lower_to_idle() -> Result<(), String> {
 }
 
 /// The first thing every evaluation worker does (see [`idle_workers`]).
-fn worker_priority() {
+pub(crate) fn worker_priority() {
     if IDLE_WORKERS.load(Ordering::Relaxed) {
         // Checked by `idle_workers`; a refusal now only leaves this worker at normal priority.
         let _ = lower_to_idle();

@@ -557,8 +557,12 @@ fn protocol(config: Option<&Path>, run: &Path, episodes: Option<usize>, held_out
     let t_steps = Instant::now();
     for args in steps {
         eprintln!("== {}", args.join(" "));
-        let step = Cli::try_parse_from(&args).with_context(|| format!("protocol step {args:?}"))?;
+        let (step, t) = (
+            Cli::try_parse_from(&args).with_context(|| format!("protocol step {args:?}"))?,
+            Instant::now(),
+        );
         dispatch(step).with_context(|| format!("`{}`", args.join(" ")))?;
+        eprintln!("== {} took {:.1} s", args[1], t.elapsed().as_secs_f64());
     }
     let after = if start == Start::Now {
         String::new()

@@ -129,6 +129,16 @@ pub fn run(key: Key, compute: impl FnOnce() -> Ran) -> (Arc<Ran>, bool) {
     (r, false)
 }
 
+/// Whether `key`'s episodes are remembered.
+pub fn has(key: &Key) -> bool {
+    table().lock().unwrap().contains_key(key)
+}
+
+/// Remember episodes computed together with others (a forked sweep), under `key`.
+pub fn remember(key: Key, ran: Ran) {
+    table().lock().unwrap().insert(key, Arc::new(ran));
+}
+
 /// How many evaluations are remembered (tests, progress lines).
 pub fn len() -> usize {
     table().lock().unwrap().len()

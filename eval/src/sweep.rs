@@ -89,6 +89,21 @@ pub struct Sweep {
     pub fixed: UbrlParams,
     pub baseline: Report,
     pub rows: Vec<SweepRow>,
+    /// The values run together on the same episodes (`fork`), per stage.
+    #[serde(default)]
+    pub shared: Vec<SharedRun>,
+}
+
+/// Values of one stage run together: the trajectories stepped against one run per value.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SharedRun {
+    pub stage: String,
+    pub values: Vec<f64>,
+    pub episodes: usize,
+    /// Trajectories stepped (`episodes` if every value agreed at every step).
+    pub trajectories: usize,
+    /// Wall time of the shared run (each of its rows reports this time).
+    pub wall_s: f64,
 }
 
 /// Resolve `--stage` values: a stage folder name (`00020000`), a frame count (`20000`), or `last`.
@@ -143,7 +158,7 @@ pub fn sweep(
     let params: Vec<UbrlParams> = values.iter().map(|&v| param.apply(fixed, v)).collect::<Result<_>>()?;
     let dirs = resolve_stages(run, stages)?;
     let mut baseline: Option<(Report, std::sync::Arc<crate::memo::Ran>)> = None;
-    let mut rows = Vec::new();
+    let (mut rows, mut shared) = (Vec::new(), Vec::new());
     for dir in dirs {
         let (name, mut stage) = crate::load_stage(&dir)?;
         let id = crate::memo::StageId::of(&dir).with_context(|| format!("reading stage {name}"))?;
@@ -158,6 +173,21 @@ pub fn sweep(
             )
         });
         let base_succ = base.successes();
+        if param != Param::VehicleStep {
+            let pb = bar(&format!("{name} {} together", param.name()));
+            let run = fork_missing(
+                (&sc, sid),
+                (&stage, &id),
+                values,
+                &params,
+                (episodes, seed, threads),
+                &pb,
+            );
+            shared.extend(run.map(|r| SharedRun {
+                stage: name.clone(),
+                ..r
+            }));
+        }
         for (&v, &p) in values.iter().zip(&params) {
             let pb = bar(&format!("{name} {}={v}", param.name()));
             let r = if param == Param::VehicleStep {
@@ -193,6 +223,65 @@ pub fn sweep(
         fixed,
         baseline: baseline.unwrap().0,
         rows,
+        shared,
+    })
+}
+
+/// The UBRL runs of `params` (the sweep's `values`) this process does not remember yet, run
+/// together on the same episodes (`fork`: the shared steps once) and remembered, so the sweep's
+/// rows find them. `None` when fewer than two are missing (a row then runs its own).
+fn fork_missing(
+    (sc, sid): (&sim::Scenario, crate::memo::ScenarioId),
+    (stage, id): (&algo::stage::Stage, &crate::memo::StageId),
+    values: &[f64],
+    params: &[UbrlParams],
+    (episodes, seed, threads): (usize, u64, usize),
+    pb: &ProgressBar,
+) -> Option<SharedRun> {
+    let key = |p: &UbrlParams| crate::memo::Key::new(sid, crate::memo::Policy::ubrl(id.clone(), p), episodes, seed);
+    let (mut missing, mut missing_values): (Vec<UbrlParams>, Vec<f64>) = (Vec::new(), Vec::new());
+    for (p, &v) in params.iter().zip(values) {
+        if !crate::memo::has(&key(p)) && !missing.contains(p) {
+            missing.push(*p);
+            missing_values.push(v);
+        }
+    }
+    if missing.len() < 2 {
+        pb.finish_and_clear();
+        return None;
+    }
+    pb.set_length((episodes * missing.len()) as u64);
+    let t = std::time::Instant::now();
+    let slots = crate::LOCKSTEP_SLOTS;
+    let f = crate::fork::run_ubrl_forked(
+        sc,
+        (&stage.net, &stage.counts),
+        &missing,
+        seed,
+        episodes,
+        threads,
+        slots,
+        |k| pb.inc(k as u64),
+    );
+    pb.finish_and_clear();
+    let wall_s = t.elapsed().as_secs_f64();
+    for (p, m) in missing.iter().zip(f.members) {
+        let ubrl_shares = Some(m.shares());
+        crate::memo::remember(
+            key(p),
+            crate::memo::Ran {
+                episodes: m.episodes,
+                wall_s,
+                ubrl_shares,
+            },
+        );
+    }
+    Some(SharedRun {
+        stage: String::new(),
+        values: missing_values,
+        episodes,
+        trajectories: f.trajectories,
+        wall_s,
     })
 }
 
@@ -219,6 +308,17 @@ impl Sweep {
                 100.0 * r.vs_baseline.lo95_one_sided,
                 100.0 * r.rl_share,
                 if r.identical_to_baseline { "yes" } else { "no" }
+            );
+        }
+        for r in &self.shared {
+            s += &format!(
+                "{}: values {:?} ran together on the same {} episodes: {} trajectories stepped instead of {} ({:.1} s; their rows report this time)\n",
+                r.stage,
+                r.values,
+                r.episodes,
+                r.trajectories,
+                r.episodes * r.values.len(),
+                r.wall_s
             );
         }
         s

@@ -165,7 +165,44 @@ fn bench_net(hidden: usize) -> NetConfig {
     }
 }
 
-/// Random batches for an ensemble of 16 inputs and 8 actions (`nstep`: horizons 1..=5).
+/// Updates per second of the default learner (bounded target, n-step, Polyak τ) on batches whose
+/// every next state both networks run on, and on batches where they run on the shares `shares`
+/// (target, online) of the batch, as a run's `learner/next_rows/*` curves report them (the rest
+/// terminal, or with π_rb(s′) the only allowed next action). Alternating windows, so drift cancels.
+pub fn next_rows_saving(hidden: usize, batch: usize, seconds: f64, shares: (f64, f64)) -> Result<(f64, f64), NetError> {
+    let (t, o) = shares;
+    if !(0.0..=1.0).contains(&t) || !(0.0..=t).contains(&o) {
+        return Err(NetError::Config(format!(
+            "next-row shares must satisfy 0 <= online <= target <= 1, got target {t}, online {o}"
+        )));
+    }
+    let cfg = bench_net(hidden);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let all = random_batches(batch, true);
+    let mut run = all.clone();
+    for b in &mut run {
+        for i in 0..b.len() {
+            b.dones[i] = !rng.gen_bool(t);
+            let base = 1u16 << b.next_baseline_actions[i];
+            b.next_allowed[i] = if t > 0.0 && rng.gen_bool(o / t) { 0xff } else { base };
+        }
+    }
+    let mut nets = [
+        Ensemble::new(cfg, TrainConfig::default(), 0)?,
+        Ensemble::new(cfg, TrainConfig::default(), 0)?,
+    ];
+    let (mut n, mut dt) = ([0u64; 2], [0f64; 2]);
+    for w in 0..8 {
+        let k = w % 2;
+        let (u, s) = timed_updates(&mut nets[k], if k == 0 { &all } else { &run }, seconds / 8.0, None)?;
+        n[k] += u;
+        dt[k] += s;
+    }
+    Ok((n[0] as f64 / dt[0], n[1] as f64 / dt[1]))
+}
+
+/// Random batches for an ensemble of 16 inputs and 8 actions (`nstep`: horizons 1..=5), no
+/// terminals and every next action allowed: both networks run on every next state.
 fn random_batches(batch: usize, nstep: bool) -> Vec<TrainBatch> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let p = algo::config::RunConfig::default().bootstrap_p;
@@ -188,7 +225,7 @@ fn random_batches(batch: usize, nstep: bool) -> Vec<TrainBatch> {
                 .map(|_| (0..10).fold(0u16, |m, e| m | u16::from(rng.gen_bool(p)) << e))
                 .collect(),
             weights: vec![1.0; batch],
-            next_allowed: Vec::new(),
+            next_allowed: vec![0xff; batch],
         })
         .collect()
 }

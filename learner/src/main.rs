@@ -3,7 +3,7 @@
 
 use algo::config::RunConfig;
 use algo::net::{BackendKind, DeviceSpec};
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -207,6 +207,11 @@ enum Cmd {
         /// The Python that runs --jax (one with jax and optax installed).
         #[arg(long, default_value = "python3")]
         python: PathBuf,
+        /// Also measure the default learner on batches whose next states the target and online
+        /// networks run on at these shares (TARGET,ONLINE, as a run's learner/next_rows curves
+        /// report them), against batches where they run on every one.
+        #[arg(long, value_delimiter = ',')]
+        next_rows: Option<Vec<f64>>,
     },
 }
 
@@ -289,11 +294,28 @@ fn main() -> Result<()> {
             device,
             jax,
             python,
+            next_rows,
         } => {
             cli::default_sigpipe();
             let say = &mut |line| println!("{line}");
             let r = learner::bench::run(hidden, batch, seconds, say)?;
             let mut v = r.json(hidden, batch);
+            if let Some(shares) = next_rows {
+                let [t, o] = shares[..] else {
+                    bail!(
+                        "--next-rows takes two shares, TARGET,ONLINE (got {} numbers)",
+                        shares.len()
+                    );
+                };
+                let (all, run) = learner::bench::next_rows_saving(hidden, batch, seconds / 3.0, (t, o))?;
+                println!(
+                    "the default learner (bounded target) with next states run at shares target {t:.3}, online {o:.3}: \
+                     {run:.1} updates/s, against {all:.1} on every next state ({:.3}x), alternating windows",
+                    run / all
+                );
+                v["next_rows"] = serde_json::json!({"target_share": t, "online_share": o,
+                    "updates_per_s_all_rows": all, "updates_per_s_run_rows": run});
+            }
             let side: Vec<(BackendKind, DeviceSpec)> = backend
                 .iter()
                 .filter(|&&k| k != BackendKind::Native)

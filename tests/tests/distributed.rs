@@ -672,6 +672,13 @@ fn sample(body: &str, name: &str) -> Option<f64> {
 }
 
 /// Sum of every labelled sample of `name` (e.g. rejected by every reason).
+/// The value of the series `key` (a name with its labels, as the exposition writes it), or 0.
+fn metric(body: &str, key: &str) -> f64 {
+    body.lines()
+        .find_map(|l| l.strip_prefix(key)?.strip_prefix(' ')?.trim().parse::<f64>().ok())
+        .unwrap_or(0.0)
+}
+
 fn sum_labelled(body: &str, name: &str) -> f64 {
     body.lines()
         .filter(|l| l.starts_with(&format!("{name}{{")))
@@ -739,9 +746,19 @@ fn metrics_endpoints_serve_the_documented_names_and_guard_their_address() {
         "ubrl_learner_actors",
         "ubrl_learner_update_seconds_bucket",
         "ubrl_learner_batch_wait_seconds_bucket",
+        "ubrl_learner_batch_rows_total",
+        "ubrl_learner_next_rows_total{network=\"target\"}",
+        "ubrl_learner_next_rows_total{network=\"online\"}",
     ] {
         assert!(l1.contains(name), "learner metrics lack {name}:\n{l1}");
     }
+    // Each network runs on at most the batch's next states, the online one on at most the target's.
+    let rows = |label: &str| metric(&l1, &format!("ubrl_learner_next_rows_total{{network=\"{label}\"}}"));
+    let batch_rows = metric(&l1, "ubrl_learner_batch_rows_total");
+    assert!(
+        batch_rows > 0.0 && rows("online") <= rows("target") && rows("target") <= batch_rows,
+        "{l1}"
+    );
     // Garbage through shared memory: the rejected counter moves, the service keeps running.
     let rejected0 = sum_labelled(&r1, "ubrl_replay_rejected_total");
     let st = Command::new(bin("replay"))

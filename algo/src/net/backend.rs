@@ -41,6 +41,9 @@ pub(super) struct Learned {
     pub q_taken: Vec<Vec<f32>>,
     /// Σ gradient² over every head and tensor (the global norm's square).
     pub sq: f64,
+    /// Next states the (target, online) networks ran on, per head (`td::next_rows`, or the whole
+    /// batch for a backend that runs every row).
+    pub next_rows: (usize, usize),
 }
 
 /// Which arithmetic the learner's ensemble runs on.

@@ -270,6 +270,7 @@ impl Backend for CandleNet {
             tds: rows(&td)?,
             q_taken: rows(&q_sa)?,
             sq: sq.to_device(&Device::Cpu)?.to_scalar::<f64>()?,
+            next_rows: (b, if pass.mode.uses_online_next() { b } else { 0 }),
         })
     }
 

@@ -46,10 +46,14 @@ fn row_axpy(x: &[f32], w: &[f32], o: usize, cols: std::ops::Range<usize>, z: &mu
 #[allow(clippy::too_many_arguments)]
 fn tile<const R: usize, const C: usize>(x: &[f32], r0: usize, i: usize, w: &[f32], o: usize, j0: usize, z: &mut [f32]) {
     let mut acc = [[0f32; C]; R];
+    // The tile's rows of x and its strip of w, sliced once so the loop below runs without bounds
+    // checks (they were a third of its instructions).
+    let rows: [&[f32]; R] = std::array::from_fn(|m| &x[(r0 + m) * i..(r0 + m + 1) * i]);
+    let strip = &w[j0..(i - 1) * o + j0 + C];
     for k in 0..i {
-        let wk: &[f32; C] = w[k * o + j0..k * o + j0 + C].try_into().expect("tile width");
-        for (m, accm) in acc.iter_mut().enumerate() {
-            let xv = x[(r0 + m) * i + k];
+        let wk: &[f32; C] = strip[k * o..k * o + C].try_into().expect("tile width");
+        for (accm, row) in acc.iter_mut().zip(&rows) {
+            let xv = row[k];
             for (a, &wv) in accm.iter_mut().zip(wk) {
                 *a = madd(xv, wv, *a);
             }

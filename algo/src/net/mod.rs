@@ -201,6 +201,10 @@ pub struct StepReport {
     pub mean_q: f32,
     /// Mean over transitions of the variance across heads of Q(s, a).
     pub q_var: f32,
+    /// Next states each head's target network ran on (of the batch; `td::next_rows`).
+    pub next_target_rows: usize,
+    /// Next states each head's online network ran on to pick the next action.
+    pub next_online_rows: usize,
 }
 
 /// The network's shape within what the kernels and the checkpoint support.
@@ -401,6 +405,8 @@ impl Ensemble {
             mean_abs_td,
             mean_q,
             q_var,
+            next_target_rows: learned.next_rows.0,
+            next_online_rows: learned.next_rows.1,
         })
     }
 

@@ -34,22 +34,25 @@ impl Backend for Native {
 
     fn learn(&mut self, pass: &Pass, batch: &TrainBatch) -> Result<Learned, NetError> {
         use rayon::prelude::*;
-        // A target that picks the next action online runs the online network on states and next
-        // states in one pass.
-        let both = if pass.mode.uses_online_next() {
-            [batch.states.as_slice(), &batch.next_states].concat()
-        } else {
-            Vec::new()
+        // Only the next states the target reads are run (`td::next_rows`): the online network
+        // takes the states and its rows of next states in one pass, the target network its rows.
+        let rows = td::next_rows(pass.mode, batch);
+        let d0 = self.cfg.obs_dim;
+        let inputs = Inputs {
+            online: [batch.states.as_slice(), &gather(&batch.next_states, &rows.online, d0)].concat(),
+            target: gather(&batch.next_states, &rows.target, d0),
+            rows,
         };
         let per_head: Vec<HeadStep> = self
             .heads
             .par_iter_mut()
             .enumerate()
-            .map(|(e, h)| h.learn(e, pass, &both, batch))
+            .map(|(e, h)| h.learn(e, pass, &inputs, batch))
             .collect();
         let sq = per_head.iter().map(|p| p.sq).sum();
         let mut out = Learned {
             sq,
+            next_rows: (inputs.rows.target.len(), inputs.rows.online.len()),
             ..Default::default()
         };
         for p in per_head {
@@ -123,29 +126,34 @@ impl Head {
         }
     }
 
-    /// Forward, TD errors and backward for head `e` (`both`: states then next states, when the
-    /// target picks the next action online).
-    fn learn(&mut self, e: usize, pass: &Pass, both: &[f32], batch: &TrainBatch) -> HeadStep {
+    /// Forward, TD errors and backward for head `e` on the rows `inputs` gathered.
+    fn learn(&mut self, e: usize, pass: &Pass, inputs: &Inputs, batch: &TrainBatch) -> HeadStep {
         let (cfg, bsz) = (&pass.cfg, batch.len());
         let (d, a_n, affine) = (dims(cfg), cfg.n_actions, &cfg.input_affine);
-        // The states come first in `both`, so the stored layer inputs the backward pass reads
-        // are their rows.
-        let (mut q, mut qo) = if pass.mode.uses_online_next() {
-            let mut q = head_forward(&self.online, &d, affine, both, 2 * bsz, &mut self.acts);
-            let qo = q.split_off(bsz * a_n);
-            (q, Some(qo))
-        } else {
-            let q = head_forward(&self.online, &d, affine, &batch.states, bsz, &mut self.acts);
-            (q, None)
-        };
+        let rows = &inputs.rows;
+        // The states come first in the online input, so the stored layer inputs the backward pass
+        // reads are their rows.
+        let n_on = bsz + rows.online.len();
+        let mut q = head_forward(&self.online, &d, affine, &inputs.online, n_on, &mut self.acts);
+        let mut qo = pass
+            .mode
+            .uses_online_next()
+            .then(|| scatter(&q.split_off(bsz * a_n), &rows.online, a_n, bsz));
         let mut scratch: [Vec<f32>; LAYERS] = Default::default();
-        let mut qt = head_forward(&self.target, &d, affine, &batch.next_states, bsz, &mut scratch);
+        let n_t = rows.target.len();
+        let qt_rows = head_forward(&self.target, &d, affine, &inputs.target, n_t, &mut scratch);
+        let mut qt = scatter(&qt_rows, &rows.target, a_n, bsz);
         // The prior is part of every Q the head reports (online and target alike); the
         // gradient below flows only into the trained network.
         if let Some(p) = self.prior.as_ref() {
             let pd = dims_h(cfg, cfg.prior_hidden);
             let ps = head_forward(p, &pd, affine, &batch.states, bsz, &mut scratch);
-            let pn = head_forward(p, &pd, affine, &batch.next_states, bsz, &mut scratch);
+            let pn = scatter(
+                &head_forward(p, &pd, affine, &inputs.target, n_t, &mut scratch),
+                &rows.target,
+                a_n,
+                bsz,
+            );
             let k = cfg.prior_scale;
             q.iter_mut().zip(&ps).for_each(|(v, p)| *v += k * p);
             qt.iter_mut().zip(&pn).for_each(|(v, p)| *v += k * p);
@@ -174,7 +182,8 @@ impl Head {
         HeadStep { tds, loss, sq, q_taken }
     }
 
-    /// Adam on the online weights with the clipped gradient, then target ← target + τ·(online − target).
+    /// Adam on the online weights with the clipped gradient and, in the same pass over each
+    /// tensor, target ← target + τ·(online − target) (one pass over the weights, not two).
     fn adam(&mut self, a: &Adam) {
         let Head {
             online,
@@ -184,39 +193,46 @@ impl Head {
             grads,
             ..
         } = self;
-        for (((p, m), v), g) in online
+        let tensors = online
             .w
             .iter_mut()
             .chain(online.b.iter_mut())
+            .zip(target.w.iter_mut().chain(target.b.iter_mut()))
             .zip(m.w.iter_mut().chain(m.b.iter_mut()))
             .zip(v.w.iter_mut().chain(v.b.iter_mut()))
-            .zip(grads.w.iter().chain(grads.b.iter()))
-        {
-            for (((p, m), v), g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
-                let g = g * a.scale;
-                // Where a gradient is exactly zero (a dead unit) the moments decay
-                // geometrically through the subnormal floats, which x86 computes in microcode:
-                // in real training that made this loop three times slower than on random data.
-                // Below MOMENT_FLOOR a moment moves no weight (lr·m/(√v + ε) < 1e-25), so it
-                // is set to zero instead.
-                let mn = a.b1 * *m + (1.0 - a.b1) * g;
-                let vn = a.b2 * *v + (1.0 - a.b2) * g * g;
-                *m = if mn.abs() < MOMENT_FLOOR { 0.0 } else { mn };
-                *v = if vn < MOMENT_FLOOR { 0.0 } else { vn };
-                *p -= a.lr_t * *m / (v.sqrt() + a.eps);
+            .zip(grads.w.iter().chain(grads.b.iter()));
+        for ((((p, t), m), v), g) in tensors {
+            if a.tau > 0.0 {
+                adam_tensor::<true>(a, p, t, m, v, g);
+            } else {
+                adam_tensor::<false>(a, p, t, m, v, g);
             }
         }
-        if a.tau > 0.0 {
-            for (t, p) in target
-                .w
-                .iter_mut()
-                .chain(target.b.iter_mut())
-                .zip(online.w.iter().chain(&online.b))
-            {
-                for (t, p) in t.iter_mut().zip(p) {
-                    *t += a.tau * (p - *t);
-                }
-            }
+    }
+}
+
+/// One tensor's Adam step, and with `POLYAK` its target's step towards the new weights.
+#[inline(always)]
+fn adam_tensor<const POLYAK: bool>(a: &Adam, p: &mut [f32], t: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+    for ((((p, t), m), v), g) in p
+        .iter_mut()
+        .zip(t.iter_mut())
+        .zip(m.iter_mut())
+        .zip(v.iter_mut())
+        .zip(g)
+    {
+        let g = g * a.scale;
+        // Where a gradient is exactly zero (a dead unit) the moments decay geometrically through
+        // the subnormal floats, which x86 computes in microcode: in real training that made this
+        // loop three times slower than on random data. Below MOMENT_FLOOR a moment moves no weight
+        // (lr·m/(√v + ε) < 1e-25), so it is set to zero instead.
+        let mn = a.b1 * *m + (1.0 - a.b1) * g;
+        let vn = a.b2 * *v + (1.0 - a.b2) * g * g;
+        *m = if mn.abs() < MOMENT_FLOOR { 0.0 } else { mn };
+        *v = if vn < MOMENT_FLOOR { 0.0 } else { vn };
+        *p -= a.lr_t * *m / (v.sqrt() + a.eps);
+        if POLYAK {
+            *t += a.tau * (*p - *t);
         }
     }
 }
@@ -242,13 +258,33 @@ fn backward_kept(
         return;
     }
     let a_n = d[LAYERS - 1].1;
-    let pick = |v: &[f32], w: usize| -> Vec<f32> {
-        keep.iter()
-            .flat_map(|&i| v[i * w..(i + 1) * w].iter().copied())
-            .collect()
-    };
-    let kept: [Vec<f32>; LAYERS] = std::array::from_fn(|l| pick(&acts[l], d[l].0));
-    head_backward(p, d, &kept, pick(g, a_n), keep.len(), grads);
+    let kept: [Vec<f32>; LAYERS] = std::array::from_fn(|l| gather(&acts[l], keep, d[l].0));
+    head_backward(p, d, &kept, gather(g, keep, a_n), keep.len(), grads);
+}
+
+/// What every head's pass of a step reads: the online network's input (the states, then the next
+/// states of `rows.online`) and the target network's (the next states of `rows.target`).
+struct Inputs {
+    online: Vec<f32>,
+    target: Vec<f32>,
+    rows: td::NextRows,
+}
+
+/// Rows `rows` of the row-major `v` (rows of `w` numbers), in that order.
+fn gather(v: &[f32], rows: &[usize], w: usize) -> Vec<f32> {
+    rows.iter()
+        .flat_map(|&i| v[i * w..(i + 1) * w].iter().copied())
+        .collect()
+}
+
+/// `compact`'s rows put back at `rows` of a `[bsz, w]` buffer; rows not run hold 0, which no
+/// result reads (`td::next_rows`).
+fn scatter(compact: &[f32], rows: &[usize], w: usize, bsz: usize) -> Vec<f32> {
+    let mut out = vec![0f32; bsz * w];
+    for (j, &i) in rows.iter().enumerate() {
+        out[i * w..(i + 1) * w].copy_from_slice(&compact[j * w..(j + 1) * w]);
+    }
+    out
 }
 
 impl Native {
@@ -305,6 +341,64 @@ impl Native {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Running the networks on only the next states the target reads (`td::next_rows`) gives every
+    /// head the TD errors, loss, gradient and Q-values of running them on the whole batch, to the
+    /// bit, in each target mode, with terminals and next states where one action is allowed.
+    #[test]
+    fn skipping_next_rows_changes_no_bit() {
+        use crate::td::TargetMode;
+        let cfg = NetConfig {
+            prior_scale: 0.3,
+            ..super::super::tests::cfg()
+        };
+        let net = Native::init(cfg, Some(4));
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let mut batch = super::super::tests::batch(48, 2);
+        // A third of the next states allow π_rb(s′) alone, the rest a few more actions.
+        batch.next_allowed = (0..48)
+            .map(|i| {
+                let base = 1u16 << batch.next_baseline_actions[i];
+                if i % 3 == 0 {
+                    base
+                } else {
+                    base | rng.gen::<u16>() & 0xff
+                }
+            })
+            .collect();
+        for mode in [TargetMode::Baseline, TargetMode::Double, TargetMode::Bounded] {
+            let pass = Pass {
+                cfg,
+                mode,
+                bounds: [0.0, 1.0],
+                discounts: td::discounts(0.9, &batch.horizons, batch.len()),
+            };
+            let rows = td::next_rows(mode, &batch);
+            assert!(rows.target.len() < batch.len(), "{mode:?}: the batch has terminals");
+            let all: Vec<usize> = (0..batch.len()).collect();
+            let inputs = |rows: td::NextRows| Inputs {
+                online: [
+                    batch.states.as_slice(),
+                    &gather(&batch.next_states, &rows.online, cfg.obs_dim),
+                ]
+                .concat(),
+                target: gather(&batch.next_states, &rows.target, cfg.obs_dim),
+                rows,
+            };
+            let full = td::NextRows {
+                target: all.clone(),
+                online: if mode.uses_online_next() { all } else { Vec::new() },
+            };
+            let bits = |v: &[f32]| -> Vec<u32> { v.iter().map(|x| x.to_bits()).collect() };
+            let run = |inputs: &Inputs| {
+                let mut h = net.heads[3].clone();
+                let s = h.learn(3, &pass, inputs, &batch);
+                let g: Vec<u32> = h.grads.w.iter().chain(&h.grads.b).flat_map(|g| bits(g)).collect();
+                (bits(&s.tds), s.loss.to_bits(), s.sq.to_bits(), bits(&s.q_taken), g)
+            };
+            assert_eq!(run(&inputs(rows)), run(&inputs(full)), "{mode:?}");
+        }
+    }
 
     /// Leaving the masked-out transitions out of the backward pass gives the full pass's
     /// gradients to the bit (they only add exact zeros), for several masks and batch sizes.

@@ -8,7 +8,9 @@
 //! `ubrl_learner_max_version_lag`, `ubrl_learner_refused_total{code}`,
 //! `ubrl_learner_stage_write_failures_total`,
 //! `ubrl_learner_update_seconds` (histogram), `ubrl_learner_batch_wait_seconds` (histogram: time
-//! the loop waited for a sampled batch).
+//! the loop waited for a sampled batch), `ubrl_learner_batch_rows_total` (transitions trained on)
+//! and `ubrl_learner_next_rows_total{network}` (of those, the next states the `target` and `online`
+//! networks ran on: `algo::td::next_rows`).
 
 use super::rpc::Shared;
 use std::sync::Arc;
@@ -37,6 +39,13 @@ pub(super) fn refresh(shared: Arc<Shared>) -> telemetry::Refresh {
 
 pub(super) fn update_took(d: Duration) {
     metrics::histogram!("ubrl_learner_update_seconds").record(d.as_secs_f64());
+}
+
+/// One update's rows: the batch, and the next states each network ran on.
+pub(super) fn rows(r: &algo::net::StepReport) {
+    metrics::counter!("ubrl_learner_batch_rows_total").increment(r.priorities.len() as u64);
+    metrics::counter!("ubrl_learner_next_rows_total", "network" => "target").increment(r.next_target_rows as u64);
+    metrics::counter!("ubrl_learner_next_rows_total", "network" => "online").increment(r.next_online_rows as u64);
 }
 
 pub(super) fn batch_wait(d: Duration) {

@@ -350,6 +350,7 @@ impl Running {
             let t = Instant::now();
             let rep = self.learner.update(&b.items, &b.keys, &b.weights)?;
             metrics::update_took(t.elapsed());
+            metrics::rows(&rep);
             meter.diag.add(&rep);
             if self
                 .tb
