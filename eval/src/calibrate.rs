@@ -9,6 +9,7 @@
 //! ensemble estimates Q*, which should be at least that, so a small positive bias is expected there
 //! and a bias near 1 − mean return is a runaway.
 
+use crate::memo::{self, StageId};
 use crate::{run_lockstep, LOCKSTEP_SLOTS};
 use algo::net::Ensemble;
 use algo::stage::Stage;
@@ -153,26 +154,25 @@ impl Drop for Recorder<'_> {
     }
 }
 
-/// Score one stage's ensemble along `episodes` seeded episodes driven by `driver`.
-pub fn calibrate_stage(
-    stage: &Stage,
+/// `episodes` seeded episodes driven by `driver` with `net`'s Q-values (DRL: exactly the `Drl`
+/// policy's episodes), and per episode, in episode order, the heads' mean Q of each action taken.
+pub fn run_recorded(
+    sc: &sim::Scenario,
+    net: &Ensemble,
     driver: Driver,
-    episodes: usize,
     seed: u64,
-    threads: usize,
+    (episodes, threads): (usize, usize),
     on_done: impl Fn() + Sync,
-) -> Calibration {
-    let sc = sim::Scenario::new(stage.meta.scenario.clone());
-    let gamma = stage.meta.run.train.gamma;
+) -> (Vec<sim::EpisodeSummary>, Vec<Vec<f32>>) {
     let sink = Mutex::new(HashMap::new());
     let results = run_lockstep(
-        &sc,
+        sc,
         seed,
         episodes,
         threads,
         LOCKSTEP_SLOTS,
         || Recorder {
-            net: &stage.net,
+            net,
             driver,
             rows: Vec::new(),
             obs: Vec::new(),
@@ -181,10 +181,124 @@ pub fn calibrate_stage(
         },
         on_done,
     );
-    let logs = sink.into_inner().unwrap();
+    let mut logs = sink.into_inner().unwrap();
+    let q = results
+        .iter()
+        .map(|r| logs.remove(&r.seed).unwrap_or_default())
+        .collect();
+    (results, q)
+}
+
+/// Score one stage's ensemble along `episodes` seeded episodes driven by `driver`. DRL's episodes
+/// come from `memo` when this process has run them (the `stages` step records them), named by the
+/// stage's `id`.
+pub fn calibrate_stage(
+    (stage, id): (&Stage, Option<&StageId>),
+    driver: Driver,
+    episodes: usize,
+    seed: u64,
+    threads: usize,
+    on_done: impl Fn() + Sync,
+) -> Calibration {
+    let sc = sim::Scenario::new(stage.meta.scenario.clone());
+    let sid = memo::ScenarioId::of(&sc.cfg);
+    let policy = match (driver, id) {
+        (Driver::Drl, Some(id)) => Some(memo::Policy::Drl(id.clone())),
+        (Driver::Baseline, _) => Some(memo::Policy::Baseline),
+        (Driver::Drl, None) => None,
+    };
+    let remembered = policy.and_then(|p| memo::get(&memo::Key::new(sid, p, episodes, seed)));
+    let gamma = stage.meta.run.train.gamma;
+    match remembered
+        .as_deref()
+        .and_then(|r| r.trace.as_ref().map(|t| (&r.episodes, t)))
+    {
+        Some((eps, memo::Trace::QTaken(q))) => score(driver, gamma, eps, q),
+        Some((eps, memo::Trace::States(states))) => score(driver, gamma, eps, &q_along(&stage.net, states, threads)),
+        None => {
+            let (eps, q) = run_recorded(&sc, &stage.net, driver, seed, (episodes, threads), on_done);
+            score(driver, gamma, &eps, &q)
+        }
+    }
+}
+
+/// The heads' mean Q of each recorded action at its recorded observation, episode by episode
+/// (a row's Q-values are the same bits in any batch, so this is what a run would have logged).
+fn q_along(net: &Ensemble, states: &[(Vec<f32>, Vec<u8>)], threads: usize) -> Vec<Vec<f32>> {
+    crate::par_indexed(
+        states.len(),
+        threads,
+        || (),
+        |_, i| {
+            let (obs, actions) = &states[i];
+            let q = net.q_rows(obs).expect("network shapes match the scenario");
+            q.iter().zip(actions).map(|(q, &a)| mean_var(q, a as usize).0).collect()
+        },
+        || {},
+    )
+}
+
+/// The baseline's `episodes` seeded episodes (exactly `sim::Baseline`'s), and per episode, in
+/// episode order, each decision's observation and action.
+pub fn run_baseline_logged(
+    sc: &sim::Scenario,
+    seed: u64,
+    (episodes, threads): (usize, usize),
+    on_done: impl Fn() + Sync,
+) -> (Vec<sim::EpisodeSummary>, Vec<(Vec<f32>, Vec<u8>)>) {
+    let sink = Mutex::new(HashMap::new());
+    let results = crate::run_parallel(
+        sc,
+        seed,
+        episodes,
+        threads,
+        || StateLog {
+            obs: Vec::new(),
+            log: HashMap::new(),
+            sink: &sink,
+        },
+        on_done,
+    );
+    let mut logs = sink.into_inner().unwrap();
+    let states = results
+        .iter()
+        .map(|r| logs.remove(&r.seed).unwrap_or_default())
+        .collect();
+    (results, states)
+}
+
+/// The baseline, keeping per episode seed every observation and action.
+struct StateLog<'a> {
+    obs: Vec<f32>,
+    log: HashMap<u64, (Vec<f32>, Vec<u8>)>,
+    sink: &'a Mutex<HashMap<u64, (Vec<f32>, Vec<u8>)>>,
+}
+
+impl sim::Policy for StateLog<'_> {
+    fn act(&mut self, ep: &mut Episode) -> usize {
+        let a = ep.baseline_action();
+        ep.observation(&mut self.obs);
+        let (rows, actions) = self.log.entry(ep.seed).or_default();
+        if ep.steps == 0 {
+            rows.clear();
+            actions.clear();
+        }
+        rows.extend_from_slice(&self.obs);
+        actions.push(a as u8);
+        a
+    }
+}
+
+impl Drop for StateLog<'_> {
+    fn drop(&mut self) {
+        self.sink.lock().unwrap().extend(self.log.drain());
+    }
+}
+
+/// The calibration of `results`, given each episode's logged Q of the actions taken.
+fn score(driver: Driver, gamma: f32, results: &[sim::EpisodeSummary], logs: &[Vec<f32>]) -> Calibration {
     let (mut pairs, mut first, mut successes) = (Vec::new(), Vec::new(), 0);
-    for r in &results {
-        let qs = &logs[&r.seed];
+    for (r, qs) in results.iter().zip(logs) {
         debug_assert_eq!(qs.len(), r.steps as usize);
         let reward = r.outcome.reward();
         successes += (r.outcome == Outcome::Success) as usize;
@@ -225,9 +339,10 @@ pub fn calibrate(
                 continue;
             }
         };
+        let id = StageId::of(&dir).ok();
         let one = |driver: Driver| {
             let pb = bar(&format!("{name} {}", driver.name()));
-            let c = calibrate_stage(&stage, driver, episodes, seed, threads, || pb.inc(1));
+            let c = calibrate_stage((&stage, id.as_ref()), driver, episodes, seed, threads, || pb.inc(1));
             pb.finish_and_clear();
             c
         };
@@ -328,6 +443,37 @@ pub fn chart(rows: &[CalibRow]) -> crate::plot::Chart {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The recorded runs are the policies' own runs, episode for episode, and scoring a stage along
+    /// the baseline's recorded states gives the Q-values a driven run logs, to the bit.
+    #[test]
+    fn recorded_runs_are_the_policies_runs_and_their_traces_score_alike() {
+        let mut cfg = sim::Config::default();
+        cfg.scenario.kind = sim::WorldKind::Cases;
+        (cfg.sim.decision_dt, cfg.sim.substeps) = (0.5, 5);
+        let sc = sim::Scenario::new(cfg.clone());
+        let net_cfg = algo::config::RunConfig {
+            hidden: 32,
+            ..Default::default()
+        }
+        .net_config(&cfg);
+        let net = Ensemble::new(net_cfg, algo::net::TrainConfig::default(), 2).unwrap();
+        let (episodes, threads) = (12, 2);
+        let (drl, _) = run_recorded(&sc, &net, Driver::Drl, 3, (episodes, threads), || {});
+        let alone = run_lockstep(&sc, 3, episodes, threads, 4, || algo::policy::Drl::new(&net), || {});
+        assert_eq!(drl, alone);
+        let (base, states) = run_baseline_logged(&sc, 3, (episodes, threads), || {});
+        assert_eq!(
+            base,
+            crate::run_parallel(&sc, 3, episodes, threads, || sim::Baseline, || {})
+        );
+        let (driven, q) = run_recorded(&sc, &net, Driver::Baseline, 3, (episodes, threads), || {});
+        assert_eq!(driven, base);
+        let bits =
+            |q: &[Vec<f32>]| -> Vec<Vec<u32>> { q.iter().map(|e| e.iter().map(|v| v.to_bits()).collect()).collect() };
+        assert_eq!(bits(&q_along(&net, &states, threads)), bits(&q));
+        assert!(q.iter().zip(&base).all(|(q, r)| q.len() == r.steps as usize));
+    }
 
     #[test]
     fn perfect_predictions_have_no_bias_and_full_correlation() {

@@ -97,6 +97,18 @@ pub struct Ran {
     pub wall_s: f64,
     /// UBRL's share of RL decisions and of decisions whose baseline pair reached n_thres.
     pub ubrl_shares: Option<(f64, f64)>,
+    /// What the run recorded along its episodes, for `eval calibrate` to score a stage on them.
+    pub trace: Option<Trace>,
+}
+
+/// What a run recorded along its episodes beyond their summaries, episode by episode.
+#[derive(Clone, Debug)]
+pub enum Trace {
+    /// The heads' mean Q of each action taken (DRL's runs).
+    QTaken(Vec<Vec<f32>>),
+    /// Each decision's observation (rows of the scenario's observation length) and action (the
+    /// baseline's runs: no stage decides them, so every stage's calibration reads the same ones).
+    States(Vec<(Vec<f32>, Vec<u8>)>),
 }
 
 impl Ran {
@@ -108,6 +120,7 @@ impl Ran {
             episodes,
             wall_s: t.elapsed().as_secs_f64(),
             ubrl_shares,
+            trace: None,
         }
     }
 }
@@ -132,6 +145,11 @@ pub fn run(key: Key, compute: impl FnOnce() -> Ran) -> (Arc<Ran>, bool) {
 /// Whether `key`'s episodes are remembered.
 pub fn has(key: &Key) -> bool {
     table().lock().unwrap().contains_key(key)
+}
+
+/// `key`'s episodes, if remembered.
+pub fn get(key: &Key) -> Option<Arc<Ran>> {
+    table().lock().unwrap().get(key).cloned()
 }
 
 /// Remember episodes computed together with others (a forked sweep), under `key`.
@@ -161,6 +179,7 @@ mod tests {
                 .collect(),
             wall_s: 1.0,
             ubrl_shares: None,
+            trace: None,
         }
     }
 

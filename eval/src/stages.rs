@@ -1,8 +1,9 @@
 //! `eval stages`: baseline, DRL and UBRL on the same seeds at every stage checkpoint of a run.
 
+use crate::calibrate::Driver;
 use crate::stats::{paired, PairedDiff};
-use crate::{memo, run_lockstep, run_parallel, Report, LOCKSTEP_SLOTS};
-use algo::policy::{Drl, Ubrl, UbrlStats};
+use crate::{memo, run_lockstep, Report, LOCKSTEP_SLOTS};
+use algo::policy::{Ubrl, UbrlStats};
 use algo::stage::Stage;
 use algo::ubrl::UbrlParams;
 use anyhow::{bail, Result};
@@ -148,12 +149,17 @@ pub fn baseline(
     bar: &impl Fn(&str) -> ProgressBar,
 ) -> std::sync::Arc<memo::Ran> {
     memo::run(memo::Key::new(sid, memo::Policy::Baseline, episodes, seed), || {
-        memo::Ran::timed(|| {
-            let pb = bar("baseline");
-            let r = run_parallel(sc, seed, episodes, threads, || sim::Baseline, || pb.inc(1));
-            pb.finish_and_clear();
-            (r, None)
-        })
+        // Its states are kept for `eval calibrate`, which scores every stage along them.
+        let t = std::time::Instant::now();
+        let pb = bar("baseline");
+        let (r, states) = crate::calibrate::run_baseline_logged(sc, seed, (episodes, threads), || pb.inc(1));
+        pb.finish_and_clear();
+        memo::Ran {
+            episodes: r,
+            wall_s: t.elapsed().as_secs_f64(),
+            ubrl_shares: None,
+            trace: Some(memo::Trace::States(states)),
+        }
     })
     .0
 }
@@ -168,13 +174,18 @@ fn drl_episodes(
 ) -> std::sync::Arc<memo::Ran> {
     let key = memo::Key::new(sid, memo::Policy::Drl(id.clone()), episodes, seed);
     memo::run(key, || {
-        memo::Ran::timed(|| {
-            let pb = bar();
-            let drl = || Drl::new(&stage.net);
-            let r = run_lockstep(sc, seed, episodes, threads, LOCKSTEP_SLOTS, drl, || pb.inc(1));
-            pb.finish_and_clear();
-            (r, None)
-        })
+        // Recorded as `eval calibrate` drives DRL, which then scores the stage along these episodes.
+        let t = std::time::Instant::now();
+        let pb = bar();
+        let (r, q) =
+            crate::calibrate::run_recorded(sc, &stage.net, Driver::Drl, seed, (episodes, threads), || pb.inc(1));
+        pb.finish_and_clear();
+        memo::Ran {
+            episodes: r,
+            wall_s: t.elapsed().as_secs_f64(),
+            ubrl_shares: None,
+            trace: Some(memo::Trace::QTaken(q)),
+        }
     })
     .0
 }

@@ -273,6 +273,7 @@ fn fork_missing(
                 episodes: m.episodes,
                 wall_s,
                 ubrl_shares,
+                trace: None,
             },
         );
     }
