@@ -9,7 +9,7 @@
 //! ensemble estimates Q*, which should be at least that, so a small positive bias is expected there
 //! and a bias near 1 − mean return is a runaway.
 
-use crate::memo::{self, StageId};
+use crate::memo::{self, EpisodeStates, StageId};
 use crate::{run_lockstep, LOCKSTEP_SLOTS};
 use algo::net::Ensemble;
 use algo::stage::Stage;
@@ -224,7 +224,7 @@ pub fn calibrate_stage(
 
 /// The heads' mean Q of each recorded action at its recorded observation, episode by episode
 /// (a row's Q-values are the same bits in any batch, so this is what a run would have logged).
-fn q_along(net: &Ensemble, states: &[(Vec<f32>, Vec<u8>)], threads: usize) -> Vec<Vec<f32>> {
+fn q_along(net: &Ensemble, states: &[EpisodeStates], threads: usize) -> Vec<Vec<f32>> {
     crate::par_indexed(
         states.len(),
         threads,
@@ -245,7 +245,7 @@ pub fn run_baseline_logged(
     seed: u64,
     (episodes, threads): (usize, usize),
     on_done: impl Fn() + Sync,
-) -> (Vec<sim::EpisodeSummary>, Vec<(Vec<f32>, Vec<u8>)>) {
+) -> (Vec<sim::EpisodeSummary>, Vec<EpisodeStates>) {
     let sink = Mutex::new(HashMap::new());
     let results = crate::run_parallel(
         sc,
@@ -270,8 +270,8 @@ pub fn run_baseline_logged(
 /// The baseline, keeping per episode seed every observation and action.
 struct StateLog<'a> {
     obs: Vec<f32>,
-    log: HashMap<u64, (Vec<f32>, Vec<u8>)>,
-    sink: &'a Mutex<HashMap<u64, (Vec<f32>, Vec<u8>)>>,
+    log: HashMap<u64, EpisodeStates>,
+    sink: &'a Mutex<HashMap<u64, EpisodeStates>>,
 }
 
 impl sim::Policy for StateLog<'_> {

@@ -98,8 +98,8 @@ pub fn run_ubrl_forked(
                     if live.is_empty() {
                         break;
                     }
-                    let forks = decide_and_fork((net, counts), params, &mut live, &mut obs, &mut rows, &mut tally);
-                    let mut actions = forks;
+                    let mut actions =
+                        decide_and_fork((net, counts), params, &mut live, &mut obs, &mut rows, &mut tally);
                     let mut i = 0;
                     while i < live.len() {
                         let info = live[i].ep.step(actions[i]).expect("policies return valid actions");
@@ -112,7 +112,7 @@ pub fn run_ubrl_forked(
                         let summary = b.ep.summary(outcome);
                         let mut o = out.lock().unwrap();
                         for &m in &b.sets {
-                            o[m][b.id] = Some(summary.clone());
+                            o[m][b.id] = Some(summary);
                         }
                         drop(o);
                         ended += 1;

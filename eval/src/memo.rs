@@ -106,10 +106,13 @@ pub struct Ran {
 pub enum Trace {
     /// The heads' mean Q of each action taken (DRL's runs).
     QTaken(Vec<Vec<f32>>),
-    /// Each decision's observation (rows of the scenario's observation length) and action (the
-    /// baseline's runs: no stage decides them, so every stage's calibration reads the same ones).
-    States(Vec<(Vec<f32>, Vec<u8>)>),
+    /// Each decision's observation and action (the baseline's runs: no stage decides them, so
+    /// every stage's calibration reads the same ones).
+    States(Vec<EpisodeStates>),
 }
+
+/// One episode's observations (rows of the scenario's observation length) and actions.
+pub type EpisodeStates = (Vec<f32>, Vec<u8>);
 
 impl Ran {
     /// Time `run`, which returns the episodes and UBRL's shares (`None` for other policies).
