@@ -5,7 +5,8 @@
 //!
 //! Tags: `learner/loss` and `learner/loss_head/<e>` (TD loss, Huber, importance-weighted, per
 //! head), `learner/abs_td`, `learner/mean_q` and `learner/q_head_variance` (Q(s, a) of the
-//! batch: mean, and variance across heads), `learner/grad_norm` (before clipping),
+//! batch: mean, and variance across heads; each over the heads that read the pair,
+//! `td::head_reads`), `learner/grad_norm` (before clipping),
 //! `learner/is_weight`, `learner/beta`, `learner/updates_per_s`, `learner/version` (= updates
 //! made), `learner/replay_size`, `learner/samples_per_insert`,
 //! `learner/count_cells`; the distributed learner adds `actors/max_version_lag` and

@@ -289,20 +289,45 @@ pub fn priorities(tds: &[&[f32]], masks: &[u16]) -> Vec<f32> {
         .collect()
 }
 
-/// Mean of `q[head][i]` over heads and rows, and the mean over rows of the variance across heads
-/// (population variance, as the UBRL rule's σ²).
-pub fn mean_and_head_variance(q: &[&[f32]]) -> (f32, f32) {
-    let (e, n) = (q.len(), q.first().map_or(0, |h| h.len()));
-    if e == 0 || n == 0 {
-        return (0.0, 0.0);
+/// Whether head `e` of `heads` reads the row of a transition with bootstrap mask `mask`: its mask
+/// keeps it, or no head's does (then [`priorities`] averages every head's |TD|). No training
+/// result depends on any other (head, transition) pair, so a backend may leave those uncomputed
+/// (the native backend does: a fifth of the forward work at p = 0.8); the diagnostics average over
+/// the pairs read ([`read_means`]).
+pub fn head_reads(mask: u16, e: usize, heads: usize) -> bool {
+    let m = mask & ((1u32 << heads) - 1) as u16;
+    m == 0 || m >> e & 1 == 1
+}
+
+/// The rows head `e` of `heads` reads ([`head_reads`]), in order.
+pub fn head_rows(masks: &[u16], e: usize, heads: usize) -> Vec<usize> {
+    (0..masks.len()).filter(|&i| head_reads(masks[i], e, heads)).collect()
+}
+
+/// The diagnostics over the (head, transition) pairs read ([`head_reads`]), `tds` and `q` as
+/// `[head][transition]`: mean |TD|, mean Q(s, a), and the mean over transitions of the variance
+/// of Q(s, a) across the heads that read it (population variance, as the UBRL rule's σ²).
+pub fn read_means(tds: &[&[f32]], q: &[&[f32]], masks: &[u16]) -> (f32, f32, f32) {
+    let heads = q.len().min(tds.len());
+    if heads == 0 || masks.is_empty() {
+        return (0.0, 0.0, 0.0);
     }
-    let (mut sum, mut var) = (0f64, 0f64);
-    for i in 0..n {
-        let (m, v) = head_mean_var(q.iter().map(|h| h[i]));
+    let (mut abs_td, mut pairs, mut sum, mut var) = (0f64, 0usize, 0f64, 0f64);
+    for (i, &mask) in masks.iter().enumerate() {
+        let read = || (0..heads).filter(move |&e| head_reads(mask, e, heads));
+        abs_td += read().map(|e| tds[e][i].abs() as f64).sum::<f64>();
+        pairs += read().count();
+        let qs: Vec<f32> = read().map(|e| q[e][i]).collect();
+        let (m, v) = head_mean_var(qs.into_iter());
         sum += m as f64;
         var += v as f64;
     }
-    ((sum / n as f64) as f32, (var / n as f64) as f32)
+    let n = masks.len() as f64;
+    (
+        (abs_td / pairs.max(1) as f64) as f32,
+        (sum / n) as f32,
+        (var / n) as f32,
+    )
 }
 
 #[cfg(test)]
@@ -496,10 +521,22 @@ mod tests {
     }
 
     #[test]
-    fn mean_q_and_head_variance_follow_their_definitions() {
-        let (a, b) = ([0.0f32, 1.0], [1.0f32, 1.0]);
-        // Row 0: heads 0 and 1 → mean 0.5, variance 0.25; row 1: mean 1, variance 0.
-        assert_eq!(mean_and_head_variance(&[&a, &b]), (0.75, 0.125));
-        assert_eq!(mean_and_head_variance(&[]), (0.0, 0.0));
+    fn diagnostics_average_the_pairs_read() {
+        let (a, b) = ([0.0f32, 1.0, 3.0], [1.0f32, 1.0, f32::NAN]);
+        let (ta, tb) = ([-0.5f32, 0.5, 1.0], [0.25f32, -0.25, f32::NAN]);
+        // Row 0: no head's mask (both read it) → mean 0.5, variance 0.25; row 1: both → mean 1,
+        // variance 0; row 2: head 0 alone (head 1's value is never read) → mean 3, variance 0.
+        let masks = [0, 0b11, 0b01];
+        let (abs_td, mean_q, var) = read_means(&[&ta, &tb], &[&a, &b], &masks);
+        assert!(
+            (abs_td - (0.5 + 0.25 + 0.5 + 0.25 + 1.0) / 5.0).abs() < 1e-7,
+            "{abs_td}"
+        );
+        assert!((mean_q - (0.5 + 1.0 + 3.0) / 3.0).abs() < 1e-7, "{mean_q}");
+        assert!((var - 0.25 / 3.0).abs() < 1e-7, "{var}");
+        assert_eq!(read_means(&[], &[], &masks), (0.0, 0.0, 0.0));
+        // Bits past the heads keep nothing: every head reads such a row, as `priorities` averages.
+        assert!(head_reads(0b100, 0, 2) && head_reads(0b100, 1, 2));
+        assert_eq!(head_rows(&masks, 1, 2), vec![0, 1]);
     }
 }

@@ -35,9 +35,10 @@ pub(super) trait Backend: Send + Sync {
 pub(super) struct Learned {
     /// Each head's importance-weighted Huber loss over its bootstrap subset.
     pub loss: Vec<f32>,
-    /// Q(s, a) − y, `[E][B]`.
+    /// Q(s, a) − y, `[E][B]`. Only the pairs `td::head_reads` are read; a backend may leave the
+    /// others uncomputed (the native backend holds NaN there).
     pub tds: Vec<Vec<f32>>,
-    /// Q(s, a) of the batch's actions, `[E][B]`.
+    /// Q(s, a) of the batch's actions, `[E][B]`, read as `tds` is.
     pub q_taken: Vec<Vec<f32>>,
     /// Σ gradient² over every head and tensor (the global norm's square).
     pub sq: f64,

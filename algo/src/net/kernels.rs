@@ -215,7 +215,14 @@ pub(super) fn head_forward(
     let mut out = Vec::new();
     for l in 0..LAYERS {
         let (i, o) = d[l];
-        let mut z = vec![0f32; n * o];
+        // The layer's buffer from the last pass, resized (the GEMM overwrites it: β = 0): zeroing
+        // and allocating it anew cost a few percent of an update.
+        let mut z = if l + 1 < LAYERS {
+            std::mem::take(&mut acts[l + 1])
+        } else {
+            Vec::new()
+        };
+        z.resize(n * o, 0.0);
         gemm(n, i, o, &acts[l], i, 1, &p.w[l], o, 1, &mut z);
         bias_relu(&mut z, &p.b[l], l + 1 < LAYERS);
         if l + 1 < LAYERS {
@@ -236,6 +243,8 @@ pub(super) fn head_backward(
     n: usize,
     grads: &mut HeadParams,
 ) {
+    // The input gradient's buffer, reused from layer to layer (the GEMM overwrites it: β = 0).
+    let mut spare = Vec::new();
     for l in (0..LAYERS).rev() {
         let (i, o) = d[l];
         // dW = acts[l]^T · g  ([i, n] · [n, o]); acts[l] is [n, i] row-major, read transposed.
@@ -249,14 +258,15 @@ pub(super) fn head_backward(
         }
         if l > 0 {
             // dX = g · W^T ([n, o] · [o, i]); W is [i, o] row-major, read transposed. Then ReLU mask.
-            let mut gx = vec![0f32; n * i];
+            let mut gx = std::mem::take(&mut spare);
+            gx.resize(n * i, 0.0);
             gemm(n, o, i, &g, o, 1, &p.w[l], 1, o, &mut gx);
             // A select, not a conditional store, so the loop vectorises (the branch mispredicted
             // about half the time: which units are off is data).
             for (v, a) in gx.iter_mut().zip(&acts[l]) {
                 *v = if *a <= 0.0 { 0.0 } else { *v };
             }
-            g = gx;
+            spare = std::mem::replace(&mut g, gx);
         }
     }
 }

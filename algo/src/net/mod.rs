@@ -193,17 +193,21 @@ pub struct StepReport {
     pub grad_norm: f32,
     /// Mean importance-sampling weight of the batch.
     pub mean_weight: f32,
-    /// Mean |TD error| over every head and transition.
+    /// Mean |TD error| over the (head, transition) pairs the heads read (`td::head_reads`: the
+    /// head's bootstrap mask keeps the transition, or no head's does).
     pub mean_abs_td: f32,
     /// Each head's loss (`loss` is their sum).
     pub head_loss: Vec<f32>,
-    /// Mean over heads and transitions of Q(s, a) for the batch's actions.
+    /// Mean over transitions of the mean Q(s, a) of the batch's actions across the heads that
+    /// read the transition.
     pub mean_q: f32,
-    /// Mean over transitions of the variance across heads of Q(s, a).
+    /// Mean over transitions of the variance of Q(s, a) across the heads that read it.
     pub q_var: f32,
-    /// Next states each head's target network ran on (of the batch; `td::next_rows`).
+    /// Next states of the batch the target network runs on (`td::next_rows`; each head runs those
+    /// its mask keeps).
     pub next_target_rows: usize,
-    /// Next states each head's online network ran on to pick the next action.
+    /// Next states of the batch the online network runs on to pick the next action (each head
+    /// runs those its mask keeps).
     pub next_online_rows: usize,
 }
 
@@ -392,10 +396,8 @@ impl Ensemble {
         }
         let tds: Vec<&[f32]> = learned.tds.iter().map(Vec::as_slice).collect();
         let priorities = td::priorities(&tds, &batch.masks);
-        let mean_abs_td =
-            learned.tds.iter().flatten().map(|t| t.abs()).sum::<f32>() / (learned.tds.len() * bsz).max(1) as f32;
         let q: Vec<&[f32]> = learned.q_taken.iter().map(Vec::as_slice).collect();
-        let (mean_q, q_var) = td::mean_and_head_variance(&q);
+        let (mean_abs_td, mean_q, q_var) = td::read_means(&tds, &q, &batch.masks);
         Ok(StepReport {
             loss: learned.loss.iter().sum(),
             head_loss: learned.loss,

@@ -1,6 +1,6 @@
 //! The native backend: each head's forward and backward passes written out over `matrixmultiply`
-//! GEMMs (`kernels`), heads in parallel on rayon, and Adam as one fused loop over each head's
-//! weights. The default, and on a CPU the fastest (README, "Learner backends").
+//! GEMMs (`kernels`) on the rows its results are read at, heads in parallel on rayon, and Adam as
+//! one fused loop over each head's weights. The default, and on a CPU the fastest (README, "Learner backends").
 
 use super::backend::{Backend, Learned};
 use super::kernels::{add_prior, head_backward, head_forward, infer_rows, sum_sq};
@@ -34,25 +34,23 @@ impl Backend for Native {
 
     fn learn(&mut self, pass: &Pass, batch: &TrainBatch) -> Result<Learned, NetError> {
         use rayon::prelude::*;
-        // Only the next states the target reads are run (`td::next_rows`): the online network
-        // takes the states and its rows of next states in one pass, the target network its rows.
+        // Only the next states the target reads are run (`td::next_rows`), and each head runs only
+        // the transitions it reads (`td::head_reads`: those its bootstrap mask keeps).
         let rows = td::next_rows(pass.mode, batch);
-        let d0 = self.cfg.obs_dim;
-        let inputs = Inputs {
-            online: [batch.states.as_slice(), &gather(&batch.next_states, &rows.online, d0)].concat(),
-            target: gather(&batch.next_states, &rows.target, d0),
-            rows,
-        };
+        let heads = self.heads.len();
         let per_head: Vec<HeadStep> = self
             .heads
             .par_iter_mut()
             .enumerate()
-            .map(|(e, h)| h.learn(e, pass, &inputs, batch))
+            .map(|(e, h)| {
+                let inputs = Inputs::of_head(batch, &rows, td::head_rows(&batch.masks, e, heads), pass.cfg.obs_dim);
+                h.learn(e, pass, &inputs, batch)
+            })
             .collect();
         let sq = per_head.iter().map(|p| p.sq).sum();
         let mut out = Learned {
             sq,
-            next_rows: (inputs.rows.target.len(), inputs.rows.online.len()),
+            next_rows: (rows.target.len(), rows.online.len()),
             ..Default::default()
         };
         for p in per_head {
@@ -96,6 +94,8 @@ pub(super) struct Head {
     pub(super) v: HeadParams,
     pub(super) grads: HeadParams,
     acts: [Vec<f32>; LAYERS],
+    /// The target and prior passes' layer buffers, kept from step to step.
+    scratch: [Vec<f32>; LAYERS],
 }
 
 /// What one head's pass of a step yields.
@@ -122,64 +122,93 @@ impl Head {
             v: zeros.clone(),
             grads: zeros,
             acts: Default::default(),
+            scratch: Default::default(),
             online,
         }
     }
 
-    /// Forward, TD errors and backward for head `e` on the rows `inputs` gathered.
+    /// Forward, TD errors and backward for head `e` on the rows `inputs` gathered. TD errors and
+    /// Q-values of the rows it does not run are NaN (nothing reads them, `td::head_reads`).
     fn learn(&mut self, e: usize, pass: &Pass, inputs: &Inputs, batch: &TrainBatch) -> HeadStep {
         let (cfg, bsz) = (&pass.cfg, batch.len());
         let (d, a_n, affine) = (dims(cfg), cfg.n_actions, &cfg.input_affine);
-        let rows = &inputs.rows;
-        // The states come first in the online input, so the stored layer inputs the backward pass
-        // reads are their rows.
-        let n_on = bsz + rows.online.len();
-        let mut q = head_forward(&self.online, &d, affine, &inputs.online, n_on, &mut self.acts);
+        let (own, n_own) = (&inputs.own, inputs.own.len());
+        // The head's states come first in the online input, so the stored layer inputs the
+        // backward pass reads are their rows.
+        let n_on = n_own + inputs.online_rows.len();
+        let mut q_rows = head_forward(&self.online, &d, affine, &inputs.online, n_on, &mut self.acts);
+        let qo_rows = q_rows.split_off(n_own * a_n);
+        let mut q = scatter(&q_rows, own, a_n, bsz);
         let mut qo = pass
             .mode
             .uses_online_next()
-            .then(|| scatter(&q.split_off(bsz * a_n), &rows.online, a_n, bsz));
-        let mut scratch: [Vec<f32>; LAYERS] = Default::default();
-        let n_t = rows.target.len();
+            .then(|| scatter(&qo_rows, &inputs.online_rows, a_n, bsz));
+        let mut scratch = std::mem::take(&mut self.scratch);
+        let n_t = inputs.target_rows.len();
         let qt_rows = head_forward(&self.target, &d, affine, &inputs.target, n_t, &mut scratch);
-        let mut qt = scatter(&qt_rows, &rows.target, a_n, bsz);
-        // The prior is part of every Q the head reports (online and target alike); the
-        // gradient below flows only into the trained network.
-        if let Some(p) = self.prior.as_ref() {
-            let pd = dims_h(cfg, cfg.prior_hidden);
-            let ps = head_forward(p, &pd, affine, &batch.states, bsz, &mut scratch);
-            let pn = scatter(
-                &head_forward(p, &pd, affine, &inputs.target, n_t, &mut scratch),
-                &rows.target,
-                a_n,
-                bsz,
-            );
-            let k = cfg.prior_scale;
-            q.iter_mut().zip(&ps).for_each(|(v, p)| *v += k * p);
-            qt.iter_mut().zip(&pn).for_each(|(v, p)| *v += k * p);
-            if let Some(qo) = qo.as_mut() {
-                qo.iter_mut().zip(&pn).for_each(|(v, p)| *v += k * p);
-            }
-        }
+        let mut qt = scatter(&qt_rows, &inputs.target_rows, a_n, bsz);
+        self.add_prior_rows(cfg, inputs, bsz, [&mut q, &mut qt], qo.as_mut(), &mut scratch);
+        self.scratch = scratch;
         let hq = td::HeadQ {
             q: &q,
             target_next: &qt,
             online_next: qo.as_deref(),
         };
-        let td::HeadLoss { tds, loss, grad: g } =
+        let td::HeadLoss { mut tds, loss, grad: g } =
             td::head_loss(e, a_n, pass.mode, pass.bounds, &pass.discounts, batch, &hq);
         let acts = std::mem::take(&mut self.acts);
-        let keep: Vec<usize> = (0..bsz).filter(|&i| batch.masks[i] >> e & 1 == 1).collect();
-        backward_kept(&self.online, &d, &acts, &g, &keep, bsz, &mut self.grads);
+        // The rows the mask keeps, as positions among the head's own rows (all of them unless
+        // some transition is kept by no head).
+        let keep: Vec<usize> = (0..n_own).filter(|&j| batch.masks[own[j]] >> e & 1 == 1).collect();
+        backward_kept(
+            &self.online,
+            &d,
+            &acts,
+            gather(&g, own, a_n),
+            &keep,
+            n_own,
+            &mut self.grads,
+        );
         self.acts = acts;
         let sq: f64 = self.grads.w.iter().chain(&self.grads.b).map(|g| sum_sq(g)).sum();
-        let q_taken = batch
-            .actions
-            .iter()
-            .enumerate()
-            .map(|(i, &a)| q[i * a_n + a as usize])
-            .collect();
+        let mut q_taken = vec![f32::NAN; bsz];
+        let mut read = vec![false; bsz];
+        for &i in own {
+            q_taken[i] = q[i * a_n + batch.actions[i] as usize];
+            read[i] = true;
+        }
+        tds.iter_mut()
+            .zip(&read)
+            .filter(|(_, &r)| !r)
+            .for_each(|(t, _)| *t = f32::NAN);
         HeadStep { tds, loss, sq, q_taken }
+    }
+
+    /// The prior's values added to the online Q at the head's states and to the target's (and the
+    /// online network's) at its next states: the prior is part of every Q the head reports; the
+    /// gradient flows only into the trained network.
+    fn add_prior_rows(
+        &self,
+        cfg: &NetConfig,
+        inputs: &Inputs,
+        bsz: usize,
+        [q, qt]: [&mut Vec<f32>; 2],
+        qo: Option<&mut Vec<f32>>,
+        scratch: &mut [Vec<f32>; LAYERS],
+    ) {
+        let Some(p) = self.prior.as_ref() else { return };
+        let (pd, a_n, affine) = (dims_h(cfg, cfg.prior_hidden), cfg.n_actions, &cfg.input_affine);
+        let n_own = inputs.own.len();
+        let ps = head_forward(p, &pd, affine, &inputs.online, n_own, scratch);
+        let ps = scatter(&ps, &inputs.own, a_n, bsz);
+        let pn = head_forward(p, &pd, affine, &inputs.target, inputs.target_rows.len(), scratch);
+        let pn = scatter(&pn, &inputs.target_rows, a_n, bsz);
+        let k = cfg.prior_scale;
+        q.iter_mut().zip(&ps).for_each(|(v, p)| *v += k * p);
+        qt.iter_mut().zip(&pn).for_each(|(v, p)| *v += k * p);
+        if let Some(qo) = qo {
+            qo.iter_mut().zip(&pn).for_each(|(v, p)| *v += k * p);
+        }
     }
 
     /// Adam on the online weights with the clipped gradient and, in the same pass over each
@@ -237,21 +266,22 @@ fn adam_tensor<const POLYAK: bool>(a: &Adam, p: &mut [f32], t: &mut [f32], m: &m
     }
 }
 
-/// The backward pass over the transitions head `e`'s bootstrap mask keeps (`keep`, of `bsz`). A
-/// transition outside the mask has an all-zero gradient row, so leaving it out of the backward
-/// GEMMs drops exact zeros and changes no bit of the result (`dropping_masked_rows_changes_no_bit`)
-/// while saving a fifth of the backward work at p = 0.8.
+/// The backward pass over the rows `keep` of the `n` the forward pass ran (`acts` and the gradient
+/// rows `g`): those head `e`'s bootstrap mask keeps. A transition outside the mask has an all-zero
+/// gradient row, so leaving it out of the backward GEMMs drops exact zeros and changes no bit of
+/// the result (`dropping_masked_rows_changes_no_bit`). Each head runs only the transitions it reads
+/// (`td::head_reads`), so `keep` is every row unless some transition is kept by no head.
 fn backward_kept(
     p: &HeadParams,
     d: &[(usize, usize); LAYERS],
     acts: &[Vec<f32>; LAYERS],
-    g: &[f32],
+    g: Vec<f32>,
     keep: &[usize],
-    bsz: usize,
+    n: usize,
     grads: &mut HeadParams,
 ) {
-    if keep.len() == bsz {
-        return head_backward(p, d, acts, g.to_vec(), bsz, grads);
+    if keep.len() == n {
+        return head_backward(p, d, acts, g, n, grads);
     }
     if keep.is_empty() {
         grads.w.iter_mut().chain(grads.b.iter_mut()).for_each(|v| v.fill(0.0));
@@ -259,22 +289,52 @@ fn backward_kept(
     }
     let a_n = d[LAYERS - 1].1;
     let kept: [Vec<f32>; LAYERS] = std::array::from_fn(|l| gather(&acts[l], keep, d[l].0));
-    head_backward(p, d, &kept, gather(g, keep, a_n), keep.len(), grads);
+    head_backward(p, d, &kept, gather(&g, keep, a_n), keep.len(), grads);
 }
 
-/// What every head's pass of a step reads: the online network's input (the states, then the next
-/// states of `rows.online`) and the target network's (the next states of `rows.target`).
+/// What one head's pass of a step reads: the online network's input (the states of the head's own
+/// rows, then the next states of `online_rows`) and the target network's (the next states of
+/// `target_rows`). Every row list is in batch order.
 struct Inputs {
+    /// The transitions the head reads (`td::head_rows`).
+    own: Vec<usize>,
     online: Vec<f32>,
     target: Vec<f32>,
-    rows: td::NextRows,
+    /// `td::next_rows`' online rows among `own`.
+    online_rows: Vec<usize>,
+    /// `td::next_rows`' target rows among `own`.
+    target_rows: Vec<usize>,
+}
+
+impl Inputs {
+    /// The inputs of a head that reads the transitions `own` (`d0` numbers per state).
+    fn of_head(batch: &TrainBatch, rows: &td::NextRows, own: Vec<usize>, d0: usize) -> Inputs {
+        let mut read = vec![false; batch.len()];
+        own.iter().for_each(|&i| read[i] = true);
+        let among = |v: &[usize]| -> Vec<usize> { v.iter().copied().filter(|&i| read[i]).collect() };
+        let (online_rows, target_rows) = (among(&rows.online), among(&rows.target));
+        Inputs {
+            online: [
+                gather(&batch.states, &own, d0),
+                gather(&batch.next_states, &online_rows, d0),
+            ]
+            .concat(),
+            target: gather(&batch.next_states, &target_rows, d0),
+            own,
+            online_rows,
+            target_rows,
+        }
+    }
 }
 
 /// Rows `rows` of the row-major `v` (rows of `w` numbers), in that order.
 fn gather(v: &[f32], rows: &[usize], w: usize) -> Vec<f32> {
-    rows.iter()
-        .flat_map(|&i| v[i * w..(i + 1) * w].iter().copied())
-        .collect()
+    // Row copies, not a flattened iterator (which did not vectorise: 4% of an update).
+    let mut out = Vec::with_capacity(rows.len() * w);
+    for &i in rows {
+        out.extend_from_slice(&v[i * w..(i + 1) * w]);
+    }
+    out
 }
 
 /// `compact`'s rows put back at `rows` of a `[bsz, w]` buffer; rows not run hold 0, which no
@@ -342,11 +402,12 @@ impl Native {
 mod tests {
     use super::*;
 
-    /// Running the networks on only the next states the target reads (`td::next_rows`) gives every
-    /// head the TD errors, loss, gradient and Q-values of running them on the whole batch, to the
-    /// bit, in each target mode, with terminals and next states where one action is allowed.
+    /// Running each head on only the transitions it reads (`td::head_reads`) and the next states
+    /// the target reads (`td::next_rows`) gives the TD errors and Q-values of every pair read, and
+    /// the loss and gradient, of running it on the whole batch, to the bit, in each target mode,
+    /// with terminals, next states where one action is allowed, and transitions no head keeps.
     #[test]
-    fn skipping_next_rows_changes_no_bit() {
+    fn skipping_rows_changes_no_bit() {
         use crate::td::TargetMode;
         let cfg = NetConfig {
             prior_scale: 0.3,
@@ -366,6 +427,17 @@ mod tests {
                 }
             })
             .collect();
+        // Head 3 keeps about four in five; three transitions are kept by no head.
+        batch.masks = (0..48)
+            .map(|i| {
+                if i % 17 == 5 {
+                    0
+                } else {
+                    (rng.gen::<u16>() & 0x3ff) | ((i % 5 != 0) as u16 * 8)
+                }
+            })
+            .collect();
+        let heads = cfg.heads;
         for mode in [TargetMode::Baseline, TargetMode::Double, TargetMode::Bounded] {
             let pass = Pass {
                 cfg,
@@ -376,27 +448,30 @@ mod tests {
             let rows = td::next_rows(mode, &batch);
             assert!(rows.target.len() < batch.len(), "{mode:?}: the batch has terminals");
             let all: Vec<usize> = (0..batch.len()).collect();
-            let inputs = |rows: td::NextRows| Inputs {
-                online: [
-                    batch.states.as_slice(),
-                    &gather(&batch.next_states, &rows.online, cfg.obs_dim),
-                ]
-                .concat(),
-                target: gather(&batch.next_states, &rows.target, cfg.obs_dim),
-                rows,
-            };
+            let own = td::head_rows(&batch.masks, 3, heads);
+            assert!(own.len() < batch.len() && own.contains(&5), "{mode:?}: {own:?}");
             let full = td::NextRows {
                 target: all.clone(),
-                online: if mode.uses_online_next() { all } else { Vec::new() },
+                online: if mode.uses_online_next() {
+                    all.clone()
+                } else {
+                    Vec::new()
+                },
             };
             let bits = |v: &[f32]| -> Vec<u32> { v.iter().map(|x| x.to_bits()).collect() };
             let run = |inputs: &Inputs| {
                 let mut h = net.heads[3].clone();
                 let s = h.learn(3, &pass, inputs, &batch);
                 let g: Vec<u32> = h.grads.w.iter().chain(&h.grads.b).flat_map(|g| bits(g)).collect();
-                (bits(&s.tds), s.loss.to_bits(), s.sq.to_bits(), bits(&s.q_taken), g)
+                let read = |v: &[f32]| -> Vec<u32> { own.iter().map(|&i| v[i].to_bits()).collect() };
+                (read(&s.tds), s.loss.to_bits(), s.sq.to_bits(), read(&s.q_taken), g)
             };
-            assert_eq!(run(&inputs(rows)), run(&inputs(full)), "{mode:?}");
+            let d0 = cfg.obs_dim;
+            assert_eq!(
+                run(&Inputs::of_head(&batch, &rows, own.clone(), d0)),
+                run(&Inputs::of_head(&batch, &full, all.clone(), d0)),
+                "{mode:?}"
+            );
         }
     }
 
@@ -419,7 +494,7 @@ mod tests {
             }
             let (mut full, mut kept) = (net.heads[0].grads.clone(), net.heads[0].grads.clone());
             head_backward(&net.heads[0].online, &d, &acts, g.clone(), bsz, &mut full);
-            backward_kept(&net.heads[0].online, &d, &acts, &g, &keep, bsz, &mut kept);
+            backward_kept(&net.heads[0].online, &d, &acts, g.clone(), &keep, bsz, &mut kept);
             let bits = |h: &HeadParams| -> Vec<u32> { h.w.iter().chain(&h.b).flatten().map(|v| v.to_bits()).collect() };
             assert_eq!(bits(&full), bits(&kept), "batch {bsz}, {} rows kept", keep.len());
         }
