@@ -181,7 +181,8 @@ fn every_dependency_is_declared_once_in_the_workspace() {
 
 /// The workspace's resolved dependency graph: package name → the names it depends on for building
 /// (normal and build dependencies; dev-dependencies never reach a user's build).
-fn dependency_graph() -> BTreeMap<String, BTreeSet<String>> {
+/// `cargo metadata` for this workspace on the host platform.
+fn metadata() -> serde_json::Value {
     let rustc = Command::new("rustc").arg("-vV").output().expect("run rustc -vV");
     let host = String::from_utf8(rustc.stdout).unwrap();
     let host = host
@@ -198,7 +199,11 @@ fn dependency_graph() -> BTreeMap<String, BTreeSet<String>> {
         "cargo metadata: {}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let m: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn dependency_graph() -> BTreeMap<String, BTreeSet<String>> {
+    let m = metadata();
     let name_of: BTreeMap<&str, &str> = m["packages"]
         .as_array()
         .unwrap()
@@ -284,6 +289,112 @@ fn eval_and_python_build_on_pure_crates_only() {
     }
     check(
         "eval or the Python module builds on a process crate or a network stack",
+        bad,
+    );
+}
+
+/// The files of a target's module tree: its root and every `mod name;` it declares, recursively.
+fn module_tree(root_file: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut queue = VecDeque::from([root_file.to_path_buf()]);
+    while let Some(f) = queue.pop_front() {
+        let Ok(text) = std::fs::read_to_string(&f) else {
+            continue;
+        };
+        let stem = f.file_stem().unwrap().to_string_lossy().to_string();
+        // `main.rs`, `lib.rs` and `mod.rs` declare modules beside them; `a.rs` declares them in `a/`.
+        let dir = match stem.as_str() {
+            "main" | "lib" | "mod" => f.parent().unwrap().to_path_buf(),
+            _ => f.with_extension(""),
+        };
+        for l in text.lines() {
+            let l = l.trim_start_matches("pub ").trim_start_matches("pub(crate) ");
+            if let Some(name) = l.strip_prefix("mod ").and_then(|r| r.strip_suffix(';')) {
+                for cand in [dir.join(format!("{name}.rs")), dir.join(name).join("mod.rs")] {
+                    if cand.is_file() {
+                        queue.push_back(cand);
+                    }
+                }
+            }
+        }
+        out.push(f);
+    }
+    out
+}
+
+#[test]
+fn no_tests_hide_in_targets_built_without_their_harness() {
+    // `test = false` saves `cargo test` a compile and a link of a binary, but a test written in
+    // such a target would never run: refuse one.
+    let m = metadata();
+    let mut bad = Vec::new();
+    for t in m["packages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|p| p["source"].is_null())
+    {
+        for target in t["targets"].as_array().unwrap() {
+            if target["test"].as_bool() != Some(false) {
+                continue;
+            }
+            for f in module_tree(Path::new(target["src_path"].as_str().unwrap())) {
+                let text = std::fs::read_to_string(&f).unwrap();
+                if text.contains("#[test]") || text.contains("#[cfg(test)]") {
+                    bad.push(format!("{} (target {})", f.display(), target["name"]));
+                }
+            }
+        }
+    }
+    check(
+        "a target built with `test = false` holds tests that `cargo test` would never run",
+        bad,
+    );
+}
+
+/// Each package's features (`name vX.Y.Z` → features) as `cargo tree ARGS` resolves them.
+fn resolved_features(args: &[&str]) -> BTreeMap<String, BTreeSet<String>> {
+    let out = Command::new(env!("CARGO"))
+        .arg("tree")
+        .args(args)
+        .args(["--prefix", "none", "--format", "{p}|{f}"])
+        .current_dir(root())
+        .output()
+        .expect("run cargo tree");
+    assert!(
+        out.status.success(),
+        "cargo tree: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut m: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+    for l in String::from_utf8(out.stdout).unwrap().lines() {
+        let Some((pkg, features)) = l.split_once('|') else {
+            continue;
+        };
+        // `name v1.2.3 (/path)` for a workspace member: the name and version are the key.
+        let key = pkg.split(" (").next().unwrap().to_string();
+        let f = features.trim_end_matches(" (*)");
+        m.entry(key)
+            .or_default()
+            .extend(f.split(',').filter(|s| !s.is_empty()).map(String::from));
+    }
+    m
+}
+
+#[test]
+fn the_wheel_resolves_its_dependencies_as_the_tests_do() {
+    // maturin builds the Python package alone; where a dependency resolves with other features
+    // than in `cargo test --workspace`, the wheel recompiles it and everything above it.
+    let tests = resolved_features(&["--workspace", "--edges", "normal,dev"]);
+    let wheel = resolved_features(&["--package", "ubrl-python", "--edges", "normal"]);
+    assert!(wheel.len() > 50, "cargo tree listed {} packages", wheel.len());
+    let bad = wheel
+        .iter()
+        .filter(|(p, f)| tests.get(*p) != Some(f))
+        .map(|(p, f)| format!("{p}: the wheel {f:?}, the tests {:?}", tests.get(p)))
+        .collect();
+    check(
+        "the wheel's dependencies resolve with other features than the tests' (name them in python/Cargo.toml)",
         bad,
     );
 }
