@@ -7,8 +7,13 @@
 use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair};
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::Mutex;
 use std::time::Duration;
-use ubrl_tests::{bin, tmp, Proc};
+use ubrl_tests::{assert_no_leftovers, bin, iceoryx2_artefacts, tmp, Proc};
+
+/// One test at a time: each checks that its servers left no iceoryx2 artefact behind, which the
+/// other's running servers would spoil.
+static SERIAL: Mutex<()> = Mutex::new(());
 
 /// A CA and, signed by it, a certificate for `localhost` / 127.0.0.1 (expired when `expired`).
 struct Pki {
@@ -87,6 +92,8 @@ fn tls_refused(json: &str) -> u64 {
 
 #[test]
 fn wrong_ca_expired_certificate_and_plaintext_are_refused_and_counted() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
     let dir = tmp("tls-refusals");
     let good = pki(&dir, "good", false);
     let other = pki(&dir, "other", false);
@@ -138,12 +145,18 @@ fn wrong_ca_expired_certificate_and_plaintext_are_refused_and_counted() {
         log.contains("CertExpired") || log.to_lowercase().contains("expired"),
         "{log}"
     );
-    drop(server);
+    // Stopped, not killed, so that it removes its shared memory.
+    server.signal(libc::SIGTERM);
+    let (st, log) = server.wait(Duration::from_secs(20));
+    assert!(st.success(), "{log}");
+    assert_no_leftovers(&before);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
 fn a_token_never_leaves_loopback_in_clear_text() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
     let dir = tmp("tls-cleartext");
     // A client: refused before connecting (the address is unroutable, so a connect would hang).
     let out = Command::new(bin("actor"))
@@ -203,5 +216,6 @@ fn a_token_never_leaves_loopback_in_clear_text() {
     r.signal(libc::SIGTERM);
     let (st, log) = r.wait(Duration::from_secs(20));
     assert!(st.success(), "{log}");
+    assert_no_leftovers(&before);
     let _ = std::fs::remove_dir_all(&dir);
 }
