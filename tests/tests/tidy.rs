@@ -398,3 +398,35 @@ fn the_wheel_resolves_its_dependencies_as_the_tests_do() {
         bad,
     );
 }
+
+#[test]
+fn the_crates_built_unoptimised_run_only_at_build_time() {
+    // `[profile.dev.package]` puts build-time crates at opt-level 0; one that a test or binary
+    // also runs would make the tests slower without anyone noticing.
+    let manifest = std::fs::read_to_string(root().join("Cargo.toml")).unwrap();
+    let section = manifest
+        .split("[profile.dev.package]")
+        .nth(1)
+        .expect("Cargo.toml has a [profile.dev.package] table");
+    let section = section.split("\n[").next().unwrap();
+    let unoptimised: Vec<&str> = section
+        .lines()
+        .filter(|l| l.replace(' ', "").ends_with("={opt-level=0}"))
+        .map(|l| l.split('=').next().unwrap().trim())
+        .collect();
+    assert!(
+        unoptimised.len() > 10,
+        "read {unoptimised:?} from [profile.dev.package]"
+    );
+    let runtime = resolved_features(&["--workspace", "--edges", "normal,dev,no-proc-macro"]);
+    let names: BTreeSet<&str> = runtime.keys().map(|k| k.split(' ').next().unwrap()).collect();
+    let bad = unoptimised
+        .iter()
+        .filter(|c| names.contains(*c))
+        .map(|c| format!("{c} is built at opt-level 0 but also runs in the tests or the binaries"))
+        .collect();
+    check(
+        "a crate in [profile.dev.package] at opt-level 0 is not a build-time crate",
+        bad,
+    );
+}
