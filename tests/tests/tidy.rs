@@ -179,8 +179,6 @@ fn every_dependency_is_declared_once_in_the_workspace() {
     );
 }
 
-/// The workspace's resolved dependency graph: package name → the names it depends on for building
-/// (normal and build dependencies; dev-dependencies never reach a user's build).
 /// `cargo metadata` for this workspace on the host platform.
 fn metadata() -> serde_json::Value {
     let rustc = Command::new("rustc").arg("-vV").output().expect("run rustc -vV");
@@ -202,6 +200,8 @@ fn metadata() -> serde_json::Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
+/// The workspace's resolved dependency graph: package name → the names it depends on for building
+/// (normal and build dependencies; dev-dependencies never reach a user's build).
 fn dependency_graph() -> BTreeMap<String, BTreeSet<String>> {
     let m = metadata();
     let name_of: BTreeMap<&str, &str> = m["packages"]
