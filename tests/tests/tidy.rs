@@ -187,17 +187,30 @@ fn metadata() -> serde_json::Value {
         .lines()
         .find_map(|l| l.strip_prefix("host: "))
         .expect("rustc names its host");
+    serde_json::from_slice(&cargo(&[
+        "metadata",
+        "--format-version",
+        "1",
+        "--filter-platform",
+        host,
+    ]))
+    .unwrap()
+}
+
+/// The stdout of `cargo ARGS` in the workspace, which must succeed.
+fn cargo(args: &[&str]) -> Vec<u8> {
     let out = Command::new(env!("CARGO"))
-        .args(["metadata", "--format-version", "1", "--filter-platform", host])
+        .args(args)
         .current_dir(root())
         .output()
-        .expect("run cargo metadata");
+        .unwrap_or_else(|e| panic!("run cargo {}: {e}", args[0]));
     assert!(
         out.status.success(),
-        "cargo metadata: {}",
+        "cargo {}: {}",
+        args[0],
         String::from_utf8_lossy(&out.stderr)
     );
-    serde_json::from_slice(&out.stdout).unwrap()
+    out.stdout
 }
 
 /// The workspace's resolved dependency graph: package name → the names it depends on for building
@@ -354,20 +367,9 @@ fn no_tests_hide_in_targets_built_without_their_harness() {
 
 /// Each package's features (`name vX.Y.Z` → features) as `cargo tree ARGS` resolves them.
 fn resolved_features(args: &[&str]) -> BTreeMap<String, BTreeSet<String>> {
-    let out = Command::new(env!("CARGO"))
-        .arg("tree")
-        .args(args)
-        .args(["--prefix", "none", "--format", "{p}|{f}"])
-        .current_dir(root())
-        .output()
-        .expect("run cargo tree");
-    assert!(
-        out.status.success(),
-        "cargo tree: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let tree = [&["tree"], args, &["--prefix", "none", "--format", "{p}|{f}"]].concat();
     let mut m: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
-    for l in String::from_utf8(out.stdout).unwrap().lines() {
+    for l in String::from_utf8(cargo(&tree)).unwrap().lines() {
         let Some((pkg, features)) = l.split_once('|') else {
             continue;
         };
