@@ -19,7 +19,9 @@
 # UBRL_TB=off writes no curves. UBRL_TLS_DIR=DIR (from deploy/tls/make-certs.sh): every gRPC link
 # over TLS with DIR's token, as across machines. Evaluation follows training: each stage is
 # evaluated as it is written, on the CPU time training leaves idle; UBRL_EVAL_FOLLOW=off evaluates
-# only once training is done.
+# only once training is done. The replay service and the actors run at nice UBRL_HELPER_NICE (10,
+# 0..19): they are ahead of the learner (the replay's rate limiter holds them), so they can wait for
+# a core, while the learner's two workers, preempted mid-update, each hold up the other.
 set -euo pipefail
 
 cd "$(dirname "$0")/.."
@@ -34,6 +36,10 @@ case $PRESET in
   open) FRAMES=20000; RUN=open; EPISODES=300; SCENARIO=() ;;
   *) echo "run-local.sh: unknown preset $PRESET (quick, paper or open)" >&2; exit 2 ;;
 esac
+HELPER_NICE=${UBRL_HELPER_NICE:-10}
+if ! [[ $HELPER_NICE =~ ^[0-9]+$ ]] || (( HELPER_NICE > 19 )); then
+  echo "run-local.sh: UBRL_HELPER_NICE must be 0..19, not '$HELPER_NICE'" >&2; exit 2
+fi
 STAGE_EVERY=""
 CONFIG=()
 PLACE=()
@@ -128,7 +134,7 @@ else
   # from the run config (so actors cannot outrun the learner).
   RCFG=$LOGS/replay.toml
   "$BIN/learner" replay-config --run "$RUN" --runs-dir "$RUNS_DIR" --frames "$FRAMES" "${CONFIG[@]}" "${SCENARIO[@]}" >"$RCFG"
-  "$BIN/replay" serve --config "$RCFG" --grpc-addr "127.0.0.1:$REPLAY_PORT" --ipc-service "$IPC" \
+  nice -n "$HELPER_NICE" "$BIN/replay" serve --config "$RCFG" --grpc-addr "127.0.0.1:$REPLAY_PORT" --ipc-service "$IPC" \
     "${METRICS[@]}" "${TLS_SERVER[@]}" >"$LOGS/replay.log" 2>&1 &
   PIDS+=($!)
   wait_for "$LOGS/replay.log" "replay ready" 30 "${PIDS[0]}" "$LOGS/replay.log"
@@ -143,7 +149,7 @@ else
   ACTORS=()
   for i in $(seq 0 $(( N - 1 ))); do
     TB=(); [[ $ACTOR_TB == 1 ]] && TB=(--tb-dir "$RUN_DIR/tb/actor-$i")
-    "$BIN/actor" --id "$i" --learner "$HOST:$LEARNER_PORT" --ipc-service "$IPC" "${TB[@]}" "${TLS_CLIENT[@]}" \
+    nice -n "$HELPER_NICE" "$BIN/actor" --id "$i" --learner "$HOST:$LEARNER_PORT" --ipc-service "$IPC" "${TB[@]}" "${TLS_CLIENT[@]}" \
       >"$LOGS/actor-$i.log" 2>&1 &
     ACTORS+=($!)
   done

@@ -51,7 +51,7 @@ pub(super) struct Learned {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum BackendKind {
-    /// Hand-written kernels over `matrixmultiply` (the CPU's fastest).
+    /// Hand-written kernels over `gemm` and `matrixmultiply` (the CPU's fastest).
     #[default]
     Native,
     /// candle-nn layers, candle autograd, on the CPU or a CUDA device.

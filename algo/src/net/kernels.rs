@@ -1,4 +1,4 @@
-//! The ensemble's arithmetic: dense layers over `matrixmultiply` GEMMs (strided, so every
+//! The ensemble's arithmetic: dense layers over `gemm` and `matrixmultiply` GEMMs (strided, so every
 //! transpose is free), a register-tiled inference path that gives each row the same bits alone or
 //! in a batch, forward and backward passes of one head, and a vectorised sum of squares.
 
@@ -164,7 +164,16 @@ fn bias_relu(z: &mut [f32], bias: &[f32], relu: bool) {
     }
 }
 
-/// `c[m×n] = a[m×k]·b[k×n] (+ c if accumulate)`, with explicit strides so transposes cost nothing.
+/// `c[m×n] = a[m×k]·b[k×n]`, with explicit strides so transposes cost nothing.
+///
+/// Every output is one FMA chain over `k` in order, from zero, whichever library computes it
+/// (`gemm_is_one_fma_chain_per_output`, for depths up to 256 as the networks have), so the choice
+/// below changes no bit. The products with a row-major `a` go to the `gemm` crate, which on the
+/// learner's small row counts packs less than `matrixmultiply` (forward passes and `dX`: about a
+/// sixth more updates per second, docs/experiments.md, session 21), except where it would take
+/// its dot-product paths, which sum in another order: `b` read transposed with one row, or with
+/// at most 256 outputs. The weight gradient (`a` read transposed) stays on `matrixmultiply`,
+/// which is faster there.
 #[allow(clippy::too_many_arguments)]
 fn gemm(
     m: usize,
@@ -179,6 +188,33 @@ fn gemm(
     c: &mut [f32],
 ) {
     debug_assert!(c.len() >= m * n);
+    if csa == 1 && (csb == 1 || (m > 1 && m * n > 256)) {
+        // SAFETY: as below; this computes c = 0·c + 1·a·b without reading c.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                c.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                a.as_ptr(),
+                csa as isize,
+                rsa as isize,
+                b.as_ptr(),
+                csb as isize,
+                rsb as isize,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            )
+        }
+        return;
+    }
     // SAFETY: the slices cover every element the strides address (checked by the callers' shapes),
     // and `c` does not alias `a` or `b`.
     unsafe {
@@ -284,4 +320,62 @@ pub(super) fn sum_sq(v: &[f32]) -> f64 {
     }
     let tail: f64 = chunks.remainder().iter().map(|&x| (x as f64) * (x as f64)).sum();
     lanes.iter().map(|&l| l as f64).sum::<f64>() + tail
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// The reference `c[r, j] = Σ_p a(r, p)·b(p, j)`: each output one `mul_add` chain over `p` in
+    /// order, from zero.
+    fn chain(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: impl Fn(usize, usize) -> f32,
+        b: impl Fn(usize, usize) -> f32,
+    ) -> Vec<f32> {
+        let mut c = vec![0f32; m * n];
+        for r in 0..m {
+            for j in 0..n {
+                c[r * n + j] = (0..k).fold(0f32, |z, p| a(r, p).mul_add(b(p, j), z));
+            }
+        }
+        c
+    }
+
+    /// The three products of a pass (forward `x·W`, `dX = g·Wᵀ`, `dW = xᵀ·g`) give the reference's
+    /// bits at every layer shape of the default network and of a small one, from no row and one row
+    /// up, with the zeros ReLU leaves in the inputs: which library computes a product changes no
+    /// result.
+    #[test]
+    fn gemm_is_one_fma_chain_per_output() {
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let rows = [
+            0usize, 1, 2, 3, 4, 5, 7, 8, 9, 15, 16, 17, 31, 33, 40, 51, 64, 65, 90, 128, 129, 256,
+        ];
+        let layers = [(19usize, 256usize), (256, 256), (256, 8), (16, 64), (64, 64), (64, 8)];
+        let bits = |v: &[f32]| -> Vec<u32> { v.iter().map(|x| x.to_bits()).collect() };
+        for &(i, o) in &layers {
+            let w: Vec<f32> = (0..i * o).map(|_| rng.gen_range(-0.5..0.5)).collect();
+            for &m in &rows {
+                let x: Vec<f32> = (0..m * i).map(|_| rng.gen_range(-1f32..1.0).max(0.0)).collect();
+                let g: Vec<f32> = (0..m * o).map(|_| rng.gen_range(-1.0..1.0)).collect();
+                let mut c = vec![f32::NAN; m * o];
+                gemm(m, i, o, &x, i, 1, &w, o, 1, &mut c);
+                let want = chain(m, i, o, |r, p| x[r * i + p], |p, j| w[p * o + j]);
+                assert_eq!(bits(&c), bits(&want), "forward {m}×{i}·{i}×{o}");
+                let mut c = vec![f32::NAN; m * i];
+                gemm(m, o, i, &g, o, 1, &w, 1, o, &mut c);
+                let want = chain(m, o, i, |r, p| g[r * o + p], |p, j| w[j * o + p]);
+                assert_eq!(bits(&c), bits(&want), "dX {m}×{o}·({i}×{o})ᵀ");
+                let mut c = vec![f32::NAN; i * o];
+                gemm(i, m, o, &x, 1, i, &g, o, 1, &mut c);
+                let want = chain(i, m, o, |r, p| x[p * i + r], |p, j| g[p * o + j]);
+                assert_eq!(bits(&c), bits(&want), "dW ({m}×{i})ᵀ·{m}×{o}");
+            }
+        }
+    }
 }

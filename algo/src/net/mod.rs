@@ -1,6 +1,6 @@
 //! The ten-head ensemble Q-network (paper section III.C / IV.B.5) and its update, on one of two
 //! backends behind one interface (`backend`): `native` (the default), forward and backward passes
-//! written out over `matrixmultiply` GEMMs (strided, so every transpose is free), heads in
+//! written out over strided GEMMs (`gemm` and `matrixmultiply`, so every transpose is free), heads in
 //! parallel; and `candle`, the heads built from candle-nn `Linear` layers over a `VarMap` named as
 //! the checkpoint, its loss from candle ops and autograd, on the CPU or a CUDA device. Both use an
 //! Adam whose moments we own (so they go into checkpoints). The checkpoint is one safetensors

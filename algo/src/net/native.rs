@@ -1,6 +1,7 @@
-//! The native backend: each head's forward and backward passes written out over `matrixmultiply`
-//! GEMMs (`kernels`) on the rows its results are read at, heads in parallel on rayon, and Adam as
-//! one fused loop over each head's weights. The default, and on a CPU the fastest (README, "Learner backends").
+//! The native backend: each head's forward and backward passes written out over GEMMs
+//! (`kernels`) on the rows its results are read at, heads in parallel on rayon, and Adam as one
+//! fused loop over each head's weights. The default, and on a CPU the fastest (README, "Learner
+//! backends").
 
 use super::backend::{Backend, Learned};
 use super::kernels::{add_prior, head_backward, head_forward, infer_rows, sum_sq};
