@@ -98,10 +98,13 @@ cleanup() {
   local code=$?
   trap - INT TERM EXIT
   for p in "${PIDS[@]}"; do kill -TERM "$p" 2>/dev/null || true; done
-  for _ in $(seq 50); do
+  # An actor stopped by a signal keeps trying to deliver what it holds for up to 15 s
+  # (actor::SIGNAL_GRACE); killed before that, it leaves its iceoryx2 segments in /dev/shm.
+  for i in $(seq 200); do
     local alive=0
     for p in "${PIDS[@]}"; do kill -0 "$p" 2>/dev/null && alive=1; done
     [[ $alive == 0 ]] && break
+    (( i == 20 )) && echo "run-local.sh: waiting for the actors to stop (up to 15 s)" >&2
     sleep 0.1
   done
   for p in "${PIDS[@]}"; do kill -KILL "$p" 2>/dev/null || true; done
