@@ -4,36 +4,49 @@
 //! loopback gRPC, then every `eval` step the preset runs (held-out worlds included) and REPORT.md.
 
 use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::Command;
+use std::process::{Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
 use tfevents::{event_files, read_scalars, Scalar};
 use ubrl_tests::{assert_no_leftovers, bin, free_port, iceoryx2_artefacts, tiny_run_config, tmp};
 
-#[test]
-fn the_paper_preset_runs_end_to_end_on_a_tiny_budget() {
-    let before = iceoryx2_artefacts();
-    let dir = tmp("run-local");
-    let bins = bin("learner").parent().unwrap().to_path_buf();
-    for b in ["replay", "actor", "eval"] {
+/// The tests compare /dev/shm before and after, so they run one at a time.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+/// `deploy/run-local.sh` with this test run's binaries and its own ports, service and runs folder.
+fn script(dir: &Path, name: &str, args: &[&str]) -> Command {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    for b in ["learner", "replay", "actor", "eval"] {
         bin(b);
     }
-    let run_cfg = tiny_run_config(&dir);
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
-    let out = Command::new("bash")
-        .arg(root.join("deploy/run-local.sh"))
-        .args(["1", "--preset", "paper", "--frames", "2000", "--stage-every", "1000"])
-        .args(["--episodes", "40", "--run", "tiny", "--backend", "candle", "--config"])
-        .arg(&run_cfg)
-        .env("UBRL_BIN_DIR", &bins)
+    let mut c = Command::new("bash");
+    c.arg(root.join("deploy/run-local.sh"))
+        .args(args)
+        .env("UBRL_BIN_DIR", bin("learner").parent().unwrap())
         .env("UBRL_RUNS_DIR", dir.join("runs"))
         .env("UBRL_REPLAY_PORT", free_port().to_string())
         .env("UBRL_LEARNER_PORT", free_port().to_string())
-        .env(
-            "UBRL_IPC_SERVICE",
-            format!("ubrl/test/{}/run-local", std::process::id()),
-        )
-        .output()
-        .unwrap();
+        .env("UBRL_IPC_SERVICE", format!("ubrl/test/{}/{name}", std::process::id()));
+    c
+}
+
+#[test]
+fn the_paper_preset_runs_end_to_end_on_a_tiny_budget() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
+    let dir = tmp("run-local");
+    let run_cfg = tiny_run_config(&dir);
+    let out = script(
+        &dir,
+        "run-local",
+        &["1", "--preset", "paper", "--frames", "2000", "--stage-every", "1000"],
+    )
+    .args(["--episodes", "40", "--run", "tiny", "--backend", "candle", "--config"])
+    .arg(&run_cfg)
+    .output()
+    .unwrap();
     let log = format!(
         "{}\n{}",
         String::from_utf8_lossy(&out.stdout),
@@ -92,6 +105,46 @@ fn the_paper_preset_runs_end_to_end_on_a_tiny_budget() {
     check_curves(&run);
     std::fs::remove_dir_all(&dir).unwrap();
     assert_no_leftovers(&before);
+}
+
+/// Stopped by SIGTERM (as by Ctrl-C) while two actors push, the script stops every child and
+/// leaves no iceoryx2 segment behind, without the dead-node cleanup `assert_no_leftovers` does
+/// first: the actors get their signal grace to stop (killed during it, an actor left its segments).
+#[test]
+fn a_stopped_run_leaves_no_shared_memory_behind() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
+    let dir = tmp("run-local-stopped");
+    let run_cfg = tiny_run_config(&dir);
+    let mut child = script(
+        &dir,
+        "run-local-stopped",
+        &["2", "--preset", "paper", "--frames", "500000", "--run", "stopped"],
+    )
+    .arg("--config")
+    .arg(&run_cfg)
+    .env("UBRL_EVAL_FOLLOW", "off")
+    .stdout(Stdio::piped())
+    .stderr(Stdio::null())
+    .spawn()
+    .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let training = lines.by_ref().map_while(Result::ok).find(|l| {
+        l.strip_prefix("frames ")
+            .and_then(|r| r.split('/').next()?.parse::<u64>().ok())
+            .is_some_and(|f| f >= 3000)
+    });
+    assert!(training.is_some(), "the run never reached 3,000 frames");
+    // SAFETY: signalling the child this test started.
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGTERM) }, 0);
+    let t = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        assert!(t.elapsed() < Duration::from_secs(40), "the script did not stop");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let left: Vec<String> = iceoryx2_artefacts().difference(&before).cloned().collect();
+    assert!(left.is_empty(), "left behind: {left:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Every point of a process's curve, by tag.
