@@ -168,12 +168,12 @@ fn bias_relu(z: &mut [f32], bias: &[f32], relu: bool) {
 ///
 /// Every output is one FMA chain over `k` in order, from zero, whichever library computes it
 /// (`gemm_is_one_fma_chain_per_output`, for depths up to 256 as the networks have), so the choice
-/// below changes no bit. The products with a row-major `a` go to the `gemm` crate, which on the
-/// learner's small row counts packs less than `matrixmultiply` (forward passes and `dX`: about a
-/// sixth more updates per second, docs/experiments.md, session 21), except where it would take
-/// its dot-product paths, which sum in another order: `b` read transposed with one row, or with
-/// at most 256 outputs. The weight gradient (`a` read transposed) stays on `matrixmultiply`,
-/// which is faster there.
+/// below changes no bit. The products with a row-major `a` (forward passes and `dX`) go to the
+/// `gemm` crate, which on the learner's small row counts packs less than `matrixmultiply`
+/// (`learner bench` 1.04–1.18×, a distributed run's training about 6% shorter: docs/experiments.md,
+/// session 21), except where it would take its dot-product paths, which sum in another order: `b`
+/// read transposed with one row, or with at most 256 outputs. The weight gradient (`a` read
+/// transposed) stays on `matrixmultiply`, which is faster there.
 #[allow(clippy::too_many_arguments)]
 fn gemm(
     m: usize,
