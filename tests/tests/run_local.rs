@@ -5,7 +5,7 @@
 
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
@@ -15,8 +15,10 @@ use ubrl_tests::{assert_no_leftovers, bin, free_port, iceoryx2_artefacts, tiny_r
 /// The tests compare /dev/shm before and after, so they run one at a time.
 static SERIAL: Mutex<()> = Mutex::new(());
 
-/// `deploy/run-local.sh` with this test run's binaries and its own ports, service and runs folder.
-fn script(dir: &Path, name: &str, args: &[&str]) -> Command {
+/// `deploy/run-local.sh ARGS --config TINY` with this test run's binaries, its own ports and
+/// service, and the runs folder under the folder it returns (named `name`).
+fn script(name: &str, args: &[&str]) -> (Command, PathBuf) {
+    let dir = tmp(name);
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
     for b in ["learner", "replay", "actor", "eval"] {
         bin(b);
@@ -28,25 +30,24 @@ fn script(dir: &Path, name: &str, args: &[&str]) -> Command {
         .env("UBRL_RUNS_DIR", dir.join("runs"))
         .env("UBRL_REPLAY_PORT", free_port().to_string())
         .env("UBRL_LEARNER_PORT", free_port().to_string())
-        .env("UBRL_IPC_SERVICE", format!("ubrl/test/{}/{name}", std::process::id()));
-    c
+        .env("UBRL_IPC_SERVICE", format!("ubrl/test/{}/{name}", std::process::id()))
+        .arg("--config")
+        .arg(tiny_run_config(&dir));
+    (c, dir)
 }
 
 #[test]
 fn the_paper_preset_runs_end_to_end_on_a_tiny_budget() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let before = iceoryx2_artefacts();
-    let dir = tmp("run-local");
-    let run_cfg = tiny_run_config(&dir);
-    let out = script(
-        &dir,
+    let (mut cmd, dir) = script(
         "run-local",
         &["1", "--preset", "paper", "--frames", "2000", "--stage-every", "1000"],
-    )
-    .args(["--episodes", "40", "--run", "tiny", "--backend", "candle", "--config"])
-    .arg(&run_cfg)
-    .output()
-    .unwrap();
+    );
+    let out = cmd
+        .args(["--episodes", "40", "--run", "tiny", "--backend", "candle"])
+        .output()
+        .unwrap();
     let log = format!(
         "{}\n{}",
         String::from_utf8_lossy(&out.stdout),
@@ -114,20 +115,16 @@ fn the_paper_preset_runs_end_to_end_on_a_tiny_budget() {
 fn a_stopped_run_leaves_no_shared_memory_behind() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let before = iceoryx2_artefacts();
-    let dir = tmp("run-local-stopped");
-    let run_cfg = tiny_run_config(&dir);
-    let mut child = script(
-        &dir,
+    let (mut cmd, dir) = script(
         "run-local-stopped",
         &["2", "--preset", "paper", "--frames", "500000", "--run", "stopped"],
-    )
-    .arg("--config")
-    .arg(&run_cfg)
-    .env("UBRL_EVAL_FOLLOW", "off")
-    .stdout(Stdio::piped())
-    .stderr(Stdio::null())
-    .spawn()
-    .unwrap();
+    );
+    let mut child = cmd
+        .env("UBRL_EVAL_FOLLOW", "off")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
     let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
     let training = lines.by_ref().map_while(Result::ok).find(|l| {
         l.strip_prefix("frames ")
