@@ -207,6 +207,20 @@ impl Learner {
     /// Train on `items` (replay keys `keys`) with importance weights `weights`; returns the step's
     /// report (new priorities, loss, gradient norm, mean weight).
     pub fn update(&mut self, items: &[Transition], keys: &[u64], weights: &[f32]) -> Result<StepReport, TrainError> {
+        let rep = self.update_deferred(items, keys, weights)?;
+        self.net.settle()?;
+        Ok(rep)
+    }
+
+    /// [`update`](Self::update) with the optimizer step left to the next update
+    /// ([`Ensemble::step_deferred`]): a learner that trains update after update calls
+    /// `net.settle()` only before it reads the weights (to publish or to write a stage).
+    pub fn update_deferred(
+        &mut self,
+        items: &[Transition],
+        keys: &[u64],
+        weights: &[f32],
+    ) -> Result<StepReport, TrainError> {
         if keys.len() != items.len() || weights.len() != items.len() {
             return Err(TrainError::Config(format!(
                 "a batch of {} transitions with {} keys and {} weights",
@@ -225,7 +239,7 @@ impl Learner {
         self.tb
             .fill(items, weights, d, self.net.cfg.n_actions, bound, &mut self.next_counts)
             .map_err(TrainError::Config)?;
-        let rep = self.net.step(&self.tb)?;
+        let rep = self.net.step_deferred(&self.tb)?;
         // N_t counts training uses, or stored samples the first time they are trained (counted once
         // the update has succeeded).
         let samples = self.counts.config().count == CountWhat::Samples;

@@ -241,8 +241,9 @@ fn bench_updates(cfg: NetConfig, train: TrainConfig, batch: usize, nstep: bool, 
     Ok(n as f64 / dt)
 }
 
-/// Updates for `seconds`, feeding each report to `curve` when given (and adding the time spent in
-/// the curve's code to its clock): (updates, seconds taken).
+/// Updates for `seconds`, as `learner serve` runs them (each Adam step left to the next update's
+/// passes, `Ensemble::step_deferred`), feeding each report to `curve` when given (and adding the
+/// time spent in the curve's code to its clock): (updates, seconds taken).
 fn timed_updates(
     net: &mut Ensemble,
     batches: &[TrainBatch],
@@ -252,7 +253,7 @@ fn timed_updates(
     let t0 = Instant::now();
     let mut n = 0u64;
     while t0.elapsed() < Duration::from_secs_f64(seconds) {
-        let rep = net.step(&batches[n as usize % batches.len()])?;
+        let rep = net.step_deferred(&batches[n as usize % batches.len()])?;
         n += 1;
         if let Some((tb, spent)) = curve.as_mut() {
             let t = Instant::now();
@@ -268,6 +269,7 @@ fn timed_updates(
             **spent += t.elapsed();
         }
     }
+    net.settle()?;
     Ok((n, t0.elapsed().as_secs_f64()))
 }
 

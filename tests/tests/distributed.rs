@@ -749,9 +749,13 @@ fn metrics_endpoints_serve_the_documented_names_and_guard_their_address() {
         "ubrl_learner_batch_rows_total",
         "ubrl_learner_next_rows_total{network=\"target\"}",
         "ubrl_learner_next_rows_total{network=\"online\"}",
+        "ubrl_learner_publish_seconds_bucket",
     ] {
         assert!(l1.contains(name), "learner metrics lack {name}:\n{l1}");
     }
+    // Every subscriber is sent the whole online ensemble and count table each time.
+    let part = |p: &str| metric(&l1, &format!("ubrl_learner_weights_bytes{{part=\"{p}\"}}"));
+    assert!(part("ensemble") > 10_000.0 && part("counts") > 0.0, "{l1}");
     // Each network runs on at most the batch's next states, the online one on at most the target's.
     let rows = |label: &str| metric(&l1, &format!("ubrl_learner_next_rows_total{{network=\"{label}\"}}"));
     let batch_rows = metric(&l1, "ubrl_learner_batch_rows_total");

@@ -18,8 +18,11 @@ pub(super) trait Backend: Send + Sync {
     /// Q-values of every head, prior included, at `n` rows of `obs`: `[E][n·A]`.
     fn q_heads(&self, obs: &[f32], n: usize) -> Result<Vec<Vec<f32>>, NetError>;
     /// Forward passes, TD errors, every head's loss and its gradient, which the backend keeps for
-    /// [`apply`](Self::apply).
-    fn learn(&mut self, pass: &Pass, batch: &TrainBatch) -> Result<Learned, NetError>;
+    /// [`apply`](Self::apply). `first`, if given, is the previous update's optimizer step, not yet
+    /// applied: the backend applies it before this pass reads the weights, exactly as
+    /// [`apply`](Self::apply) would (the native backend head by head, in the task that then runs
+    /// the head's passes).
+    fn learn(&mut self, first: Option<&Adam>, pass: &Pass, batch: &TrainBatch) -> Result<Learned, NetError>;
     /// Adam on the online weights with the last gradient times `adam.scale`, then the Polyak target.
     fn apply(&mut self, adam: &Adam) -> Result<(), NetError>;
     /// target ← online (the hard copy every `target_every` updates).

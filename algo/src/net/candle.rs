@@ -222,7 +222,10 @@ impl Backend for CandleNet {
         Ok(out)
     }
 
-    fn learn(&mut self, pass: &Pass, batch: &TrainBatch) -> Result<Learned, NetError> {
+    fn learn(&mut self, first: Option<&Adam>, pass: &Pass, batch: &TrainBatch) -> Result<Learned, NetError> {
+        if let Some(adam) = first {
+            self.apply(adam)?;
+        }
         let (b, e) = (batch.len(), self.cfg.heads);
         let s = self.input(&batch.states, b)?;
         let s1 = self.input(&batch.next_states, b)?;
@@ -334,7 +337,7 @@ impl Backend for CandleNet {
 
 #[cfg(test)]
 mod tests {
-    use super::super::tests::{batch, cfg};
+    use super::super::tests::{batch, cfg, tensor_bits};
     use super::super::{identity_input, BackendKind, DeviceSpec, Ensemble, TrainConfig};
     use crate::td::TargetMode;
     use std::collections::HashMap;
@@ -463,14 +466,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("ensemble.safetensors");
         let probe = batch(32, 99).states;
-        let bits = |m: &HashMap<String, candle_core::Tensor>| {
-            let mut v: Vec<(String, Vec<u32>)> = m
-                .keys()
-                .map(|k| (k.clone(), flat(m, k).iter().map(|x| x.to_bits()).collect()))
-                .collect();
-            v.sort();
-            v
-        };
+        let bits = tensor_bits;
         // candle writes, native reads.
         let mut candle = on_candle(Ensemble::new(cfg(), train, 3).unwrap());
         for k in 0..4 {

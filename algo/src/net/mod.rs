@@ -160,6 +160,7 @@ struct Pass {
 }
 
 /// One Adam step's constants (bias correction folded into the step size).
+#[derive(Clone, Copy, Debug)]
 struct Adam {
     lr_t: f32,
     b1: f32,
@@ -254,6 +255,9 @@ pub struct Ensemble {
     pub train: TrainConfig,
     engine: Engine,
     pub updates: u64,
+    /// The last update's optimizer step, when [`step_deferred`](Self::step_deferred) left it for
+    /// the next update's passes; nothing reads the weights until [`settle`](Self::settle).
+    pending: Option<Adam>,
 }
 
 /// The backend an ensemble runs on (the enum keeps the native heads reachable for its tests).
@@ -279,10 +283,17 @@ impl Ensemble {
             train,
             engine,
             updates,
+            pending: None,
         }
     }
 
+    /// The backend, for reading: the weights it holds are the ensemble's only once no optimizer
+    /// step is pending.
     fn backend(&self) -> &dyn backend::Backend {
+        assert!(
+            self.pending.is_none(),
+            "the ensemble's weights were read with an optimizer step pending (call settle first)"
+        );
         match &self.engine {
             Engine::Native(n) => n,
             Engine::Candle(c) => c,
@@ -372,6 +383,16 @@ impl Ensemble {
 
     /// One TD update on `batch`; returns the loss, new priorities and the pre-clip gradient norm.
     pub fn step(&mut self, batch: &TrainBatch) -> Result<StepReport, NetError> {
+        let rep = self.step_deferred(batch)?;
+        self.settle()?;
+        Ok(rep)
+    }
+
+    /// [`step`](Self::step), leaving its Adam step (and the Polyak target's) to the next update,
+    /// which applies it head by head just before the head's passes read the weights, or to
+    /// [`settle`](Self::settle): the same arithmetic in the same order, without a parallel pass of
+    /// its own (`deferred_steps_change_no_bit`). Until then nothing may read the weights.
+    pub fn step_deferred(&mut self, batch: &TrainBatch) -> Result<StepReport, NetError> {
         let bsz = batch.len();
         self.check_batch(batch)?;
         let pass = Pass {
@@ -380,8 +401,10 @@ impl Ensemble {
             bounds: self.train.q_bounds,
             discounts: td::discounts(self.train.gamma, &batch.horizons, bsz),
         };
-        // Forward, TD errors and backward, then the global clip, then Adam and the Polyak target.
-        let learned = self.backend_mut().learn(&pass, batch)?;
+        // The previous update's Adam step if it is pending, forward, TD errors and backward, then
+        // the global clip, then this update's Adam and Polyak target (applied by the next update).
+        let first = self.pending.take();
+        let learned = self.backend_mut().learn(first.as_ref(), &pass, batch)?;
         let norm = learned.sq.sqrt();
         let scale = if norm > self.train.grad_clip {
             (self.train.grad_clip / norm) as f32
@@ -389,9 +412,10 @@ impl Ensemble {
             1.0
         };
         let adam = Adam::at(&self.train, self.updates + 1, scale);
-        self.backend_mut().apply(&adam)?;
+        self.pending = Some(adam);
         self.updates += 1;
         if adam.tau == 0.0 && self.updates.is_multiple_of(self.train.target_every) {
+            self.settle()?;
             self.backend_mut().copy_target()?;
         }
         let tds: Vec<&[f32]> = learned.tds.iter().map(Vec::as_slice).collect();
@@ -410,6 +434,15 @@ impl Ensemble {
             next_target_rows: learned.next_rows.0,
             next_online_rows: learned.next_rows.1,
         })
+    }
+
+    /// Apply the optimizer step [`step_deferred`](Self::step_deferred) left pending, if any: then the
+    /// weights are the ones [`step`](Self::step) would have left.
+    pub fn settle(&mut self) -> Result<(), NetError> {
+        match self.pending.take() {
+            Some(adam) => self.backend_mut().apply(&adam),
+            None => Ok(()),
+        }
     }
 
     /// The batch's optional columns must have one entry per transition where they are used.
@@ -491,6 +524,17 @@ mod tests {
         Ensemble::from_bytes(cfg(), TrainConfig::default(), 0, &bytes, Parts::Online).unwrap();
     }
 
+    /// Every tensor's bits, by name in name order (for comparing two ensembles exactly).
+    pub(super) fn tensor_bits(m: &std::collections::HashMap<String, candle_core::Tensor>) -> Vec<(String, Vec<u32>)> {
+        let flat = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let mut v: Vec<_> = m
+            .iter()
+            .map(|(k, t)| (k.clone(), flat(t).iter().map(|x| x.to_bits()).collect()))
+            .collect();
+        v.sort();
+        v
+    }
+
     pub(super) fn cfg() -> NetConfig {
         NetConfig {
             heads: 10,
@@ -517,6 +561,62 @@ mod tests {
             weights: (0..n).map(|_| rng.gen_range(0.2..1.0)).collect(),
             // Every action allowed: the default (bounded) target then computes Double DQN's.
             next_allowed: vec![0xff; n],
+        }
+    }
+
+    /// Leaving each Adam step to the next update's passes changes nothing: update by update the
+    /// same reports, and once settled the same weights, targets and moments to the bit, with the
+    /// Polyak target and with hard copies (which settle first), with the clip idle and active, on
+    /// both backends. Reading the weights with a step pending is refused.
+    #[test]
+    fn deferred_steps_change_no_bit() {
+        let bits = tensor_bits;
+        let rep_bits = |r: &StepReport| -> Vec<u32> {
+            let mut v = vec![
+                r.loss.to_bits(),
+                r.grad_norm.to_bits(),
+                r.mean_q.to_bits(),
+                r.q_var.to_bits(),
+            ];
+            v.extend(r.priorities.iter().map(|p| p.to_bits()));
+            v
+        };
+        let settings = [(0.005, 1000, 10.0), (0.0, 3, 10.0), (0.005, 1000, 1e-3)];
+        for kind in [BackendKind::Native, BackendKind::Candle] {
+            for (tau, every, clip) in settings {
+                let train = TrainConfig {
+                    target_tau: tau,
+                    target_every: every,
+                    grad_clip: clip,
+                    ..Default::default()
+                };
+                let new = || {
+                    Ensemble::new(cfg(), train, 3)
+                        .unwrap()
+                        .on_backend(kind, DeviceSpec::Cpu)
+                        .unwrap()
+                };
+                let (mut now, mut later) = (new(), new());
+                for k in 0..7 {
+                    let b = batch(48, 40 + k);
+                    let (a, d) = (now.step(&b).unwrap(), later.step_deferred(&b).unwrap());
+                    assert_eq!(
+                        rep_bits(&a),
+                        rep_bits(&d),
+                        "{kind} τ {tau} every {every} clip {clip}, update {k}"
+                    );
+                }
+                assert!(later.pending.is_some());
+                let read = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| later.tensors().map(|_| ())));
+                assert!(read.is_err(), "weights were read with a step pending");
+                later.settle().unwrap();
+                assert_eq!(now.updates, later.updates);
+                assert_eq!(
+                    bits(&now.tensors().unwrap()),
+                    bits(&later.tensors().unwrap()),
+                    "{kind} τ {tau} clip {clip}"
+                );
+            }
         }
     }
 

@@ -1,7 +1,8 @@
 //! The native backend: each head's forward and backward passes written out over GEMMs
 //! (`kernels`) on the rows its results are read at, heads in parallel on rayon, and Adam as one
-//! fused loop over each head's weights. The default, and on a CPU the fastest (README, "Learner
-//! backends").
+//! fused loop over each head's weights, run either as a pass of its own or, when the ensemble left
+//! it pending, in the next update's task for that head. The default, and on a CPU the fastest
+//! (README, "Learner backends").
 
 use super::backend::{Backend, Learned};
 use super::kernels::{add_prior, head_backward, head_forward, infer_rows, sum_sq};
@@ -33,7 +34,7 @@ impl Backend for Native {
             .collect())
     }
 
-    fn learn(&mut self, pass: &Pass, batch: &TrainBatch) -> Result<Learned, NetError> {
+    fn learn(&mut self, first: Option<&Adam>, pass: &Pass, batch: &TrainBatch) -> Result<Learned, NetError> {
         use rayon::prelude::*;
         // Only the next states the target reads are run (`td::next_rows`), and each head runs only
         // the transitions it reads (`td::head_reads`: those its bootstrap mask keeps).
@@ -44,6 +45,12 @@ impl Backend for Native {
             .par_iter_mut()
             .enumerate()
             .map(|(e, h)| {
+                // The previous update's Adam step, in the task that reads the weights next: no
+                // pass of its own to wait for, and the weights it writes are still in this core's
+                // cache for the forward pass.
+                if let Some(adam) = first {
+                    h.adam(adam);
+                }
                 let inputs = Inputs::of_head(batch, &rows, td::head_rows(&batch.masks, e, heads), pass.cfg.obs_dim);
                 h.learn(e, pass, &inputs, batch)
             })

@@ -10,7 +10,9 @@
 //! `ubrl_learner_update_seconds` (histogram), `ubrl_learner_batch_wait_seconds` (histogram: time
 //! the loop waited for a sampled batch), `ubrl_learner_batch_rows_total` (transitions trained on)
 //! and `ubrl_learner_next_rows_total{network}` (of those, the next states the `target` and `online`
-//! networks ran on: `algo::td::next_rows`).
+//! networks ran on: `algo::td::next_rows`), `ubrl_learner_publish_seconds` (histogram: building a
+//! weight message on the training thread) and `ubrl_learner_weights_bytes{part}` (the last
+//! message's `ensemble` and `counts`, what every subscriber is sent each time).
 
 use super::rpc::Shared;
 use std::sync::Arc;
@@ -46,6 +48,13 @@ pub(super) fn rows(r: &algo::net::StepReport) {
     metrics::counter!("ubrl_learner_batch_rows_total").increment(r.priorities.len() as u64);
     metrics::counter!("ubrl_learner_next_rows_total", "network" => "target").increment(r.next_target_rows as u64);
     metrics::counter!("ubrl_learner_next_rows_total", "network" => "online").increment(r.next_online_rows as u64);
+}
+
+/// One weight message built (`d`, on the training thread), with its two large parts' sizes.
+pub(super) fn published(d: Duration, ensemble: usize, counts: usize) {
+    metrics::histogram!("ubrl_learner_publish_seconds").record(d.as_secs_f64());
+    metrics::gauge!("ubrl_learner_weights_bytes", "part" => "ensemble").set(ensemble as f64);
+    metrics::gauge!("ubrl_learner_weights_bytes", "part" => "counts").set(counts as f64);
 }
 
 pub(super) fn batch_wait(d: Duration) {

@@ -348,7 +348,9 @@ impl Running {
         if let Ok(Some(b)) = b {
             metrics::batch_wait(waited.elapsed());
             let t = Instant::now();
-            let rep = self.learner.update(&b.items, &b.keys, &b.weights)?;
+            // Its Adam step runs in the next update's passes (`Ensemble::step_deferred`), so the
+            // weights are settled before anything reads them: the publisher and the stage writer.
+            let rep = self.learner.update_deferred(&b.items, &b.keys, &b.weights)?;
             metrics::update_took(t.elapsed());
             metrics::rows(&rep);
             meter.diag.add(&rep);
@@ -368,6 +370,7 @@ impl Running {
         // Actors stop as soon as the budget is collected; the remaining updates need no new data.
         let (budget_reached, opts) = (f >= self.cfg.1.frames, &self.cfg.3);
         if self.publisher.since_last() >= opts.publish_every || (budget_reached && !self.publisher.stop_sent()) {
+            self.learner.net.settle().map_err(TrainError::from)?;
             self.publisher.publish(&self.learner, f, budget_reached)?;
         }
         if !self.gates.replay_ok.load(Ordering::Relaxed) && self.gates.unanswered_for(self.t0) > opts.replay_timeout {
@@ -397,6 +400,7 @@ impl Running {
         }
         let reports = self.shared.reports();
         let wall = self.t0.elapsed().as_secs_f64();
+        self.learner.net.settle().map_err(TrainError::from)?;
         let written = self
             .boundary
             .write(&self.learner, (run_dir, run, scenario), &reports, wall);

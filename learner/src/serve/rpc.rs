@@ -164,7 +164,9 @@ impl Publisher {
     }
 
     pub fn publish(&mut self, learner: &Learner, frames: u64, stop: bool) -> Result<(), TrainError> {
+        let t = Instant::now();
         let w = crate::weights::message(learner, self.incarnation, frames, &self.config_json, stop)?;
+        super::metrics::published(t.elapsed(), w.ensemble.len(), w.counts.len());
         self.tx.send_replace(Arc::new(w));
         self.last = Instant::now();
         Ok(())
