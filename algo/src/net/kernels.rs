@@ -173,7 +173,7 @@ fn bias_relu(z: &mut [f32], bias: &[f32], relu: bool) {
 /// (`learner bench` 1.04–1.18×, a distributed run's training about 6% shorter: docs/experiments.md,
 /// session 21), except where it would take its dot-product paths, which sum in another order: `b`
 /// read transposed with one row, or with at most 256 outputs. `gemm` runs its AVX-512 kernels
-/// where the CPU has them (the `x86-v4` feature; session 23: `learner bench` about 1.35× on an
+/// where the CPU has them (the `x86-v4` feature; session 23: `learner bench` median 1.36× on an
 /// AVX-512 Xeon). The weight gradient (`a` read transposed) stays on `matrixmultiply`: `gemm` sums
 /// it in another order (routed there, the test fails at `dW (1×19)ᵀ·1×256`, and at
 /// `(2×19)ᵀ·2×256` with depth 1 left out).
