@@ -199,14 +199,23 @@ fi
 # the last stage, Q calibration and the value of one deviation, the uncertainty of example cases,
 # one rendered episode, and REPORT.md with the claims checked); the paper preset adds the held-out
 # worlds (every vehicle moved, and open traffic).
+# Everything here runs in the background and is waited for: bash runs a trap only once its
+# foreground command has ended, so a TERM sent during a foreground `tail -f` or evaluation would
+# wait for the whole evaluation (tests/tests/run_local.rs).
 if [[ -n ${EVAL:-} ]]; then
   # What the follower printed while training ran, then the rest as it comes.
-  tail -n +1 -f --pid="$EVAL" "$LOGS/eval.log"
-  if ! wait "$EVAL"; then
-    echo "run-local.sh: the evaluation failed (see $LOGS/eval.log)" >&2; exit 1
-  fi
+  tail -n +1 -f --pid="$EVAL" "$LOGS/eval.log" &
+  PIDS+=($!)
+  wait $! || true
+  SEE="see $LOGS/eval.log"
 else
-  "$BIN/eval" protocol --run "$RUN_DIR" "${EP[@]}" "${PROTO[@]}"
+  "$BIN/eval" protocol --run "$RUN_DIR" "${EP[@]}" "${PROTO[@]}" &
+  EVAL=$!
+  PIDS+=($EVAL)
+  SEE="its output is above"
+fi
+if ! wait "$EVAL"; then
+  echo "run-local.sh: the evaluation failed ($SEE)" >&2; exit 1
 fi
 T2=$(date +%s)
 echo "evaluation took $(( T2 - T1 )) s; total $(( T2 - T0 )) s"

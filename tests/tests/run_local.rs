@@ -144,6 +144,56 @@ fn a_stopped_run_leaves_no_shared_memory_behind() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// Stopped by SIGTERM once training is over and the evaluation runs, the script stops at once and
+/// takes the evaluation with it. (While `tail -f` showed the evaluation's log in the foreground,
+/// bash held the trap until the whole evaluation had ended, minutes later.)
+#[test]
+fn a_run_stopped_during_its_evaluation_stops_with_it() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let before = iceoryx2_artefacts();
+    let args: Vec<&str> = "1 --preset open --frames 1000 --episodes 100000 --run evalterm"
+        .split(' ')
+        .collect();
+    let (mut cmd, dir) = script("run-local-evalterm", &args);
+    let run = ubrl_tests::Proc::spawn(&mut cmd);
+    run.wait_line("training took", Duration::from_secs(300));
+    let evals = || processes_naming(&dir.join("runs/evalterm"), "eval");
+    assert!(
+        !evals().is_empty(),
+        "no evaluation was running after training; log:\n{}",
+        run.tail(40)
+    );
+    run.signal(libc::SIGTERM);
+    let t = Instant::now();
+    let (_, log) = run.wait(Duration::from_secs(60));
+    assert!(
+        t.elapsed() < Duration::from_secs(25),
+        "the script took {:?} to stop; log:\n{log}",
+        t.elapsed()
+    );
+    for end in ["evaluation took", "the evaluation failed"] {
+        assert!(!log.contains(end), "the evaluation ended by itself; log:\n{log}");
+    }
+    let left = evals();
+    assert!(left.is_empty(), "evaluation processes left running: {left:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+    assert_no_leftovers(&before);
+}
+
+/// Processes whose executable is named `exe` and whose command line names `path`.
+fn processes_naming(path: &Path, exe: &str) -> Vec<u32> {
+    let want = path.to_string_lossy().into_owned();
+    std::fs::read_dir("/proc")
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<u32>().ok())
+        .filter(|pid| {
+            let comm = std::fs::read_to_string(format!("/proc/{pid}/comm")).unwrap_or_default();
+            let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+            comm.trim() == exe && String::from_utf8_lossy(&cmdline).contains(&want)
+        })
+        .collect()
+}
+
 /// Every point of a process's curve, by tag.
 fn curve(dir: &Path) -> BTreeMap<String, Vec<Scalar>> {
     let files = event_files(dir);
