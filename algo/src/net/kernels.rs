@@ -174,9 +174,9 @@ fn bias_relu(z: &mut [f32], bias: &[f32], relu: bool) {
 /// session 21), except where it would take its dot-product paths, which sum in another order: `b`
 /// read transposed with one row, or with at most 256 outputs. `gemm` runs its AVX-512 kernels
 /// where the CPU has them (the `x86-v4` feature; session 23: `learner bench` median 1.36× on an
-/// AVX-512 Xeon). The weight gradient (`a` read transposed) stays on `matrixmultiply`: `gemm` sums
-/// it in another order (routed there, the test fails at `dW (1×19)ᵀ·1×256`, and at
-/// `(2×19)ᵀ·2×256` with depth 1 left out).
+/// AVX-512 Xeon). The weight gradient (`a` read transposed) stays on `matrixmultiply`: routed to
+/// `gemm`, the test fails at `dW (1×19)ᵀ·1×256` and `(2×19)ᵀ·2×256`, which `gemm` sums on its
+/// depth ≤ 2 path; at larger depths it gave the same bits but no clear gain (session 24).
 #[allow(clippy::too_many_arguments)]
 fn gemm(
     m: usize,
