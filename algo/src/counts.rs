@@ -400,6 +400,9 @@ impl TrainCounts {
         if body.len() != 36 + h + n.saturating_mul(rec) {
             return Err(bad(format!("length {} does not match {n} cells", b.len())));
         }
+        // Collected, then built in one go: the cells arrive in the map's order (`to_bytes`), which
+        // `BTreeMap::from_iter` builds from without a search per cell (a decode a second per actor).
+        let mut read = Vec::with_capacity(n);
         for i in 0..n {
             let o = 36 + h + i * rec;
             let mut c = [0u16; CELL_DIMS];
@@ -419,8 +422,9 @@ impl TrainCounts {
             if outside {
                 return Err(bad(format!("cell {i} lies outside the {} bins", cfg.bins)));
             }
-            t.cells.insert(c, u32_at(a + 2));
+            read.push((c, u32_at(a + 2)));
         }
+        t.cells = read.into_iter().collect();
         if t.cells.len() != n {
             return Err(bad("duplicate cells".into()));
         }
@@ -507,6 +511,41 @@ mod tests {
                 assert_eq!(out, each, "radius {radius}");
             }
         }
+    }
+
+    /// The cells are read in any order (a table written in the map's order is the common case)
+    /// and a cell that appears twice is refused, not summed or dropped.
+    #[test]
+    fn cells_in_any_order_decode_and_duplicates_are_refused() {
+        let mut t = TrainCounts::new(CountConfig::default(), 16).unwrap();
+        for i in 0..50 {
+            let s: Vec<f32> = (0..16).map(|k| ((i * 7 + k * 3) % 10) as f32 / 10.0).collect();
+            t.record(&s, i % 8);
+        }
+        let (head, rec) = (36, 2 * 17 + 4);
+        let b = t.to_bytes();
+        let reseal = |mut body: Vec<u8>| {
+            body.truncate(body.len() - 4);
+            let crc = crc32fast::hash(&body);
+            body.extend_from_slice(&crc.to_le_bytes());
+            body
+        };
+        // Last cell first.
+        let mut swapped = b.clone();
+        let n = t.cells();
+        let (first, last) = (head..head + rec, head + (n - 1) * rec..head + n * rec);
+        let (a, z) = (b[first.clone()].to_vec(), b[last.clone()].to_vec());
+        swapped[first.clone()].copy_from_slice(&z);
+        swapped[last].copy_from_slice(&a);
+        let back = TrainCounts::from_bytes(&reseal(swapped)).unwrap();
+        assert_eq!(back.cells, t.cells);
+        // The second cell replaced by a copy of the first.
+        let mut twice = b.clone();
+        twice[head + rec..head + 2 * rec].copy_from_slice(&a);
+        assert_eq!(
+            TrainCounts::from_bytes(&reseal(twice)).unwrap_err(),
+            CountError::Corrupt("duplicate cells".into())
+        );
     }
 
     #[test]
