@@ -513,15 +513,21 @@ mod tests {
         }
     }
 
+    /// A 16-number table after `n` records spread over a few cells and all 8 actions.
+    fn recorded(n: usize) -> TrainCounts {
+        let mut t = TrainCounts::new(CountConfig::default(), 16).unwrap();
+        for i in 0..n {
+            let s: Vec<f32> = (0..16).map(|k| ((i * 7 + k * 3) % 10) as f32 / 10.0).collect();
+            t.record(&s, i % 8);
+        }
+        t
+    }
+
     /// The cells are read in any order (a table written in the map's order is the common case)
     /// and a cell that appears twice is refused, not summed or dropped.
     #[test]
     fn cells_in_any_order_decode_and_duplicates_are_refused() {
-        let mut t = TrainCounts::new(CountConfig::default(), 16).unwrap();
-        for i in 0..50 {
-            let s: Vec<f32> = (0..16).map(|k| ((i * 7 + k * 3) % 10) as f32 / 10.0).collect();
-            t.record(&s, i % 8);
-        }
+        let t = recorded(50);
         let (head, rec) = (36, 2 * 17 + 4);
         let b = t.to_bytes();
         let reseal = |mut body: Vec<u8>| {
@@ -550,11 +556,7 @@ mod tests {
 
     #[test]
     fn round_trip_and_corruption() {
-        let mut t = TrainCounts::new(CountConfig::default(), 16).unwrap();
-        for i in 0..200 {
-            let s: Vec<f32> = (0..16).map(|k| ((i * 7 + k * 3) % 10) as f32 / 10.0).collect();
-            t.record(&s, i % 8);
-        }
+        let t = recorded(200);
         let b = t.to_bytes();
         let back = TrainCounts::from_bytes(&b).unwrap();
         assert_eq!(back.cells(), t.cells());
